@@ -1,0 +1,25 @@
+"""torchvertex: batched 3D vertex-model simulations of epithelial sheets in PyTorch.
+
+The public API: build a batch (:class:`Tissue`, :func:`hex_sheet`), give it parameters
+(:class:`Params` or a :class:`Pattern` of cell types), evaluate :func:`energy` and
+:func:`forces`, and advance it with :func:`simulate` or minimise it with :func:`relax`.
+"""
+
+from .boundary import confine_to_plane, constrain, equilibrium_side, hexagon_cell_energy
+from .dynamics import DynamicsConfig, FireConfig, SimResult, relax, simulate, step
+from .energy import energy, energy_and_forces, energy_terms, forces
+from .errors import ConfigError, FileFormatError, MeshError, ParameterError, TorchvertexError
+from .geometry import Geometry, cell_centroids, edge_lengths, edge_midpoints, geometry, max_height, tissue_geometry
+from .params import Params
+from .patterning import MidlineProfile, Pattern, Ramp, uniform_pattern
+from .tissue import STATUS_NAMES, Tissue, hex_sheet
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "STATUS_NAMES", "ConfigError", "DynamicsConfig", "FileFormatError", "FireConfig", "Geometry", "MeshError",
+    "MidlineProfile", "ParameterError", "Params", "Pattern", "Ramp", "SimResult", "Tissue", "TorchvertexError",
+    "cell_centroids", "confine_to_plane", "constrain", "edge_lengths", "edge_midpoints", "energy",
+    "energy_and_forces", "energy_terms", "equilibrium_side", "forces", "geometry", "hex_sheet",
+    "hexagon_cell_energy", "max_height", "relax", "simulate", "step", "tissue_geometry", "uniform_pattern",
+]

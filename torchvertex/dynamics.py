@@ -1,0 +1,325 @@
+"""Overdamped dynamics ``dx/dt = η (f + f_ext)`` with a per-tissue adaptive step.
+
+Every tissue of a batch has its own clock ``t``, step ``dt`` and ``status``; one batched
+loop advances them all, and tissues that stopped (equilibrated, reached ``t_max``,
+failed, pinched) are frozen with ``torch.where`` while the others go on.
+
+Integrators (``DynamicsConfig.integrator``):
+
+* ``"euler"`` — explicit Euler, displacement-limited: ``dt = min(dt_max, max_step /
+  max_i |v_i|)`` (and at least ``dt_min``), so no vertex moves more than ``max_step`` per
+  step. With ``dt_min == dt_max`` it is fixed-step Euler. Every step is accepted.
+* ``"heun"`` — embedded Heun–Euler pair (orders 2 and 1). The error estimate is the largest
+  vertex displacement difference ``max_i |x_heun − x_euler|``; a step is accepted when it is
+  below ``atol``, and the controller sets ``dt_next = dt · clip(0.9 (atol/err)^{1/2}, 0.2, 5)``
+  within ``[dt_min, dt_max]``, per tissue.
+
+The integrator proposes ``(x1, err)``; :func:`control` decides ``accept[B]`` and
+``dt_next[B]``. A topology pass (any callable ``tissue, params -> tissue``) may run
+between accepted steps.
+
+Stopping, per tissue: ``EQUILIBRATED`` when the largest free vertex force is below
+``force_tol``; ``MAX_TIME`` at ``t >= t_max``; ``FAILED`` on a non-finite state, a cell
+area below ``min_area`` or a step below ``dt_min`` that still fails (heun).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import pandas as pd
+import torch
+
+from .energy import energy_and_forces
+from .errors import ConfigError
+from .geometry import max_height, tissue_geometry
+from .params import Params
+from .tissue import (EQUILIBRATED, FAILED, MAX_TIME, REASON_AREA, REASON_DT, REASON_NAN, RUNNING,
+                     STATUS_NAMES, Tissue)
+
+ParamSource = Callable[[Tissue], Params] | Params
+ExternalForce = torch.Tensor | Callable[[Tissue], torch.Tensor] | None
+TopologyPass = Callable[[Tissue, Params], Tissue]
+
+INTEGRATORS = ("euler", "heun")
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Settings of :func:`simulate` (times in units of 1/η·energy/length²)."""
+
+    integrator: str = "euler"
+    mobility: float = 1.0
+    dt0: float = 1e-3
+    dt_min: float = 1e-7
+    dt_max: float = 1e-2
+    max_step: float = 0.01
+    atol: float = 1e-4
+    t_max: float = 100.0
+    force_tol: float = 1e-5
+    min_area: float = 1e-3
+    max_steps: int = 1_000_000
+    record_every: int = 20
+    check_every: int = 100
+
+    def __post_init__(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise ConfigError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
+        for name in ("mobility", "dt0", "dt_min", "dt_max", "max_step", "atol", "t_max", "force_tol"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"dynamics.{name} must be positive, got {getattr(self, name)}")
+        if self.dt_min > self.dt_max:
+            raise ConfigError(f"dynamics.dt_min ({self.dt_min}) exceeds dt_max ({self.dt_max})")
+        for name in ("record_every", "check_every", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"dynamics.{name} must be >= 1")
+
+
+def resolve_params(source: ParamSource, tissue: Tissue) -> Params:
+    """Parameters of ``tissue`` now: a :class:`Params`, or anything with ``resolve``."""
+    if isinstance(source, Params):
+        return source
+    if hasattr(source, "resolve"):
+        return source.resolve(tissue)
+    return source(tissue)
+
+
+def _external(ext: ExternalForce, tissue: Tissue) -> torch.Tensor | float:
+    if ext is None:
+        return 0.0
+    return ext(tissue) if callable(ext) else ext
+
+
+def velocity(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,
+             x: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Energy ``[B]``, masked force ``[B, V, 3]`` and velocity ``η (f + f_ext)`` at ``x``."""
+    e, f = energy_and_forces(tissue, params, x)
+    f = (f + _external(ext, tissue)) * tissue.free
+    return e, f, cfg.mobility * f
+
+
+def _vmax(v: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.vector_norm(v, dim=-1).amax(-1)
+
+
+def control(err: torch.Tensor, dt: torch.Tensor, cfg: DynamicsConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Heun controller: ``accept[B]`` and ``dt_next[B]`` from the error ``[B]`` (in units of atol)."""
+    accept = err <= 1.0
+    factor = (0.9 * err.clamp_min(1e-10).rsqrt()).clamp(0.2, 5.0)
+    return accept, (dt * factor).clamp(cfg.dt_min, cfg.dt_max)
+
+
+def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: ExternalForce = None,
+         state: tuple[Params, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+         ) -> tuple[Tissue, torch.Tensor, Params]:
+    """Advance every running tissue by one (proposed) step.
+
+    Returns the new tissue, ``accept[B]`` and the parameters the step used.
+    """
+    params = resolve_params(source, tissue)
+    e0, f0, v0 = velocity(tissue, params, cfg, ext) if state is None else state[1:]
+    run = tissue.status == RUNNING
+    if cfg.integrator == "euler":
+        dt = (cfg.max_step / _vmax(v0).clamp_min(1e-300)).clamp(cfg.dt_min, cfg.dt_max)
+        x1 = tissue.x + dt.view(-1, 1, 1) * v0
+        accept = run
+        dt_next = dt
+    else:
+        dt = tissue.dt
+        xe = tissue.x + dt.view(-1, 1, 1) * v0
+        ahead = tissue.replace(x=xe, t=tissue.t + dt)
+        _, _, v1 = velocity(ahead, resolve_params(source, ahead), cfg, ext)
+        x1 = tissue.x + (0.5 * dt).view(-1, 1, 1) * (v0 + v1)
+        err = _vmax(x1 - xe) / cfg.atol
+        err = torch.where(torch.isfinite(err), err, torch.full_like(err, math.inf))
+        accept, dt_next = control(err, dt, cfg)
+        stuck = ~accept & (dt <= cfg.dt_min * (1 + 1e-12)) & run
+        status = torch.where(stuck, FAILED, tissue.status)
+        tissue = tissue.replace(status=status, reason=torch.where(stuck, REASON_DT, tissue.reason))
+        accept = accept & run
+    x = torch.where(accept.view(-1, 1, 1), x1, tissue.x)
+    t = torch.where(accept, tissue.t + dt, tissue.t)
+    new = tissue.replace(x=x, t=t, dt=torch.where(run, dt_next, tissue.dt))
+    return new, accept, params
+
+
+def check_status(tissue: Tissue, energy: torch.Tensor, force: torch.Tensor, cfg: DynamicsConfig) -> Tissue:
+    """Mark running tissues that equilibrated, ran out of time or failed (all tensor ops)."""
+    run = tissue.status == RUNNING
+    fmax = _vmax(force)
+    area = tissue_geometry(tissue).area
+    finite = torch.isfinite(tissue.x).flatten(1).all(1) & torch.isfinite(energy) & torch.isfinite(fmax)
+    collapsed = area.amin(1) < cfg.min_area
+    status, reason = tissue.status, tissue.reason
+    fail_nan, fail_area = run & ~finite, run & finite & collapsed
+    status = torch.where(fail_nan | fail_area, FAILED, status)
+    reason = torch.where(fail_nan, REASON_NAN, torch.where(fail_area, REASON_AREA, reason))
+    run = status == RUNNING
+    status = torch.where(run & (fmax < cfg.force_tol), EQUILIBRATED, status)
+    status = torch.where((status == RUNNING) & (tissue.t >= cfg.t_max * (1 - 1e-12)), MAX_TIME, status)
+    return tissue.replace(status=status, reason=reason)
+
+
+@dataclass
+class SimResult:
+    """Outcome of :func:`simulate`: the final batch, its time series and timings."""
+
+    tissue: Tissue
+    timeseries: pd.DataFrame
+    steps: int
+    wall_time: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def outcomes(self) -> list[str]:
+        """Status name of each tissue."""
+        return [STATUS_NAMES[int(s)] for s in self.tissue.status.cpu()]
+
+
+def simulate(
+    tissue: Tissue,
+    source: ParamSource,
+    cfg: DynamicsConfig = DynamicsConfig(),
+    ext: ExternalForce = None,
+    topology: TopologyPass | None = None,
+    on_check: Callable[[Tissue, int], None] | None = None,
+    progress: bool = False,
+) -> SimResult:
+    """Run the batch until every tissue stopped (or ``cfg.max_steps``).
+
+    Args:
+        tissue: the batch; its ``t`` is the start time and ``status`` must be running to move.
+        source: :class:`Params`, a :class:`~torchvertex.Pattern`, or a callable giving Params.
+        cfg: integrator, tolerances, limits and recording interval.
+        ext: external forces ``[B, V, 3]`` or a callable of the tissue.
+        topology: a pass applied after every step (e.g. T1 transitions).
+        on_check: called every ``cfg.check_every`` steps (the only host syncs of the loop)
+            with the current tissue and step, e.g. to write finished tissues to disk.
+        progress: show a tqdm progress bar of finished tissues.
+    Returns:
+        :class:`SimResult`; ``timeseries`` has one row per tissue and record with columns
+        ``tissue, step, t, dt, energy, force_norm, height, n_t1``.
+    """
+    t_start = time.perf_counter()
+    tissue = tissue.replace(dt=torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt))
+    records: list[tuple[int, torch.Tensor]] = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=tissue.batch_size, desc="tissues", unit="tissue", leave=False)
+    params = resolve_params(source, tissue)
+    e, f, v = velocity(tissue, params, cfg, ext)
+    tissue = check_status(tissue, e, f, cfg)
+    n = 0
+    for n in range(1, cfg.max_steps + 1):
+        before = tissue.status == RUNNING
+        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v))
+        if topology is not None:
+            tissue = topology(tissue, params)
+        params = resolve_params(source, tissue)
+        e, f, v = velocity(tissue, params, cfg, ext)
+        tissue = check_status(tissue, e, f, cfg)
+        if n % cfg.record_every == 0:
+            records.append((n, _record(tissue, e, f, before)))
+        if n % cfg.check_every == 0:
+            if on_check is not None:
+                on_check(tissue, n)
+            n_done = int((tissue.status != RUNNING).sum())
+            if bar is not None:
+                bar.n = n_done
+                bar.set_postfix(t=f"{float(tissue.t.max()):.3g}", t1=int(tissue.n_t1.sum()))
+                bar.refresh()
+            if n_done == tissue.batch_size:
+                break
+    records.append((n, _record(tissue, e, f, torch.ones_like(tissue.status, dtype=torch.bool))))
+    if bar is not None:
+        bar.close()
+    if on_check is not None:
+        on_check(tissue, n)
+    return SimResult(tissue=tissue, timeseries=_timeseries(records), steps=n,
+                     wall_time=time.perf_counter() - t_start)
+
+
+def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+    fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
+    cols = [tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1.to(e.dtype), active.to(e.dtype)]
+    return torch.stack([c.detach().to(torch.float64) for c in cols], 1)
+
+
+def _timeseries(records: list[tuple[int, torch.Tensor]]) -> pd.DataFrame:
+    cols = ["t", "dt", "energy", "force_norm", "height", "n_t1"]
+    if not records:
+        return pd.DataFrame(columns=["tissue", "step", *cols])
+    steps = torch.tensor([s for s, _ in records], dtype=torch.float64)
+    data = torch.stack([r for _, r in records]).cpu()  # [R, B, 7]
+    n_rec, batch, _ = data.shape
+    df = pd.DataFrame(data[..., :6].reshape(-1, 6).numpy(), columns=cols)
+    df.insert(0, "step", steps.repeat_interleave(batch).numpy().astype(int))
+    df.insert(0, "tissue", torch.arange(batch).repeat(n_rec).numpy())
+    df = df[data[..., 6].reshape(-1).numpy() > 0]
+    df = df.drop_duplicates(subset=["tissue", "t"], keep="first")
+    return df.sort_values(["tissue", "step"]).reset_index(drop=True)
+
+
+# ------------------------------------------------------------------- relaxer
+@dataclass(frozen=True)
+class FireConfig:
+    """Settings of the batched FIRE minimiser (Bitzek et al. 2006)."""
+
+    dt0: float = 0.01
+    dt_max: float = 0.1
+    n_min: int = 5
+    f_inc: float = 1.1
+    f_dec: float = 0.5
+    alpha0: float = 0.1
+    f_alpha: float = 0.99
+    max_step: float = 0.05
+    force_tol: float = 1e-8
+    max_steps: int = 100_000
+    check_every: int = 100
+
+
+def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), ext: ExternalForce = None) -> Tissue:
+    """Minimise the energy of every tissue with batched FIRE (constant parameters).
+
+    Each tissue has its own FIRE step, mixing factor and counter; a tissue stops, with
+    status ``EQUILIBRATED``, when its largest free vertex force is below ``cfg.force_tol``.
+    Tissues that are not running are left as they are. Returns the relaxed batch.
+    """
+    dyn = DynamicsConfig()
+    params = resolve_params(source, tissue)
+    B = tissue.batch_size
+    shape = (B, 1, 1)
+    x = tissue.x.clone()
+    vel = torch.zeros_like(x)
+    dt = torch.full((B,), cfg.dt0, dtype=x.dtype, device=x.device)
+    alpha = torch.full_like(dt, cfg.alpha0)
+    n_pos = torch.zeros(B, dtype=torch.int64, device=x.device)
+    active = tissue.status == RUNNING
+    for n in range(1, cfg.max_steps + 1):
+        _, f, _ = velocity(tissue, params, dyn, ext, x)
+        fmax = _vmax(f)
+        active = active & (fmax >= cfg.force_tol) & torch.isfinite(fmax)
+        power = (f * vel).flatten(1).sum(1)
+        vnorm = torch.linalg.vector_norm(vel.flatten(1), dim=1)
+        fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1).clamp_min(1e-300)
+        vel = (1 - alpha).view(shape) * vel + (alpha * vnorm / fnorm).view(shape) * f
+        up = power > 0
+        n_pos = torch.where(up, n_pos + 1, 0)
+        grow = up & (n_pos > cfg.n_min)
+        dt = torch.where(grow, (dt * cfg.f_inc).clamp_max(cfg.dt_max), torch.where(up, dt, dt * cfg.f_dec))
+        alpha = torch.where(grow, alpha * cfg.f_alpha, torch.where(up, alpha, cfg.alpha0))
+        vel = torch.where(up.view(shape), vel, 0.0)
+        vel = vel + dt.view(shape) * f
+        dx = dt.view(shape) * vel
+        scale = (cfg.max_step / _vmax(dx).clamp_min(1e-300)).clamp_max(1.0)
+        x = torch.where(active.view(shape), x + scale.view(shape) * dx, x)
+        if n % cfg.check_every == 0 and not bool(active.any()):
+            break
+    _, f, _ = velocity(tissue, params, dyn, ext, x)
+    done = (tissue.status == RUNNING) & (_vmax(f) < cfg.force_tol)
+    return tissue.replace(x=x, status=torch.where(done, EQUILIBRATED, tissue.status))

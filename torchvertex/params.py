@@ -1,0 +1,86 @@
+"""Mechanical parameters: per cell ``a, b, A0``, per edge ``σ``, per adjacent pair ``c``.
+
+A parameter is a Python number (the same everywhere) or a tensor that broadcasts against
+``[B, C]`` (cell parameters) or ``[B, E]`` (edge parameters): ``[C]`` is shared by all
+tissues, ``[B, 1]`` gives one value per tissue, ``[B, C]`` one per element. Bending acts
+between the two cells on either side of an interior edge, so ``c`` is indexed by edge.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ParameterError
+from .tissue import Tissue
+
+Value = float | torch.Tensor
+
+REFERENCE_A0 = 1.5 * math.sqrt(3.0)
+
+
+def _check_nonnegative(name: str, value: Value) -> None:
+    if isinstance(value, torch.Tensor):
+        if not torch.isfinite(value).all():
+            raise ParameterError(f"parameter {name} contains non-finite values")
+        if (value < 0).any():
+            raise ParameterError(f"parameter {name} must be >= 0 (a stiffness), got min {float(value.min())}")
+    else:
+        if not math.isfinite(float(value)):
+            raise ParameterError(f"parameter {name} = {value} is not finite")
+        if float(value) < 0:
+            raise ParameterError(f"parameter {name} must be >= 0 (a stiffness), got {value}")
+
+
+@dataclass(frozen=True)
+class Params:
+    """Energy parameters of DESIGN.md §1 (reference values by default).
+
+    Attributes:
+        a: area stiffness per cell. b: perimeter stiffness per cell.
+        sigma: line tension per edge (may be negative).
+        A0: preferred area per cell. c: bending stiffness per edge (adjacent pair).
+    """
+
+    a: Value = 1.0
+    b: Value = 0.1
+    sigma: Value = 1.0
+    A0: Value = REFERENCE_A0
+    c: Value = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("a", "b", "A0", "c"):
+            _check_nonnegative(name, getattr(self, name))
+        s = self.sigma
+        if isinstance(s, torch.Tensor) and not torch.isfinite(s).all():
+            raise ParameterError("parameter sigma contains non-finite values")
+        if not isinstance(s, torch.Tensor) and not math.isfinite(float(s)):
+            raise ParameterError(f"parameter sigma = {s} is not finite")
+
+    def resolve(self, tissue: Tissue) -> Params:
+        """Parameters for ``tissue`` at its current state (plain Params are constant)."""
+        return self
+
+
+def tension_weights(tissue: Tissue) -> torch.Tensor:
+    """``[B, C, K]`` weight of each loop half-edge in the tension sum.
+
+    An interior edge appears in two loops (weight ½ each), a boundary edge in one
+    (weight 1), so every physical edge counts once; padding has weight 0.
+    """
+    he = tissue.loop_he.clamp_min(0).long()
+    twin_face = tissue.face.long().gather(1, (he ^ 1).flatten(1)).view_as(he)
+    w = torch.where(twin_face >= 0, 0.5, 1.0).to(tissue.dtype)
+    return w * tissue.loop_mask
+
+
+def loop_tension(tissue: Tissue, sigma: Value) -> torch.Tensor:
+    """``[B, C, K]`` (or scalar-broadcast) tension times weight for each loop half-edge."""
+    w = tension_weights(tissue)
+    if not isinstance(sigma, torch.Tensor):
+        return w * sigma
+    sig = sigma.to(tissue.dtype).expand(tissue.batch_size, tissue.n_edges)
+    edge = (tissue.loop_he.clamp_min(0) >> 1).long()
+    return w * sig.gather(1, edge.flatten(1)).view_as(edge)

@@ -1,0 +1,305 @@
+"""Spatial patterns of mechanics: cell types, per-type tables and tension modifiers.
+
+A :class:`Pattern` turns a tissue's cell types (and, for active modifiers, its time and
+geometry) into per-element :class:`Params` (DESIGN.md §4):
+
+* cell parameters ``a, b, A0`` from per-type tables ``[B, T]``;
+* an edge's tension from the pair of types it separates, ``sigma[B, T, T]`` (edges on
+  the outer boundary of the sheet use ``boundary_sigma[B, T]`` of their one cell);
+  bending ``c[B, T, T]`` likewise for interior edges;
+* then, in this order: linear time ramps (:class:`Ramp`) and position-dependent profiles
+  (:class:`MidlineProfile`) replace the tension of their type pair, and multiplicative
+  noise scales it by ``1 + noise[B, T, T] * u`` with ``u`` uniform in [-1, 1] per edge,
+  held in ``Tissue.edge_noise`` and redrawn when a T1 creates the edge.
+
+Modifiers that depend on time or position are *active*: they are evaluated on detached
+positions, so they exert no force through their derivative.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from . import rng
+from .errors import ConfigError, ParameterError
+from .geometry import cell_centroids, edge_midpoints
+from .params import REFERENCE_A0, Params
+from .tissue import Tissue
+
+Pair = tuple[str, str]
+
+
+@dataclass(frozen=True)
+class Ramp:
+    """Tension of the edges between types ``pair`` goes linearly from ``start`` to ``end``
+    over ``t0 <= t <= t1`` (constant before and after). Values are ``[B]`` tensors."""
+
+    pair: tuple[int, int]
+    t0: torch.Tensor
+    t1: torch.Tensor
+    start: torch.Tensor
+    end: torch.Tensor
+
+    def value(self, t: torch.Tensor) -> torch.Tensor:
+        """``[B]`` tension at per-tissue times ``t``."""
+        span = (self.t1 - self.t0).clamp_min(torch.finfo(t.dtype).tiny)
+        s = ((t - self.t0) / span).clamp(0, 1)
+        return self.start + (self.end - self.start) * s
+
+
+@dataclass(frozen=True)
+class MidlineProfile:
+    """Tension ``T(φ) = base + amp · exp(−φ² / width)`` of the edges between types ``pair``.
+
+    φ is the angle in degrees between the +y axis through ``centre`` (``[B, 2]``, the
+    patch centre) and the line from the centre to the edge midpoint (in the xy-plane),
+    in [0, 180]. ``base``, ``amp``, ``width`` are ``[B]`` tensors.
+    """
+
+    pair: tuple[int, int]
+    centre: torch.Tensor
+    base: torch.Tensor
+    amp: torch.Tensor
+    width: torch.Tensor
+
+    def value(self, midpoints: torch.Tensor) -> torch.Tensor:
+        """``[B, E]`` tension for edge midpoints ``[B, E, 3]``."""
+        d = midpoints[..., :2] - self.centre.unsqueeze(1)
+        phi = torch.rad2deg(torch.atan2(d[..., 0].abs(), d[..., 1]))
+        return self.base.unsqueeze(1) + self.amp.unsqueeze(1) * torch.exp(-phi**2 / self.width.unsqueeze(1))
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """Per-type parameter tables for a batch of ``B`` tissues with ``T`` cell types."""
+
+    type_names: tuple[str, ...]
+    a: torch.Tensor
+    b: torch.Tensor
+    A0: torch.Tensor
+    sigma: torch.Tensor
+    boundary_sigma: torch.Tensor
+    c: torch.Tensor
+    noise: torch.Tensor
+    ramps: tuple[Ramp, ...] = ()
+    profiles: tuple[MidlineProfile, ...] = ()
+
+    @property
+    def batch_size(self) -> int:
+        return self.a.shape[0]
+
+    # ---------------------------------------------------------- construction
+    @staticmethod
+    def build(
+        type_names: Sequence[str],
+        cells: Mapping[str, Mapping[str, float]] | None = None,
+        tension: Mapping[Pair, float] | None = None,
+        default_tension: float = 1.0,
+        boundary_tension: Mapping[str, float] | None = None,
+        bending: Mapping[Pair, float] | None = None,
+        default_bending: float = 0.0,
+        noise: Mapping[Pair, float] | None = None,
+        ramps: Sequence[Mapping[str, object]] = (),
+        profiles: Sequence[Mapping[str, object]] = (),
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> Pattern:
+        """A pattern for one tissue (batch 1; combine with :meth:`stack`).
+
+        Args:
+            type_names: names of the cell types, in the order of ``Tissue.cell_type``.
+            cells: ``{type: {"a": .., "b": .., "A0": ..}}``; missing values take the
+                reference values a = 1, b = 0.1, A0 = 3√3/2.
+            tension: ``{(type, type): σ}`` for edges between two types (either order);
+                other pairs get ``default_tension``.
+            boundary_tension: ``{type: σ}`` for outer-boundary edges of a cell of that
+                type (default: the type's own ``(type, type)`` tension).
+            bending: ``{(type, type): c}``, others ``default_bending``.
+            noise: ``{(type, type): amplitude}`` of uniform multiplicative tension noise.
+            ramps: ``[{"pair": (t1, t2), "t0": .., "t1": .., "start": .., "end": ..}]``.
+            profiles: ``[{"pair": (t1, t2), "centre": (x, y), "base": 1.4, "amp": 2,
+                "width": 200}]`` (:class:`MidlineProfile`).
+        """
+        names = tuple(type_names)
+        n = len(names)
+        if n == 0 or len(set(names)) != n:
+            raise ConfigError(f"type_names must be distinct and non-empty, got {names}")
+        index = {name: i for i, name in enumerate(names)}
+
+        def type_index(name: str, where: str) -> int:
+            if name not in index:
+                raise ConfigError(f"unknown cell type {name!r} in {where}; known types: {names}")
+            return index[name]
+
+        def pair_index(pair: Sequence[str], where: str) -> tuple[int, int]:
+            if len(pair) != 2:
+                raise ConfigError(f"{where} needs a pair of cell types, got {pair!r}")
+            return type_index(pair[0], where), type_index(pair[1], where)
+
+        opts = dict(dtype=dtype, device=device)
+        defaults = {"a": 1.0, "b": 0.1, "A0": REFERENCE_A0}
+        tables = {k: torch.full((1, n), v, **opts) for k, v in defaults.items()}
+        for name, values in (cells or {}).items():
+            i = type_index(name, "cells")
+            for key, v in values.items():
+                if key not in tables:
+                    raise ConfigError(f"unknown cell parameter {key!r} for type {name!r}; use a, b or A0")
+                tables[key][0, i] = float(v)
+
+        def pair_table(values: Mapping[Pair, float] | None, default: float, where: str) -> torch.Tensor:
+            t = torch.full((1, n, n), float(default), **opts)
+            for pair, v in (values or {}).items():
+                i, j = pair_index(pair, where)
+                t[0, i, j] = t[0, j, i] = float(v)
+            return t
+
+        sigma = pair_table(tension, default_tension, "tension")
+        bsig = torch.diagonal(sigma, dim1=1, dim2=2).clone()
+        for name, v in (boundary_tension or {}).items():
+            bsig[0, type_index(name, "boundary_tension")] = float(v)
+        c = pair_table(bending, default_bending, "bending")
+        amp = pair_table(noise, 0.0, "noise")
+        for key, t in (("a", tables["a"]), ("b", tables["b"]), ("A0", tables["A0"]), ("bending", c),
+                       ("noise", amp)):
+            if (t < 0).any():
+                raise ParameterError(f"{key} must be >= 0, got {t.min().item()}")
+        if (amp > 1).any():
+            raise ParameterError("noise amplitude must be <= 1 so that tensions keep their sign")
+
+        def scalar(v: object) -> torch.Tensor:
+            return torch.tensor([float(v)], **opts)
+
+        ramp_objs = []
+        for r in ramps:
+            r = dict(r)
+            unknown = set(r) - {"pair", "t0", "t1", "start", "end"}
+            if unknown:
+                raise ConfigError(f"unknown ramp keys {sorted(unknown)}")
+            if not float(r["t1"]) > float(r["t0"]):
+                raise ParameterError(f"ramp needs t1 > t0, got t0={r['t0']}, t1={r['t1']}")
+            ramp_objs.append(Ramp(pair_index(r["pair"], "ramps"), scalar(r["t0"]), scalar(r["t1"]),
+                                  scalar(r["start"]), scalar(r["end"])))
+        prof_objs = []
+        for p in profiles:
+            p = dict(p)
+            unknown = set(p) - {"pair", "centre", "base", "amp", "width"}
+            if unknown:
+                raise ConfigError(f"unknown profile keys {sorted(unknown)}")
+            if not float(p.get("width", 200.0)) > 0:
+                raise ParameterError("profile width must be positive")
+            centre = torch.tensor([list(p.get("centre", (0.0, 0.0)))], **opts)
+            prof_objs.append(MidlineProfile(pair_index(p["pair"], "profiles"), centre,
+                                            scalar(p.get("base", 1.4)), scalar(p.get("amp", 2.0)),
+                                            scalar(p.get("width", 200.0))))
+        return Pattern(names, tables["a"], tables["b"], tables["A0"], sigma, bsig, c, amp,
+                       tuple(ramp_objs), tuple(prof_objs))
+
+    @staticmethod
+    def stack(patterns: Sequence[Pattern]) -> Pattern:
+        """Concatenate patterns of the same structure (types, ramps, profiles) along the batch."""
+        ref = patterns[0]
+        for p in patterns:
+            if (p.type_names, len(p.ramps), len(p.profiles)) != (ref.type_names, len(ref.ramps), len(ref.profiles)):
+                raise ConfigError("patterns to stack must have the same types, ramps and profiles")
+            if [r.pair for r in p.ramps] != [r.pair for r in ref.ramps] or \
+                    [q.pair for q in p.profiles] != [q.pair for q in ref.profiles]:
+                raise ConfigError("patterns to stack must ramp and profile the same type pairs")
+
+        def cat(objs: Sequence[object], cls: type) -> object:
+            fields = {}
+            for f in dataclasses.fields(cls):
+                v = getattr(objs[0], f.name)
+                fields[f.name] = torch.cat([getattr(o, f.name) for o in objs]) if isinstance(v, torch.Tensor) else v
+            return cls(**fields)
+
+        out = cat(patterns, Pattern)
+        ramps = tuple(cat([p.ramps[i] for p in patterns], Ramp) for i in range(len(ref.ramps)))
+        profiles = tuple(cat([p.profiles[i] for p in patterns], MidlineProfile) for i in range(len(ref.profiles)))
+        return dataclasses.replace(out, ramps=ramps, profiles=profiles)
+
+    def expand(self, batch_size: int) -> Pattern:
+        """This batch-1 pattern repeated for ``batch_size`` tissues."""
+        if self.batch_size == batch_size:
+            return self
+        if self.batch_size != 1:
+            raise ConfigError(f"cannot expand a pattern of batch {self.batch_size} to {batch_size}")
+        return Pattern.stack([self] * batch_size)
+
+    def with_centre_from(self, tissue: Tissue, cell_type: str) -> Pattern:
+        """Set every profile's centre to the centroid (xy) of the cells of ``cell_type``."""
+        if cell_type not in self.type_names:
+            raise ConfigError(f"unknown cell type {cell_type!r}; known types: {self.type_names}")
+        k = self.type_names.index(cell_type)
+        sel = (tissue.cell_type == k).to(tissue.dtype)
+        if not (sel.sum(1) > 0).all():
+            raise ConfigError(f"some tissue has no cell of type {cell_type!r} to centre the profile on")
+        cen = (cell_centroids(tissue)[..., :2] * sel.unsqueeze(-1)).sum(1) / sel.sum(1, keepdim=True)
+        return dataclasses.replace(self, profiles=tuple(dataclasses.replace(p, centre=cen) for p in self.profiles))
+
+    # ------------------------------------------------------------- evaluation
+    def edge_types(self, tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Types of the cells on the two sides of each edge ``[B, E]`` (clamped) and the
+        boundary flag ``[B, E]`` (true where one side is outside the sheet)."""
+        faces = tissue.edge_faces.long()
+        ct = tissue.cell_type
+        t = ct.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
+        outside = faces < 0
+        t0 = torch.where(outside[..., 0], t[..., 1], t[..., 0])
+        t1 = torch.where(outside[..., 1], t[..., 0], t[..., 1])
+        return t0, t1, outside.any(-1)
+
+    def draw_noise(self, tissue: Tissue, mask: torch.Tensor | None = None) -> Tissue:
+        """Redraw ``edge_noise`` (uniform in [-1, 1]) on the edges in ``mask`` ``[B, E]``
+        (all edges when None) from each tissue's own random stream."""
+        u = 2 * rng.uniform(tissue.seed, tissue.rng_counter, (tissue.n_edges,), tissue.dtype) - 1
+        noise = u if mask is None else torch.where(mask, u, tissue.edge_noise)
+        return tissue.replace(edge_noise=noise, rng_counter=tissue.rng_counter + 1)
+
+    def _check(self, tissue: Tissue) -> None:
+        if tissue.type_names != self.type_names:
+            raise ConfigError(f"pattern types {self.type_names} differ from tissue types {tissue.type_names}")
+        if self.batch_size not in (1, tissue.batch_size):
+            raise ConfigError(f"pattern has batch {self.batch_size}, tissue has {tissue.batch_size}")
+
+    def resolve(self, tissue: Tissue) -> Params:
+        """Per-element :class:`Params` for the tissue's current types, times and positions."""
+        self._check(tissue)
+        B, T = tissue.batch_size, len(self.type_names)
+        ct = tissue.cell_type
+
+        def cellwise(table: torch.Tensor) -> torch.Tensor:
+            return table.expand(B, T).gather(1, ct)
+
+        t0, t1, boundary = self.edge_types(tissue)
+        flat = t0 * T + t1
+        sigma = self.sigma.expand(B, T, T).reshape(B, T * T).gather(1, flat)
+        sigma = torch.where(boundary, self.boundary_sigma.expand(B, T).gather(1, t0), sigma)
+        lo, hi = torch.minimum(t0, t1), torch.maximum(t0, t1)
+        for ramp in self.ramps:
+            i, j = sorted(ramp.pair)
+            hit = (lo == i) & (hi == j) & ~boundary
+            sigma = torch.where(hit, ramp.value(tissue.t).unsqueeze(1).expand_as(sigma), sigma)
+        if self.profiles:
+            mid = edge_midpoints(tissue, tissue.x.detach())
+            for prof in self.profiles:
+                i, j = sorted(prof.pair)
+                hit = (lo == i) & (hi == j) & ~boundary
+                sigma = torch.where(hit, prof.value(mid), sigma)
+        amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
+        sigma = sigma * (1 + amp * tissue.edge_noise)
+        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary
+        return Params(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
+
+
+def uniform_pattern(type_names: Sequence[str] = ("cell",), a: float = 1.0, b: float = 0.1, sigma: float = 1.0,
+                    A0: float = REFERENCE_A0, c: float = 0.0, **kw: object) -> Pattern:
+    """The same parameters for every type (a convenience for tests and baselines)."""
+    cells = {name: {"a": a, "b": b, "A0": A0} for name in type_names}
+    return Pattern.build(type_names, cells=cells, default_tension=sigma, default_bending=c, **kw)
+
+
+__all__ = ["MidlineProfile", "Pattern", "Ramp", "uniform_pattern"]

@@ -1,0 +1,518 @@
+"""Batched tissues: positions, half-edge topology, masks and per-tissue run state.
+
+A batch holds ``B`` independent tissues of equal sizes: ``V`` vertices, ``E`` edges
+(``H = 2E`` half-edges) and ``C`` cells. Half-edges come in twin pairs: half-edge ``h``
+has twin ``h ^ 1`` and belongs to edge ``h >> 1``; both ids are permanent, so topology
+changes rewire slots (``origin``, ``next``, ``face``) and never renumber. A half-edge
+outside the sheet has ``face == -1``.
+
+For the energy, every cell is also held as a padded loop of vertex ids ``[B, C, K]``
+(``K = max_sides``): a cell with ``n < K`` sides repeats its first vertex in the
+trailing slots, so the padded edges have zero length and contribute nothing. The loops
+are derived from the half-edges by :func:`build_loops`, once per topology change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import rng
+from .errors import MeshError
+
+#: Per-tissue status codes (``Tissue.status``).
+RUNNING, EQUILIBRATED, MAX_TIME, FAILED, PINCHED, COLLAPSED = 0, 1, 2, 3, 4, 5
+STATUS_NAMES = ("running", "equilibrated", "max_time", "failed", "pinched", "collapsed")
+#: Failure reasons (``Tissue.reason``), meaningful when ``status == FAILED``.
+REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "cell exceeds max_sides")
+NO_REASON, REASON_NAN, REASON_AREA, REASON_DT, REASON_OVERFLOW = 0, 1, 2, 3, 4
+
+DEFAULT_MAX_SIDES = 10
+
+
+@dataclass(frozen=True)
+class Tissue:
+    """A batch of ``B`` tissues; every tensor has the batch dimension first.
+
+    Attributes:
+        x: ``[B, V, 3]`` vertex positions (float64 by default).
+        origin: ``[B, H]`` int32 vertex each half-edge starts at.
+        next: ``[B, H]`` int32 next half-edge around the same face.
+        face: ``[B, H]`` int32 cell on the left of each half-edge, ``-1`` outside.
+        face_start: ``[B, C]`` int32 one half-edge of each cell.
+        loops: ``[B, C, K]`` int64 padded vertex loops (derived from the half-edges).
+        loop_he: ``[B, C, K]`` int32 half-edge of each loop slot, ``-1`` in padding.
+        free: ``[B, V, 3]`` bool, the degrees of freedom that may move.
+        cell_type: ``[B, C]`` int64 index into ``type_names``.
+        vertex_alive: ``[B, V]`` bool, false for vertices removed by a merge.
+        edge_alive: ``[B, E]`` bool, false for edges collapsed by a merge.
+        edge_noise: ``[B, E]`` uniform variate in [-1, 1] per edge; the tension factor is
+            ``1 + amplitude * edge_noise`` (0 = no noise, see :class:`Pattern`).
+        edge_t1_count: ``[B, E]`` int32 number of topology changes on each edge.
+        edge_t1_time: ``[B, E]`` time of each edge's last topology change (-inf: none).
+        n_t1: ``[B]`` int64 number of topology changes so far.
+        seed: ``[B]`` int64 per-tissue random seed.
+        rng_counter: ``[B]`` int64 number of random draws made so far.
+        t: ``[B]`` simulated time. dt: ``[B]`` current step size.
+        status: ``[B]`` int64 status code (``RUNNING`` ... ``COLLAPSED``).
+        reason: ``[B]`` int64 failure reason code.
+        type_names: names of the cell types.
+    """
+
+    x: torch.Tensor
+    origin: torch.Tensor
+    next: torch.Tensor
+    face: torch.Tensor
+    face_start: torch.Tensor
+    loops: torch.Tensor
+    loop_he: torch.Tensor
+    free: torch.Tensor
+    cell_type: torch.Tensor
+    vertex_alive: torch.Tensor
+    edge_alive: torch.Tensor
+    edge_noise: torch.Tensor
+    edge_t1_count: torch.Tensor
+    edge_t1_time: torch.Tensor
+    n_t1: torch.Tensor
+    seed: torch.Tensor
+    rng_counter: torch.Tensor
+    t: torch.Tensor
+    dt: torch.Tensor
+    status: torch.Tensor
+    reason: torch.Tensor
+    type_names: tuple[str, ...] = ("cell",)
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def batch_size(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def n_vertices(self) -> int:
+        return self.x.shape[1]
+
+    @property
+    def n_cells(self) -> int:
+        return self.face_start.shape[1]
+
+    @property
+    def n_edges(self) -> int:
+        return self.origin.shape[1] // 2
+
+    @property
+    def max_sides(self) -> int:
+        return self.loops.shape[2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.x.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.x.device
+
+    # ------------------------------------------------------------ derived views
+    @property
+    def loop_mask(self) -> torch.Tensor:
+        """``[B, C, K]`` bool, true on real (non-padding) loop slots."""
+        return self.loop_he >= 0
+
+    @property
+    def edge_faces(self) -> torch.Tensor:
+        """``[B, E, 2]`` the cells on either side of each edge (``-1`` outside)."""
+        return self.face.view(self.batch_size, -1, 2)
+
+    @property
+    def edge_vertices(self) -> torch.Tensor:
+        """``[B, E, 2]`` the two vertices of each edge."""
+        return self.origin.view(self.batch_size, -1, 2)
+
+    @property
+    def sides(self) -> torch.Tensor:
+        """``[B, C]`` number of sides of each cell."""
+        return self.loop_mask.sum(-1)
+
+    @property
+    def boundary_vertex(self) -> torch.Tensor:
+        """``[B, V]`` bool, vertices on the outer boundary of the sheet."""
+        outside = (self.face < 0).long()
+        count = torch.zeros(self.x.shape[:2], dtype=torch.long, device=self.device)
+        return count.scatter_add_(1, self.origin.long(), outside) > 0
+
+    @property
+    def running(self) -> torch.Tensor:
+        """``[B]`` bool, tissues still being simulated."""
+        return self.status == RUNNING
+
+    def replace(self, **changes: object) -> Tissue:
+        """A copy with some fields replaced (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_topology(self, origin: torch.Tensor, next: torch.Tensor, face: torch.Tensor,
+                      face_start: torch.Tensor) -> Tissue:
+        """A copy with new half-edge slots and loops rebuilt from them."""
+        loops, loop_he, overflow = build_loops(origin, next, face_start, self.max_sides)
+        status = torch.where(overflow & (self.status == RUNNING), FAILED, self.status)
+        reason = torch.where(overflow & (self.status == RUNNING), REASON_OVERFLOW, self.reason)
+        return self.replace(origin=origin, next=next, face=face, face_start=face_start,
+                            loops=loops, loop_he=loop_he, status=status, reason=reason)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Tissue:
+        """Move to a device and/or cast positions (and clocks) to a floating dtype."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                if dtype is not None and v.is_floating_point():
+                    v = v.to(dtype)
+                if device is not None:
+                    v = v.to(device)
+            fields[f.name] = v
+        return Tissue(**fields)
+
+    def select(self, index: torch.Tensor | Sequence[int] | slice) -> Tissue:
+        """The sub-batch of the tissues at ``index``."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                v = v[index] if isinstance(index, slice) else v[torch.as_tensor(index, device=v.device)]
+            fields[f.name] = v
+        return Tissue(**fields)
+
+    def polygons(self, b: int = 0) -> list[list[int]]:
+        """Vertex loops of tissue ``b`` as Python lists (for export and inspection)."""
+        loops = self.loops[b].cpu().numpy()
+        mask = self.loop_mask[b].cpu().numpy()
+        return [[int(v) for v, m in zip(loop, row) if m] for loop, row in zip(loops, mask)]
+
+    # ------------------------------------------------------------ constructors
+    @staticmethod
+    def from_polygons(
+        vertices: Sequence[Sequence[float]] | np.ndarray | torch.Tensor,
+        polygons: Sequence[Sequence[int]],
+        batch_size: int = 1,
+        cell_types: Sequence[int] | None = None,
+        type_names: Sequence[str] = ("cell",),
+        max_sides: int | None = None,
+        fix_boundary: bool = True,
+        seed: int | Sequence[int] = 0,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> Tissue:
+        """Build a batch of identical tissues from a polygon mesh.
+
+        Args:
+            vertices: ``(V, 3)`` (or ``(V, 2)``, z = 0) vertex positions.
+            polygons: vertex-index loops, one per cell, of at least 3 vertices. Loops are
+                re-oriented consistently (normals towards +z for a flat sheet).
+            batch_size: number of copies ``B``.
+            cell_types: ``(C,)`` type index per cell (default all 0).
+            type_names: names of the cell types.
+            max_sides: loop capacity ``K`` (default ``max(10, largest polygon)``).
+            fix_boundary: fix the outer-boundary vertices in all three directions.
+            seed: one seed, or ``B`` seeds, for the per-tissue random streams.
+        Raises:
+            MeshError: the mesh is malformed; the message names the polygon, edge or vertex.
+        """
+        topo = _polygon_topology(vertices, polygons, max_sides)
+        n_cells = len(topo["polygons"])
+        if cell_types is None:
+            cell_types = np.zeros(n_cells, dtype=np.int64)
+        cell_types = np.asarray(cell_types, dtype=np.int64)
+        if cell_types.shape != (n_cells,):
+            raise MeshError(f"cell_types has shape {cell_types.shape}, expected ({n_cells},)")
+        if len(type_names) == 0 or cell_types.min() < 0 or cell_types.max() >= len(type_names):
+            raise MeshError(f"cell_types must index type_names {tuple(type_names)}")
+        seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (batch_size,)).copy()
+
+        def rep(a: np.ndarray, dt: torch.dtype) -> torch.Tensor:
+            t = torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
+            return t.unsqueeze(0).expand(batch_size, *t.shape).clone()
+
+        origin = rep(topo["origin"], torch.int32)
+        nxt = rep(topo["next"], torch.int32)
+        face = rep(topo["face"], torch.int32)
+        face_start = rep(topo["face_start"], torch.int32)
+        loops, loop_he, _ = build_loops(origin, nxt, face_start, topo["max_sides"])
+        x = rep(topo["vertices"], dtype)
+        n_v = x.shape[1]
+        free = torch.ones(batch_size, n_v, 3, dtype=torch.bool, device=device)
+        if fix_boundary:
+            free[:, torch.as_tensor(topo["boundary"], dtype=torch.long, device=device)] = False
+        zeros = torch.zeros(batch_size, dtype=torch.int64, device=device)
+        n_e = origin.shape[1] // 2
+        return Tissue(
+            x=x, origin=origin, next=nxt, face=face, face_start=face_start, loops=loops,
+            loop_he=loop_he, free=free, cell_type=rep(cell_types, torch.int64),
+            vertex_alive=torch.ones(batch_size, n_v, dtype=torch.bool, device=device),
+            edge_alive=torch.ones(batch_size, n_e, dtype=torch.bool, device=device),
+            edge_noise=torch.zeros(batch_size, n_e, dtype=dtype, device=device),
+            edge_t1_count=torch.zeros(batch_size, n_e, dtype=torch.int32, device=device),
+            edge_t1_time=torch.full((batch_size, n_e), -float("inf"), dtype=dtype, device=device),
+            n_t1=zeros.clone(),
+            seed=torch.as_tensor(seeds, device=device), rng_counter=zeros.clone(),
+            t=torch.zeros(batch_size, dtype=dtype, device=device),
+            dt=torch.full((batch_size,), 1e-3, dtype=dtype, device=device),
+            status=zeros.clone(), reason=zeros.clone(), type_names=tuple(type_names),
+        )
+
+    @staticmethod
+    def stack(tissues: Sequence[Tissue]) -> Tissue:
+        """Concatenate batches of equal sizes (V, E, C, K and type names) into one."""
+        if not tissues:
+            raise MeshError("stack needs at least one tissue")
+        ref = tissues[0]
+        for i, t in enumerate(tissues):
+            sizes = (t.n_vertices, t.n_edges, t.n_cells, t.max_sides, t.type_names)
+            if sizes != (ref.n_vertices, ref.n_edges, ref.n_cells, ref.max_sides, ref.type_names):
+                raise MeshError(f"tissue {i} has sizes (V, E, C, K, types) = {sizes}, tissue 0 has "
+                                f"{(ref.n_vertices, ref.n_edges, ref.n_cells, ref.max_sides, ref.type_names)}")
+        fields = {}
+        for f in dataclasses.fields(ref):
+            v = getattr(ref, f.name)
+            fields[f.name] = torch.cat([getattr(t, f.name) for t in tissues]) if isinstance(v, torch.Tensor) else v
+        return Tissue(**fields)
+
+
+# ---------------------------------------------------------------------- loops
+def build_loops(
+    origin: torch.Tensor, next: torch.Tensor, face_start: torch.Tensor, max_sides: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Padded vertex loops from the half-edge slots, for every tissue and cell at once.
+
+    Args:
+        origin, next: ``[B, H]`` half-edge origins and successors.
+        face_start: ``[B, C]`` one half-edge per cell.
+        max_sides: capacity ``K``.
+    Returns:
+        loops ``[B, C, K]`` int64 (padded with the first vertex), loop_he ``[B, C, K]``
+        int32 (``-1`` in padding) and overflow ``[B]`` bool (a cell has more than K sides).
+    """
+    origin_l, next_l = origin.long(), next.long()
+    start = face_start.long()
+    h = start
+    first = origin_l.gather(1, h)
+    done = torch.zeros_like(h, dtype=torch.bool)
+    loops, hes = [], []
+    for _ in range(max_sides):  # loop over polygon slots, not over cells or tissues
+        loops.append(torch.where(done, first, origin_l.gather(1, h)))
+        hes.append(torch.where(done, -1, h))
+        h = next_l.gather(1, h)
+        done = done | (h == start)
+    overflow = (~done).any(1)
+    return torch.stack(loops, -1), torch.stack(hes, -1).to(torch.int32), overflow
+
+
+# --------------------------------------------------------- mesh validation
+def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
+    """Validate a polygon mesh and build its half-edge arrays (numpy, done once)."""
+    if isinstance(vertices, torch.Tensor):
+        vertices = vertices.detach().cpu().numpy()
+    try:
+        verts = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"vertices must be a numeric (V, 3) array: {exc}") from None
+    if verts.ndim != 2 or verts.shape[1] not in (2, 3):
+        raise MeshError(f"vertices must have shape (V, 3) or (V, 2), got {verts.shape}")
+    if verts.shape[1] == 2:
+        verts = np.concatenate([verts, np.zeros((len(verts), 1))], axis=1)
+    bad = np.flatnonzero(~np.isfinite(verts).all(1))
+    if bad.size:
+        raise MeshError(f"vertex {bad[0]} has a non-finite coordinate {verts[bad[0]].tolist()}")
+    n_v = len(verts)
+    polys: list[list[int]] = []
+    for c, p in enumerate(polygons):
+        try:
+            p = [int(i) for i in p]
+        except (TypeError, ValueError):
+            raise MeshError(f"polygon {c} is not a sequence of integer vertex indices: {p!r}") from None
+        if len(p) < 3:
+            raise MeshError(f"polygon {c} has {len(p)} vertices; a cell needs at least 3")
+        out = [i for i in p if i < 0 or i >= n_v]
+        if out:
+            raise MeshError(f"polygon {c} refers to vertex {out[0]}, outside 0..{n_v - 1}")
+        if len(set(p)) != len(p):
+            raise MeshError(f"polygon {c} visits a vertex twice: {p}")
+        polys.append(p)
+    if not polys:
+        raise MeshError("the mesh has no polygons")
+    used = np.zeros(n_v, dtype=bool)
+    used[[i for p in polys for i in p]] = True
+    if not used.all():
+        raise MeshError(f"vertex {int(np.flatnonzero(~used)[0])} belongs to no polygon")
+    k_max = max(len(p) for p in polys)
+    if max_sides is None:
+        max_sides = max(DEFAULT_MAX_SIDES, k_max)
+    if k_max > max_sides:
+        raise MeshError(f"a polygon has {k_max} vertices, more than max_sides={max_sides}")
+
+    # undirected edge -> [(polygon, +1 if traversed low->high else -1)]
+    edges: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for c, p in enumerate(polys):
+        for k in range(len(p)):
+            u, v = p[k], p[(k + 1) % len(p)]
+            key = (min(u, v), max(u, v))
+            edges.setdefault(key, []).append((c, 1 if u < v else -1))
+    for key, users in edges.items():
+        if len(users) > 2:
+            raise MeshError(f"edge {key} is shared by {len(users)} cells {[u[0] for u in users]}; "
+                            "at most two cells may share an edge")
+        if len(users) == 2 and users[0][0] == users[1][0]:
+            raise MeshError(f"edge {key} appears twice in polygon {users[0][0]}")
+
+    # orientation: BFS over the cell adjacency, flipping cells to agree with neighbours
+    adj: list[list[tuple[int, int, int]]] = [[] for _ in polys]
+    for users in edges.values():
+        if len(users) == 2:
+            (p, dp), (q, dq) = users
+            adj[p].append((q, dp, dq))
+            adj[q].append((p, dq, dp))
+    flip = np.zeros(len(polys), dtype=np.int64)
+    for root in range(len(polys)):
+        if flip[root]:
+            continue
+        flip[root] = 1
+        comp, queue = [root], deque([root])
+        while queue:
+            p = queue.popleft()
+            for q, dp, dq in adj[p]:
+                want = -flip[p] * dp * dq
+                if flip[q] == 0:
+                    flip[q] = want
+                    comp.append(q)
+                    queue.append(q)
+                elif flip[q] != want:
+                    raise MeshError(f"cells {p} and {q} cannot be oriented consistently "
+                                    "(the mesh is not orientable)")
+        # choose the component's sign so that its total vector area points to +z
+        area = np.zeros(3)
+        for c in comp:
+            loop = verts[polys[c]] - verts[polys[c][0]]
+            area += flip[c] * 0.5 * np.cross(loop, np.roll(loop, -1, axis=0)).sum(0)
+        axis = 2 if abs(area[2]) > 1e-12 * max(1.0, np.abs(area).max()) else int(np.argmax(np.abs(area)))
+        if area[axis] < 0:
+            flip[comp] *= -1
+    polys = [p if flip[c] > 0 else p[::-1] for c, p in enumerate(polys)]
+
+    # half-edges: edge e has half-edges 2e and 2e + 1
+    keys = sorted(edges)
+    eid = {k: e for e, k in enumerate(keys)}
+    n_h = 2 * len(keys)
+    origin = np.full(n_h, -1, dtype=np.int64)
+    face = np.full(n_h, -1, dtype=np.int64)
+    nxt = np.full(n_h, -1, dtype=np.int64)
+    he_of: dict[tuple[int, int], int] = {}
+    for e, (u, v) in enumerate(keys):
+        origin[2 * e], origin[2 * e + 1] = u, v
+        he_of[(u, v)], he_of[(v, u)] = 2 * e, 2 * e + 1
+    face_start = np.zeros(len(polys), dtype=np.int64)
+    for c, p in enumerate(polys):
+        hs = [he_of[(p[k], p[(k + 1) % len(p)])] for k in range(len(p))]
+        face[hs] = c
+        nxt[hs] = np.roll(hs, -1)
+        face_start[c] = hs[0]
+    outside = np.flatnonzero(face < 0)
+    out_from: dict[int, list[int]] = {}
+    for h in outside:
+        out_from.setdefault(int(origin[h]), []).append(int(h))
+    for h in outside:
+        target = int(origin[h ^ 1])
+        succ = out_from.get(target, [])
+        if len(succ) != 1:
+            raise MeshError(f"vertex {target} lies on {len(succ)} boundary loops passing through it; "
+                            "the boundary must be a simple curve at every vertex")
+        nxt[h] = succ[0]
+    boundary = np.unique(origin[outside]) if outside.size else np.zeros(0, dtype=np.int64)
+    return dict(vertices=verts, polygons=polys, origin=origin, next=nxt, face=face,
+                face_start=face_start, boundary=boundary, max_sides=max_sides)
+
+
+# ---------------------------------------------------------------- hex sheets
+def hexagon_polygons(nx: int, ny: int, side: float) -> tuple[np.ndarray, list[list[int]], np.ndarray]:
+    """A rectangular patch of flat-top regular hexagons: ``nx`` columns of ``ny`` cells.
+
+    Odd columns are shifted up by half a cell. Returns vertices ``(V, 3)``, polygons
+    (counter-clockwise seen from +z) and cell centres ``(C, 2)``.
+    """
+    if nx < 1 or ny < 1:
+        raise MeshError(f"a hexagonal sheet needs nx, ny >= 1, got {nx} x {ny}")
+    if not side > 0:
+        raise MeshError(f"hexagon side must be positive, got {side}")
+    h = np.sqrt(3.0) * side
+    angles = np.deg2rad(np.arange(6) * 60.0)
+    corner = np.stack([np.cos(angles), np.sin(angles)], 1) * side
+    index: dict[tuple[int, int], int] = {}
+    verts: list[tuple[float, float]] = []
+    polys: list[list[int]] = []
+    centres = []
+    for i in range(nx):
+        for j in range(ny):
+            cx, cy = 1.5 * side * i, h * (j + 0.5 * (i % 2))
+            centres.append((cx, cy))
+            loop = []
+            for px, py in corner + (cx, cy):
+                key = (round(px / side * 1e6), round(py / side * 1e6))
+                if key not in index:
+                    index[key] = len(verts)
+                    verts.append((px, py))
+                loop.append(index[key])
+            polys.append(loop)
+    v = np.zeros((len(verts), 3))
+    v[:, :2] = verts
+    return v, polys, np.asarray(centres)
+
+
+def hex_sheet(
+    nx: int,
+    ny: int,
+    side: float | None = None,
+    patch_radius: float | None = None,
+    stretch: float = 1.0,
+    z_noise: float = 0.0,
+    batch_size: int = 1,
+    seed: int | Sequence[int] = 0,
+    type_names: Sequence[str] = ("outside", "patch"),
+    max_sides: int | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> Tissue:
+    """A sheet of ``nx`` x ``ny`` regular hexagons centred on the origin, boundary fixed.
+
+    Args:
+        side: hexagon side ℓ; default the equilibrium side of the reference parameters
+            (a = 1, b = 0.1, σ = 1, A0 = 3√3/2), see :func:`torchvertex.equilibrium_side`.
+        patch_radius: cells whose centres lie within this many cell spacings (√3 ℓ) of
+            the sheet centre get type 1 (``patch``); the others type 0 (``outside``).
+        stretch: in-plane scale of the whole sheet (and so of its fixed boundary).
+        z_noise: amplitude of a uniform random z-perturbation in ``[-z_noise, z_noise]``
+            of the free vertices, drawn from each tissue's own seed.
+    """
+    if side is None:
+        from .boundary import equilibrium_side
+
+        side = equilibrium_side(1.0, 0.1, 1.0, 1.5 * np.sqrt(3.0))
+    if not stretch > 0:
+        raise MeshError(f"stretch must be positive, got {stretch}")
+    verts, polys, centres = hexagon_polygons(nx, ny, side)
+    mid = (centres.max(0) + centres.min(0)) / 2
+    verts[:, :2] -= mid
+    centres = centres - mid
+    types = np.zeros(len(polys), dtype=np.int64)
+    if patch_radius is not None:
+        types[np.hypot(*centres.T) <= patch_radius * np.sqrt(3.0) * side + 1e-9] = 1
+    verts[:, :2] *= stretch
+    tissue = Tissue.from_polygons(verts, polys, batch_size=batch_size, cell_types=types,
+                                  type_names=type_names, max_sides=max_sides, seed=seed,
+                                  dtype=dtype, device=device)
+    if z_noise:
+        dz = (2 * rng.uniform(tissue.seed, tissue.rng_counter, (tissue.n_vertices,), dtype) - 1) * z_noise
+        x = tissue.x.clone()
+        x[..., 2] += dz * tissue.free[..., 2]
+        tissue = tissue.replace(x=x, rng_counter=tissue.rng_counter + 1)
+    return tissue
