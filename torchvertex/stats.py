@@ -1,0 +1,607 @@
+"""Ensemble statistics of simulation outcomes, on pandas tables (DESIGN.md §3, §7).
+
+The inputs are the tables a run writes (the Hydra app's ``results.parquet``,
+``timeseries.parquet`` and ``events.parquet``, or a study's own DataFrames):
+
+* **results**: one row per tissue. Key columns identify the tissue (default ``tissue``;
+  for a gathered sweep e.g. ``("job", "tissue")``), parameter columns say which
+  parameter point it belongs to, and the outputs are ``seed``, ``outcome`` (a status
+  name such as ``equilibrated``, ``pinched``, ``max_time``), ``t_end``, ``energy``,
+  ``height`` and ``n_t1``.
+* **timeseries**: ``key…, t, energy, force_norm, height, n_t1``.
+* **events**: one row per topology change: ``key…, time, edge`` and optionally an
+  attempt number (``attempt``) and the cells that lost and gained contact.
+
+Every function takes the grouping columns ``by`` (the parameter point; ``()`` is one
+group over everything, ``None`` infers them with :func:`parameter_columns`) and the tissue
+key ``key``. Events and time series carry no parameters; they are joined to the results
+on ``key``.
+
+Intervals:
+
+* binomial proportions by Wilson's score interval (:func:`wilson_interval`) or the exact
+  Clopper–Pearson interval (:func:`clopper_pearson_interval`);
+* means, medians and other statistics of a sample by the percentile bootstrap
+  (:func:`bootstrap_interval`) with an explicit :class:`numpy.random.Generator`, so a
+  table is reproducible from its seed. Groups are processed in sorted order and draw from
+  one generator in turn.
+
+Figures are :class:`matplotlib.figure.Figure` objects made without pyplot (no display,
+no global state); ``savefig`` renders them with Agg.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from scipy import special
+from scipy import stats as sps
+
+from .errors import ConfigError
+
+#: Columns of a results table that are outputs or identifiers, not parameters.
+OUTPUT_COLUMNS = frozenset({
+    "tissue", "job", "job_id", "seed", "outcome", "status", "reason", "t_end", "energy", "energy_2d",
+    "height", "n_t1", "steps", "wall_time", "force_norm", "run", "replica",
+})
+#: Outcome names in display order (others are appended alphabetically).
+OUTCOME_ORDER = ("equilibrated", "pinched", "collapsed", "max_time", "failed", "running")
+
+RNGLike = int | np.random.Generator | None
+Statistic = Callable[..., np.ndarray]
+
+
+# ------------------------------------------------------------------ helpers
+def _columns(by: str | Sequence[str] | None) -> list[str]:
+    if by is None:
+        return []
+    return [by] if isinstance(by, str) else list(by)
+
+
+def _require(df: pd.DataFrame, cols: Sequence[str], table: str) -> None:
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ConfigError(f"{table} table lacks column(s) {missing}; it has {list(df.columns)}")
+
+
+def _generator(rng: RNGLike) -> np.random.Generator:
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if rng is None:
+        raise ConfigError("pass a seed or a numpy Generator: bootstrap intervals must be reproducible")
+    return np.random.default_rng(rng)
+
+
+def parameter_columns(results: pd.DataFrame, exclude: Sequence[str] = ()) -> list[str]:
+    """Columns of ``results`` that describe the parameter point, in table order.
+
+    All columns except the known outputs and identifiers (:data:`OUTPUT_COLUMNS`) and
+    ``exclude``.
+    """
+    skip = OUTPUT_COLUMNS | set(exclude)
+    return [c for c in results.columns if c not in skip]
+
+
+def _by(results: pd.DataFrame, by: str | Sequence[str] | None, key: Sequence[str] = ()) -> list[str]:
+    cols = parameter_columns(results, exclude=key) if by is None else _columns(by)
+    _require(results, cols, "results")
+    return cols
+
+
+def _grouped(df: pd.DataFrame, by: list[str]):
+    """``(values, sub-frame)`` per group in sorted order; one group when ``by`` is empty."""
+    if not by:
+        yield (), df
+        return
+    for values, sub in df.groupby(by, sort=True, dropna=False):
+        yield (values if isinstance(values, tuple) else (values,)), sub
+
+
+def _join_params(table: pd.DataFrame, results: pd.DataFrame | None, by: list[str], key: list[str],
+                 name: str) -> pd.DataFrame:
+    """``table`` with the parameter columns ``by`` of its tissue (from ``results``) attached."""
+    _require(table, key, name)
+    need = [c for c in by if c not in table.columns]
+    if not need:
+        return table
+    if results is None:
+        raise ConfigError(f"grouping by {need} needs the results table to join on {key}")
+    _require(results, key + need, "results")
+    params = results[key + need].drop_duplicates(subset=key)
+    return table.merge(params, on=key, how="left", validate="many_to_one")
+
+
+# ------------------------------------------------------------ proportions
+def wilson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval of a binomial proportion ``k / n``.
+
+    ``(p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)`` with ``z`` the
+    ``(1 + confidence)/2`` normal quantile (Wilson 1927). NaN where ``n == 0``.
+    Returns ``(lower, upper)`` arrays of the broadcast shape of ``k`` and ``n``.
+    """
+    k = np.asarray(k, dtype=float)
+    n = np.asarray(n, dtype=float)
+    if np.any(k < 0) or np.any(k > n):
+        raise ConfigError("wilson_interval needs 0 <= k <= n")
+    z = special.ndtri(0.5 + confidence / 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = k / n
+        denom = 1 + z**2 / n
+        centre = (p + z**2 / (2 * n)) / denom
+        half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    lo, hi = np.clip(centre - half, 0, 1), np.clip(centre + half, 0, 1)
+    empty = n == 0
+    return np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)
+
+
+def clopper_pearson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact (Clopper–Pearson) interval of a binomial proportion ``k / n``.
+
+    ``lower = Beta⁻¹(α/2; k, n−k+1)`` (0 when ``k = 0``), ``upper = Beta⁻¹(1−α/2; k+1, n−k)``
+    (1 when ``k = n``), ``α = 1 − confidence``. NaN where ``n == 0``.
+    """
+    k = np.asarray(k, dtype=float)
+    n = np.asarray(n, dtype=float)
+    if np.any(k < 0) or np.any(k > n):
+        raise ConfigError("clopper_pearson_interval needs 0 <= k <= n")
+    alpha = 1 - confidence
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lo = np.where(k > 0, sps.beta.ppf(alpha / 2, np.maximum(k, 1), n - k + 1), 0.0)
+        hi = np.where(k < n, sps.beta.ppf(1 - alpha / 2, k + 1, np.maximum(n - k, 1)), 1.0)
+    empty = n == 0
+    return np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)
+
+
+_INTERVALS = {"wilson": wilson_interval, "clopper_pearson": clopper_pearson_interval}
+
+
+def binomial_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95,
+                      method: str = "wilson") -> tuple[np.ndarray, np.ndarray]:
+    """Interval of a proportion by ``method`` (``"wilson"`` or ``"clopper_pearson"``)."""
+    if method not in _INTERVALS:
+        raise ConfigError(f"unknown interval method {method!r}; choose one of {sorted(_INTERVALS)}")
+    return _INTERVALS[method](k, n, confidence)
+
+
+# --------------------------------------------------------------- bootstrap
+def bootstrap_interval(sample: Sequence[float] | np.ndarray, statistic: Statistic = np.mean,
+                       n_resamples: int = 2000, confidence: float = 0.95, rng: RNGLike = 0
+                       ) -> tuple[float, float, float]:
+    """Percentile-bootstrap interval of ``statistic`` of a 1D sample.
+
+    Draws ``n_resamples`` resamples with replacement as one index array
+    ``rng.integers(0, n, size=(n_resamples, n))``, evaluates ``statistic(resamples, axis=1)``
+    and takes the ``(1 ∓ confidence)/2`` quantiles (numpy's default linear quantile).
+
+    Args:
+        sample: finite values (NaNs are dropped).
+        statistic: a numpy reduction accepting ``axis`` (``np.mean``, ``np.median``, ...).
+        rng: a seed or a :class:`numpy.random.Generator` (advanced in place).
+    Returns:
+        ``(estimate, lower, upper)``: the statistic of the sample and the interval; all NaN
+        for an empty sample.
+    """
+    x = np.asarray(sample, dtype=float).ravel()
+    x = x[~np.isnan(x)]
+    if n_resamples < 1:
+        raise ConfigError(f"n_resamples must be >= 1, got {n_resamples}")
+    if not 0 < confidence < 1:
+        raise ConfigError(f"confidence must lie in (0, 1), got {confidence}")
+    gen = _generator(rng)
+    if x.size == 0:
+        return np.nan, np.nan, np.nan
+    idx = gen.integers(0, x.size, size=(n_resamples, x.size))
+    values = np.asarray(statistic(x[idx], axis=1), dtype=float)
+    lo, hi = np.quantile(values, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return float(statistic(x)), float(lo), float(hi)
+
+
+# ----------------------------------------------------------------- outcomes
+def outcome_fractions(results: pd.DataFrame, by: str | Sequence[str] | None = None, outcome: str = "outcome",
+                      outcomes: Sequence[str] | None = None, confidence: float = 0.95,
+                      method: str = "wilson") -> pd.DataFrame:
+    """Fraction of tissues with each outcome, per parameter point, with intervals.
+
+    Args:
+        results: one row per tissue.
+        by: grouping (parameter) columns.
+        outcome: the outcome column.
+        outcomes: outcomes to report (default: every outcome seen in the table); each group
+            gets a row for each, zero counts included.
+        method: ``"wilson"`` or ``"clopper_pearson"``.
+    Returns:
+        Columns ``by…, outcome, count, n, fraction, lower, upper``.
+    """
+    cols = _by(results, by)
+    _require(results, [outcome], "results")
+    seen = set(results[outcome].dropna().astype(str))
+    names = list(outcomes) if outcomes is not None else (
+        [o for o in OUTCOME_ORDER if o in seen] + sorted(seen - set(OUTCOME_ORDER)))
+    rows = []
+    for values, sub in _grouped(results, cols):
+        counts = sub[outcome].astype(str).value_counts()
+        for name in names:
+            rows.append((*values, name, int(counts.get(name, 0)), len(sub)))
+    table = pd.DataFrame(rows, columns=[*cols, outcome, "count", "n"])
+    lo, hi = binomial_interval(table["count"].to_numpy(), table["n"].to_numpy(), confidence, method)
+    table["fraction"] = table["count"] / table["n"].where(table["n"] > 0)
+    table["lower"], table["upper"] = lo, hi
+    return table
+
+
+# --------------------------------------------------------------- T1 counts
+def count_distribution(results: pd.DataFrame, by: str | Sequence[str] | None = None, count: str = "n_t1"
+                       ) -> pd.DataFrame:
+    """Histogram of an integer count per tissue (default the number of T1s).
+
+    Returns columns ``by…, <count>, tissues, fraction`` with every value from 0 to the
+    group's maximum (zero rows included).
+    """
+    cols = _by(results, by)
+    _require(results, [count], "results")
+    rows = []
+    for values, sub in _grouped(results, cols):
+        c = sub[count].dropna().astype(int).to_numpy()
+        hist = np.bincount(c, minlength=1) if c.size else np.zeros(1, dtype=int)
+        for v, m in enumerate(hist):
+            rows.append((*values, v, int(m), m / max(c.size, 1)))
+    return pd.DataFrame(rows, columns=[*cols, count, "tissues", "fraction"])
+
+
+def count_summary(results: pd.DataFrame, by: str | Sequence[str] | None = None, count: str = "n_t1",
+                  confidence: float = 0.95, n_resamples: int = 2000, rng: RNGLike = 0) -> pd.DataFrame:
+    """Per parameter point: mean count with a bootstrap interval, median, range, and the
+    fraction of tissues with at least one (Wilson interval).
+
+    Returns columns ``by…, n, mean, mean_lower, mean_upper, median, min, max, any,
+    any_fraction, any_lower, any_upper``.
+    """
+    cols = _by(results, by)
+    _require(results, [count], "results")
+    gen = _generator(rng)
+    rows = []
+    for values, sub in _grouped(results, cols):
+        c = sub[count].dropna().to_numpy(dtype=float)
+        mean, lo, hi = bootstrap_interval(c, np.mean, n_resamples, confidence, gen)
+        k = int((c > 0).sum())
+        alo, ahi = wilson_interval(k, c.size, confidence)
+        rows.append((*values, c.size, mean, lo, hi, np.median(c) if c.size else np.nan,
+                     c.min() if c.size else np.nan, c.max() if c.size else np.nan, k,
+                     k / c.size if c.size else np.nan, float(alo), float(ahi)))
+    return pd.DataFrame(rows, columns=[*cols, "n", "mean", "mean_lower", "mean_upper", "median", "min", "max",
+                                       "any", "any_fraction", "any_lower", "any_upper"])
+
+
+# ----------------------------------------------------------------- junctions
+def junction_attempts(events: pd.DataFrame, key: Sequence[str] = ("tissue",), junction: str = "edge",
+                      attempt: str | None = "attempt", time: str = "time") -> pd.DataFrame:
+    """Attempts per junction: one row per ``(key…, junction)`` that had a topology change.
+
+    A junction is an edge id (ids are permanent, so the same edge flipping back and
+    forth is one junction). Its number of attempts is the largest value of the ``attempt``
+    column when the log has one, else the number of its events.
+
+    Returns columns ``key…, junction, attempts, events, first_time, last_time``.
+    """
+    key = _columns(key)
+    _require(events, [*key, junction, time], "events")
+    grouped = events.groupby([*key, junction], sort=True)
+    table = grouped[time].agg(events="size", first_time="min", last_time="max").reset_index()
+    if attempt is not None and attempt in events.columns:
+        table.insert(len(key) + 1, "attempts", grouped[attempt].max().to_numpy().astype(int))
+    else:
+        table.insert(len(key) + 1, "attempts", table["events"].astype(int))
+    return table
+
+
+def attempts_distribution(events: pd.DataFrame, results: pd.DataFrame | None = None,
+                          by: str | Sequence[str] | None = None, key: Sequence[str] = ("tissue",),
+                          junction: str = "edge", attempt: str | None = "attempt") -> pd.DataFrame:
+    """Histogram of attempts per junction per parameter point.
+
+    Returns columns ``by…, attempts, junctions, fraction`` (from 1 to the group's maximum).
+    Parameter points whose tissues had no events do not appear.
+    """
+    key = _columns(key)
+    cols = [] if by is None and results is None else (_by(results, by, key) if results is not None else _columns(by))
+    table = _join_params(junction_attempts(events, key, junction, attempt), results, cols, key, "events")
+    rows = []
+    for values, sub in _grouped(table, cols):
+        hist = np.bincount(sub["attempts"].to_numpy(dtype=int))
+        for v in range(1, hist.size):
+            rows.append((*values, v, int(hist[v]), hist[v] / len(sub)))
+    return pd.DataFrame(rows, columns=[*cols, "attempts", "junctions", "fraction"])
+
+
+# ------------------------------------------------------------ event times
+def first_event_times(results: pd.DataFrame, events: pd.DataFrame, key: Sequence[str] = ("tissue",),
+                      time: str = "time", t_end: str = "t_end") -> pd.DataFrame:
+    """Time of each tissue's first event, or its censoring time when it had none.
+
+    Returns ``results`` with columns ``first_time`` (NaN when no event), ``had_event`` and
+    ``observed_time`` (first event time, else ``t_end``: right-censored).
+    """
+    key = _columns(key)
+    _require(results, [*key, t_end], "results")
+    _require(events, [*key, time], "events")
+    first = events.groupby(key, sort=True)[time].min().rename("first_time").reset_index()
+    out = results.merge(first, on=key, how="left", validate="one_to_one")
+    out["had_event"] = out["first_time"].notna()
+    out["observed_time"] = out["first_time"].fillna(out[t_end])
+    return out
+
+
+def _time_summary(df: pd.DataFrame, cols: list[str], time_col: str, hit_col: str, confidence: float,
+                  n_resamples: int, gen: np.random.Generator) -> pd.DataFrame:
+    rows = []
+    for values, sub in _grouped(df, cols):
+        times = sub.loc[sub[hit_col], time_col].to_numpy(dtype=float)
+        mean, mlo, mhi = bootstrap_interval(times, np.mean, n_resamples, confidence, gen)
+        med, dlo, dhi = bootstrap_interval(times, np.median, n_resamples, confidence, gen)
+        k, n = times.size, len(sub)
+        flo, fhi = wilson_interval(k, n, confidence)
+        rows.append((*values, n, k, k / n if n else np.nan, float(flo), float(fhi), mean, mlo, mhi, med, dlo, dhi))
+    return pd.DataFrame(rows, columns=[*cols, "n", "events", "fraction", "fraction_lower", "fraction_upper",
+                                       "mean", "mean_lower", "mean_upper", "median", "median_lower",
+                                       "median_upper"])
+
+
+def time_to_first_t1(results: pd.DataFrame, events: pd.DataFrame, by: str | Sequence[str] | None = None,
+                     key: Sequence[str] = ("tissue",), time: str = "time", t_end: str = "t_end",
+                     confidence: float = 0.95, n_resamples: int = 2000, rng: RNGLike = 0) -> pd.DataFrame:
+    """Time to the first T1 per parameter point, with bootstrap intervals.
+
+    Mean and median are over the tissues that had a T1 (``events`` of them); tissues
+    without one are right-censored at ``t_end`` and counted in ``n`` only, so read the
+    times together with ``fraction`` (Wilson interval).
+
+    Returns columns ``by…, n, events, fraction, fraction_lower, fraction_upper, mean,
+    mean_lower, mean_upper, median, median_lower, median_upper``.
+    """
+    key = _columns(key)
+    cols = _by(results, by, key)
+    df = first_event_times(results, events, key, time, t_end)
+    return _time_summary(df, cols, "first_time", "had_event", confidence, n_resamples, _generator(rng))
+
+
+def time_to_outcome(results: pd.DataFrame, by: str | Sequence[str] | None = None, outcome_value: str = "pinched",
+                    outcome: str = "outcome", t_end: str = "t_end", confidence: float = 0.95,
+                    n_resamples: int = 2000, rng: RNGLike = 0) -> pd.DataFrame:
+    """Time to an outcome (default pinch-off: ``t_end`` of the tissues whose outcome is
+    ``pinched``), per parameter point, with the same columns as :func:`time_to_first_t1`."""
+    cols = _by(results, by)
+    _require(results, [outcome, t_end], "results")
+    df = results.assign(_hit=results[outcome].astype(str) == outcome_value)
+    return _time_summary(df, cols, t_end, "_hit", confidence, n_resamples, _generator(rng))
+
+
+# -------------------------------------------------------- aligned profiles
+def align_profiles(timeseries: pd.DataFrame, events: pd.DataFrame, key: Sequence[str] = ("tissue",),
+                   value: str = "energy", event_index: int = 0, window: tuple[float, float] | None = None,
+                   n_points: int = 201, t: str = "t", time: str = "time", relative: bool = True) -> pd.DataFrame:
+    """Time series of each tissue shifted onto its ``event_index``-th event (0: first T1).
+
+    ``tau = t − t_event``; each tissue's ``value`` is interpolated linearly onto a common
+    grid of ``n_points`` values of ``tau`` over ``window`` (default: the widest span any
+    tissue covers) and is NaN outside the span its own series covers. With ``relative``
+    the value at the event (interpolated) is subtracted, so profiles meet at (0, 0).
+    Tissues with fewer events are left out.
+
+    Returns a long table ``key…, tau, <value>, event_time``.
+    """
+    key = _columns(key)
+    _require(timeseries, [*key, t, value], "timeseries")
+    _require(events, [*key, time], "events")
+    if event_index < 0:
+        raise ConfigError(f"event_index must be >= 0, got {event_index}")
+    ev = events.sort_values([*key, time], kind="stable")
+    ev = ev[ev.groupby(key, sort=False).cumcount() == event_index]
+    ev_times = {tuple(r[:-1]): r[-1] for r in ev[[*key, time]].itertuples(index=False)}
+    series = []
+    for k, sub in timeseries.groupby(key, sort=True):
+        k = k if isinstance(k, tuple) else (k,)
+        if k in ev_times:
+            s = sub.sort_values(t)
+            series.append((k, s[t].to_numpy(float) - ev_times[k], s[value].to_numpy(float), ev_times[k]))
+    if window is None:
+        if not series:
+            window = (0.0, 0.0)
+        else:
+            window = (min(s[1][0] for s in series), max(s[1][-1] for s in series))
+    grid = np.linspace(window[0], window[1], n_points)
+    frames = []
+    for k, tau, y, te in series:
+        vals = np.interp(grid, tau, y, left=np.nan, right=np.nan)
+        if relative:
+            vals = vals - np.interp(0.0, tau, y)
+        frame = pd.DataFrame({"tau": grid, value: vals, "event_time": te})
+        for name, v in zip(key, k, strict=True):
+            frame.insert(key.index(name), name, v)
+        frames.append(frame)
+    if not frames:
+        return pd.DataFrame(columns=[*key, "tau", value, "event_time"])
+    return pd.concat(frames, ignore_index=True)
+
+
+def profile_summary(aligned: pd.DataFrame, results: pd.DataFrame | None = None,
+                    by: str | Sequence[str] | None = None, key: Sequence[str] = ("tissue",),
+                    value: str = "energy", quantiles: tuple[float, float] = (0.1, 0.9)) -> pd.DataFrame:
+    """Mean, median and a quantile band of aligned profiles per parameter point and ``tau``.
+
+    Returns columns ``by…, tau, n, mean, median, lower, upper`` (``lower``/``upper`` the
+    ``quantiles`` across tissues).
+    """
+    key = _columns(key)
+    cols = [] if by is None and results is None else (_by(results, by, key) if results is not None else _columns(by))
+    df = _join_params(aligned, results, cols, key, "aligned")
+    df = df.dropna(subset=[value])
+    g = df.groupby([*cols, "tau"], sort=True)[value]
+    out = g.agg(n="count", mean="mean", median="median").reset_index()
+    out["lower"] = g.quantile(quantiles[0]).to_numpy()
+    out["upper"] = g.quantile(quantiles[1]).to_numpy()
+    return out
+
+
+# ----------------------------------------------------------------- figures
+def _axes(ax: Axes | None, figsize: tuple[float, float] = (6, 4)) -> tuple[Figure, Axes]:
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.add_subplot()
+
+
+def _label(values: tuple, cols: list[str]) -> str:
+    return ", ".join(f"{c}={v:g}" if isinstance(v, (int, float, np.number)) else f"{c}={v}"
+                     for c, v in zip(cols, values, strict=True)) or "all"
+
+
+def plot_outcome_fractions(table: pd.DataFrame, x: str | None = None, outcome: str = "outcome",
+                           ax: Axes | None = None) -> Figure:
+    """Outcome fractions with their intervals: against a parameter ``x`` (one line per
+    outcome and per value of the other grouping columns), or as grouped bars."""
+    fig, ax = _axes(ax)
+    fixed = [c for c in table.columns if c not in {outcome, "count", "n", "fraction", "lower", "upper", x}]
+    if x is not None:
+        for values, sub in _grouped(table, [*fixed, outcome]):
+            sub = sub.sort_values(x)
+            err = np.vstack([sub["fraction"] - sub["lower"], sub["upper"] - sub["fraction"]])
+            ax.errorbar(sub[x], sub["fraction"], yerr=err, marker="o", capsize=3, label=_label(values, [*fixed,
+                                                                                                         outcome]))
+        ax.set_xlabel(x)
+    else:
+        groups = list(_grouped(table, fixed))
+        names = list(dict.fromkeys(table[outcome]))
+        width = 0.8 / max(len(names), 1)
+        for j, name in enumerate(names):
+            f = [sub.loc[sub[outcome] == name, ["fraction", "lower", "upper"]].to_numpy()[0] for _, sub in groups]
+            f = np.asarray(f, dtype=float).reshape(-1, 3)
+            pos = np.arange(len(groups)) + (j - (len(names) - 1) / 2) * width
+            ax.bar(pos, f[:, 0], width, yerr=np.vstack([f[:, 0] - f[:, 1], f[:, 2] - f[:, 0]]), capsize=3,
+                   label=name)
+        ax.set_xticks(np.arange(len(groups)), [_label(v, fixed) for v, _ in groups], rotation=30, ha="right")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("fraction of tissues")
+    ax.legend(fontsize="small")
+    return fig
+
+
+def plot_count_distribution(table: pd.DataFrame, count: str = "n_t1", ax: Axes | None = None) -> Figure:
+    """Histogram(s) from :func:`count_distribution` or :func:`attempts_distribution`."""
+    fig, ax = _axes(ax)
+    fixed = [c for c in table.columns if c not in {count, "tissues", "junctions", "fraction"}]
+    groups = list(_grouped(table, fixed))
+    width = 0.8 / max(len(groups), 1)
+    for j, (values, sub) in enumerate(groups):
+        ax.bar(sub[count] + (j - (len(groups) - 1) / 2) * width, sub["fraction"], width, label=_label(values, fixed))
+    ax.set_xlabel(count)
+    ax.set_ylabel("fraction")
+    if len(groups) > 1:
+        ax.legend(fontsize="small")
+    return fig
+
+
+def plot_time_to_event(table: pd.DataFrame, x: str, stat: str = "median", ax: Axes | None = None,
+                       ylabel: str = "time") -> Figure:
+    """``stat`` (``mean`` or ``median``) of a time-to-event table against parameter ``x``."""
+    fig, ax = _axes(ax)
+    skip = {"n", "events", "fraction", "fraction_lower", "fraction_upper", "mean", "mean_lower", "mean_upper",
+            "median", "median_lower", "median_upper", x}
+    fixed = [c for c in table.columns if c not in skip]
+    for values, sub in _grouped(table, fixed):
+        sub = sub.sort_values(x)
+        err = np.vstack([sub[stat] - sub[f"{stat}_lower"], sub[f"{stat}_upper"] - sub[stat]])
+        ax.errorbar(sub[x], sub[stat], yerr=err, marker="o", capsize=3, label=_label(values, fixed))
+    ax.set_xlabel(x)
+    ax.set_ylabel(f"{ylabel} ({stat})")
+    if fixed:
+        ax.legend(fontsize="small")
+    return fig
+
+
+def plot_aligned_profiles(aligned: pd.DataFrame, summary: pd.DataFrame | None = None,
+                          key: Sequence[str] = ("tissue",), value: str = "energy",
+                          ax: Axes | None = None) -> Figure:
+    """Aligned profiles, one thin line per tissue, with the summary's median and band."""
+    fig, ax = _axes(ax)
+    for _, sub in aligned.groupby(_columns(key), sort=True):
+        ax.plot(sub["tau"], sub[value], color="0.6", lw=0.7)
+    if summary is not None and len(summary):
+        fixed = [c for c in summary.columns if c not in {"tau", "n", "mean", "median", "lower", "upper"}]
+        for values, sub in _grouped(summary, fixed):
+            line, = ax.plot(sub["tau"], sub["median"], lw=2, label=_label(values, fixed))
+            ax.fill_between(sub["tau"], sub["lower"], sub["upper"], color=line.get_color(), alpha=0.2)
+        ax.legend(fontsize="small")
+    ax.axvline(0, color="k", lw=0.8, ls=":")
+    ax.set_xlabel("time from event")
+    ax.set_ylabel(f"{value} − {value} at event")
+    return fig
+
+
+# ------------------------------------------------------------------ report
+def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
+                    timeseries: pd.DataFrame | None = None, by: str | Sequence[str] | None = None,
+                    key: Sequence[str] = ("tissue",), x: str | None = None, out_dir: str | Path | None = None,
+                    confidence: float = 0.95, method: str = "wilson", n_resamples: int = 2000,
+                    rng: RNGLike = 0) -> dict[str, pd.DataFrame | Figure]:
+    """All the tables and figures of this module for one ensemble.
+
+    Tables: ``outcomes``, ``t1_counts``, ``t1_summary``, ``pinch_time``; with ``events``
+    also ``attempts``, ``first_t1``; with ``timeseries`` too ``aligned`` and
+    ``aligned_summary`` (energy on the first T1). Figures (``fig_…``): outcome fractions
+    (against ``x`` when given), T1-count histogram, attempts histogram, aligned profiles.
+    With ``out_dir``, tables are written as ``<name>.csv`` and ``<name>.txt`` (aligned
+    text columns) and figures as ``<name>.png``.
+    """
+    key = _columns(key)
+    cols = _by(results, by, key)
+    gen = _generator(rng)
+    out: dict[str, pd.DataFrame | Figure] = {}
+    out["outcomes"] = outcome_fractions(results, cols, confidence=confidence, method=method)
+    out["fig_outcomes"] = plot_outcome_fractions(out["outcomes"], x=x if x in cols else None)
+    if "n_t1" in results.columns:
+        out["t1_counts"] = count_distribution(results, cols)
+        out["t1_summary"] = count_summary(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
+        out["fig_t1_counts"] = plot_count_distribution(out["t1_counts"])
+    if "t_end" in results.columns:
+        out["pinch_time"] = time_to_outcome(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
+    if events is not None:
+        out["attempts"] = attempts_distribution(events, results, cols, key)
+        out["fig_attempts"] = plot_count_distribution(out["attempts"], count="attempts")
+        if "t_end" in results.columns:
+            out["first_t1"] = time_to_first_t1(results, events, cols, key, confidence=confidence,
+                                               n_resamples=n_resamples, rng=gen)
+        if timeseries is not None:
+            out["aligned"] = align_profiles(timeseries, events, key)
+            out["aligned_summary"] = profile_summary(out["aligned"], results, cols, key)
+            out["fig_aligned"] = plot_aligned_profiles(out["aligned"], out["aligned_summary"], key)
+    if out_dir is not None:
+        write_outputs(out, out_dir)
+    return out
+
+
+def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path) -> None:
+    """Write DataFrames as ``<name>.csv`` plus a readable ``<name>.txt``, figures as PNG."""
+    path = Path(out_dir)
+    path.mkdir(parents=True, exist_ok=True)
+    for name, obj in outputs.items():
+        if isinstance(obj, pd.DataFrame):
+            obj.to_csv(path / f"{name}.csv", index=False)
+            (path / f"{name}.txt").write_text(obj.to_string(index=False, float_format=lambda v: f"{v:.4g}") + "\n")
+        elif isinstance(obj, Figure):
+            obj.savefig(path / f"{name}.png", dpi=120)
+
+
+__all__ = [
+    "OUTCOME_ORDER", "OUTPUT_COLUMNS", "align_profiles", "attempts_distribution", "binomial_interval",
+    "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary", "ensemble_report",
+    "first_event_times", "junction_attempts", "outcome_fractions", "parameter_columns", "plot_aligned_profiles",
+    "plot_count_distribution", "plot_outcome_fractions", "plot_time_to_event", "profile_summary",
+    "time_to_first_t1", "time_to_outcome", "wilson_interval", "write_outputs",
+]
