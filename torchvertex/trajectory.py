@@ -1,0 +1,464 @@
+"""Trajectories: a batch's geometry and topology at chosen steps, in HDF5.
+
+File layout (one HDF5 file may hold several runs, one top-level group each)::
+
+    /<run>                      attrs: format = "torchvertex-trajectory", version,
+                                       type_names (JSON list), dtype, batch_size,
+                                       n_vertices, n_edges, n_cells, max_sides,
+                                       n_frames (complete frames), metadata (JSON)
+    /<run>/frames/step          [F] int64 global step of each frame
+    /<run>/frames/wall_time     [F] float64 seconds since the writer was created
+    /<run>/frames/<field>       [F, B, ...] one dataset per tensor field of Tissue
+                                (x, origin, next, face, face_start, loops, loop_he, free,
+                                cell_type, vertex_alive, edge_alive, edge_noise,
+                                edge_t1_count, edge_t1_time, n_t1, seed, rng_counter,
+                                t, dt, status, reason), in the tensor's own dtype
+    /<run>/frames/tension       [F, B, E] edge tension σ the parameters gave at the frame
+                                (only when the writer knows the parameter source)
+    /<run>/source               the parameter source: attrs kind = "pattern" | "params"
+                                | "opaque"; a Pattern's tables [B, T] / [B, T, T],
+                                ramps and profiles, or a Params' values
+
+Fixed-size topology (slots are rewired, never renumbered) makes every frame a plain
+array. Datasets are chunked one frame per chunk and grow along the frame axis; the
+``n_frames`` attribute is updated after a frame's data and the file is flushed, so a
+job killed mid-run leaves every frame written before the kill readable.
+
+Every dataclass field of :class:`~torchvertex.Tissue` is stored, so a frame read back
+with :meth:`Trajectory.tissue` continues exactly as the uninterrupted run would (with
+``integrator="euler"``; :func:`~torchvertex.simulate` restarts a heun run's step size at
+``cfg.dt0``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+
+from .dynamics import resolve_params
+from .errors import FileFormatError
+from .params import Params
+from .patterning import MidlineProfile, Pattern, Ramp
+from .tissue import RUNNING, Tissue
+
+FORMAT = "torchvertex-trajectory"
+VERSION = 1
+#: Tensor fields of :class:`Tissue`, in declaration order; each is one dataset per frame.
+TISSUE_FIELDS = tuple(f.name for f in dataclasses.fields(Tissue) if f.name != "type_names")
+_SIZE_ATTRS = ("batch_size", "n_vertices", "n_edges", "n_cells", "max_sides")
+_PATTERN_TABLES = ("a", "b", "A0", "sigma", "boundary_sigma", "c", "noise")
+_PARAM_NAMES = ("a", "b", "sigma", "A0", "c")
+_DTYPES = {"torch.float64": torch.float64, "torch.float32": torch.float32, "torch.float16": torch.float16,
+           "torch.bfloat16": torch.bfloat16}
+
+
+# --------------------------------------------------------------------- helpers
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
+def _fail(path: Path | str, what: str) -> FileFormatError:
+    return FileFormatError(f"{path}: {what}")
+
+
+def _open(path: Path | str, mode: str = "r") -> h5py.File:
+    """Open an HDF5 file, turning h5py's low-level errors into :class:`FileFormatError`."""
+    path = Path(path)
+    if mode == "r" and not path.exists():
+        raise FileNotFoundError(f"{path}: no such trajectory file")
+    try:
+        return h5py.File(path, mode)
+    except OSError as exc:
+        if mode == "r" or path.exists():
+            raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+        raise
+
+
+def edge_tension(tissue: Tissue, source: Any) -> torch.Tensor:
+    """``[B, E]`` edge tensions σ that a parameter source gives for ``tissue`` now.
+
+    ``source`` is a :class:`Params`, anything with ``resolve(tissue) -> Params`` (a
+    :class:`Pattern`) or a callable ``tissue -> Params``.
+    """
+    sigma = resolve_params(source, tissue).sigma
+    shape = (tissue.batch_size, tissue.n_edges)
+    if isinstance(sigma, torch.Tensor):
+        return sigma.to(tissue.dtype).expand(shape)
+    return torch.full(shape, float(sigma), dtype=tissue.dtype, device=tissue.device)
+
+
+# ------------------------------------------------------------ parameter source
+def _write_source(group: h5py.Group, source: Any) -> None:
+    if isinstance(source, Pattern):
+        group.attrs["kind"] = "pattern"
+        group.attrs["type_names"] = json.dumps(list(source.type_names))
+        for name in _PATTERN_TABLES:
+            group.create_dataset(name, data=_numpy(getattr(source, name)))
+        for kind, objs in (("ramps", source.ramps), ("profiles", source.profiles)):
+            sub = group.create_group(kind)
+            for i, obj in enumerate(objs):
+                g = sub.create_group(str(i))
+                g.attrs["pair"] = np.asarray(obj.pair, dtype=np.int64)
+                for f in dataclasses.fields(obj):
+                    if f.name != "pair":
+                        g.create_dataset(f.name, data=_numpy(getattr(obj, f.name)))
+    elif isinstance(source, Params):
+        group.attrs["kind"] = "params"
+        for name in _PARAM_NAMES:
+            v = getattr(source, name)
+            if isinstance(v, torch.Tensor):
+                group.create_dataset(name, data=_numpy(v))
+            else:
+                group.attrs[name] = float(v)
+    else:
+        group.attrs["kind"] = "opaque"
+        group.attrs["repr"] = repr(source)[:2000]
+
+
+def _read_source(path: Path, group: h5py.Group, device: torch.device | str | None) -> Pattern | Params | None:
+    kind = group.attrs.get("kind")
+
+    def tensor(g: h5py.Group, name: str) -> torch.Tensor:
+        if name not in g:
+            raise _fail(path, f"parameter source {g.name} lacks dataset {name!r}")
+        return torch.as_tensor(g[name][()], device=device)
+
+    if kind == "pattern":
+        tables = {name: tensor(group, name) for name in _PATTERN_TABLES}
+        parts: dict[str, list] = {}
+        for sub, cls in (("ramps", Ramp), ("profiles", MidlineProfile)):
+            objs = []
+            for key in sorted(group.get(sub, {}), key=int):
+                g = group[sub][key]
+                values = {f.name: tensor(g, f.name) for f in dataclasses.fields(cls) if f.name != "pair"}
+                objs.append(cls(pair=tuple(int(p) for p in g.attrs["pair"]), **values))
+            parts[sub] = objs
+        names = tuple(json.loads(group.attrs["type_names"]))
+        return Pattern(names, **tables, ramps=tuple(parts["ramps"]), profiles=tuple(parts["profiles"]))
+    if kind == "params":
+        values = {n: tensor(group, n) if n in group else float(group.attrs[n]) for n in _PARAM_NAMES}
+        return Params(**values)
+    if kind == "opaque":
+        return None
+    raise _fail(path, f"parameter source {group.name} has unknown kind {kind!r}")
+
+
+# ---------------------------------------------------------------------- writer
+class TrajectoryWriter:
+    """Record frames of a batch into ``path`` (HDF5), usable as ``simulate``'s ``on_check``.
+
+    ``rec = TrajectoryWriter("run/trajectory.h5", every=100, source=pattern)`` then
+    ``simulate(tissue, pattern, cfg, on_check=rec)``. ``simulate`` calls the hook every
+    ``cfg.check_every`` steps; a frame is written at the first call at or after each
+    multiple of ``every`` steps, when the earliest clock of the running tissues passes
+    each of ``times``, and (``final=True``) once when every tissue has stopped. Call
+    :meth:`write` directly for frames outside the schedule (e.g. the initial state at
+    step 0), and :meth:`close` (or use ``with``) at the end.
+
+    Args:
+        path: the HDF5 file; created if missing.
+        every: record every this many steps (None: no periodic frames).
+        times: simulated times at which to record (per the earliest running clock).
+        final: record the state once all tissues have stopped.
+        source: the parameter source of the run (:class:`Pattern`, :class:`Params` or a
+            callable); stored with the run, and each frame then also records the edge
+            tensions ``[B, E]`` it gives.
+        run: name of the run's group in the file.
+        mode: ``"w"`` replace the file; ``"a"`` add the run to an existing file, or append
+            frames to it if the group already exists (resuming; sizes must agree).
+        step_offset: added to the step numbers passed to the hook (default: 0 for a new
+            run, the last recorded step when appending).
+        metadata: JSON-serialisable mapping stored with the run (e.g. the config).
+        compression: h5py compression filter for the frame data (None, "lzf", "gzip").
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        every: int | None = 100,
+        times: Sequence[float] = (),
+        final: bool = True,
+        source: Any = None,
+        run: str = "run",
+        mode: str = "a",
+        step_offset: int | None = None,
+        metadata: Mapping[str, Any] | None = None,
+        compression: str | None = None,
+    ) -> None:
+        if every is not None and every < 1:
+            raise ValueError(f"every must be a positive number of steps or None, got {every}")
+        if mode not in ("w", "a"):
+            raise ValueError(f"mode must be 'w' or 'a', got {mode!r}")
+        if not run or "/" in run:
+            raise ValueError(f"run must be a non-empty group name without '/', got {run!r}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.every, self.final, self.source, self.run = every, final, source, run
+        self.times = sorted(float(t) for t in times)
+        self.compression = compression
+        self.metadata = dict(metadata or {})
+        self._file: h5py.File | None = _open(self.path, mode)
+        self._t0 = time.perf_counter()
+        self._group = self._file.get(run)
+        if self._group is not None and self._group.attrs.get("format") != FORMAT:
+            raise _fail(self.path, f"group {run!r} exists and is not a torchvertex trajectory")
+        last = int(self._group["frames/step"][self.n_frames - 1]) if self._group is not None and self.n_frames else 0
+        self.step_offset = last if step_offset is None else int(step_offset)
+        self._next_step = self.step_offset + every if every is not None else math.inf
+        self._time_index = 0
+        self._final_written = False
+        self._last_step: int | None = last if self._group is not None and self.n_frames else None
+
+    # ------------------------------------------------------------- properties
+    @property
+    def n_frames(self) -> int:
+        """Number of complete frames in the run so far."""
+        return 0 if self._group is None else int(self._group.attrs["n_frames"])
+
+    # --------------------------------------------------------------- schedule
+    def __call__(self, tissue: Tissue, step: int) -> None:
+        """The ``on_check`` hook: write a frame if the schedule asks for one at ``step``."""
+        step = self.step_offset + int(step)
+        due = step >= self._next_step
+        if due:
+            self._next_step = (step // self.every + 1) * self.every
+        if self._time_index < len(self.times):
+            running = tissue.status == RUNNING
+            clock = float(tissue.t[running].min()) if bool(running.any()) else float(tissue.t.max())
+            while self._time_index < len(self.times) and clock >= self.times[self._time_index]:
+                self._time_index += 1
+                due = True
+        if self.final and not self._final_written and not bool((tissue.status == RUNNING).any()):
+            self._final_written = True
+            due = True
+        if due:
+            self.write(tissue, step - self.step_offset)
+
+    # ------------------------------------------------------------------ write
+    def _create(self, tissue: Tissue) -> h5py.Group:
+        g = self._file.create_group(self.run)
+        g.attrs["format"] = FORMAT
+        g.attrs["version"] = VERSION
+        g.attrs["type_names"] = json.dumps(list(tissue.type_names))
+        g.attrs["dtype"] = str(tissue.dtype)
+        for name in _SIZE_ATTRS:
+            g.attrs[name] = int(getattr(tissue, name))
+        g.attrs["metadata"] = json.dumps(self.metadata, default=str)
+        g.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        frames = g.create_group("frames")
+        frames.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
+        frames.create_dataset("wall_time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
+        fields = {name: getattr(tissue, name) for name in TISSUE_FIELDS}
+        if self.source is not None:
+            fields["tension"] = edge_tension(tissue, self.source)
+        for name, v in fields.items():
+            a = _numpy(v)
+            frames.create_dataset(name, shape=(0, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype,
+                                  chunks=(1, *a.shape), compression=self.compression)
+        if self.source is not None:
+            _write_source(g.create_group("source"), self.source)
+        g.attrs["n_frames"] = 0
+        return g
+
+    def _check_sizes(self, tissue: Tissue) -> None:
+        g = self._group
+        have = tuple(int(g.attrs[n]) for n in _SIZE_ATTRS)
+        want = tuple(int(getattr(tissue, n)) for n in _SIZE_ATTRS)
+        if have != want or json.loads(g.attrs["type_names"]) != list(tissue.type_names):
+            raise ValueError(f"{self.path}: run {self.run!r} holds tissues of sizes (B, V, E, C, K) = {have} "
+                             f"and types {json.loads(g.attrs['type_names'])}; this tissue has {want} and "
+                             f"{list(tissue.type_names)}")
+
+    def write(self, tissue: Tissue, step: int) -> None:
+        """Append the batch as a frame (``step`` before ``step_offset``) and flush.
+
+        A second frame at the same global step as the previous one is skipped.
+        """
+        if self._file is None:
+            raise ValueError(f"{self.path}: the trajectory writer is closed")
+        step = self.step_offset + int(step)
+        if self._last_step == step:
+            return
+        if self._group is None:
+            self._group = self._create(tissue)
+        else:
+            self._check_sizes(tissue)
+        frames = self._group["frames"]
+        n = self.n_frames
+        data = {name: getattr(tissue, name) for name in TISSUE_FIELDS}
+        if "tension" in frames:
+            data["tension"] = edge_tension(tissue, self.source) if self.source is not None else \
+                torch.full((tissue.batch_size, tissue.n_edges), math.nan, dtype=tissue.dtype)
+        for name, v in data.items():
+            ds = frames[name]
+            ds.resize(n + 1, axis=0)
+            ds[n] = _numpy(v)
+        for name, v in (("step", step), ("wall_time", time.perf_counter() - self._t0)):
+            frames[name].resize(n + 1, axis=0)
+            frames[name][n] = v
+        self._group.attrs["n_frames"] = n + 1
+        self._file.flush()
+        self._last_step = step
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- reader
+def list_runs(path: Path | str) -> list[str]:
+    """Names of the torchvertex runs (top-level groups) in an HDF5 file."""
+    with _open(path) as f:
+        return [k for k, v in f.items() if isinstance(v, h5py.Group) and v.attrs.get("format") == FORMAT]
+
+
+class Trajectory:
+    """Read access to one recorded run; every access opens the file anew (no lingering handle).
+
+    Args:
+        path: the HDF5 file.
+        run: the run's group; None picks the file's only run.
+    Raises:
+        FileFormatError: the file is not HDF5, truncated, or lacks a torchvertex run or one
+            of its datasets; the message names the file and what is missing.
+    """
+
+    def __init__(self, path: Path | str, run: str | None = None) -> None:
+        self.path = Path(path)
+        with _open(self.path) as f:
+            runs = [k for k, v in f.items() if isinstance(v, h5py.Group) and v.attrs.get("format") == FORMAT]
+            if run is None:
+                if not runs:
+                    raise _fail(self.path, f"no torchvertex trajectory in this HDF5 file (no group with attribute "
+                                           f"format={FORMAT!r}; top-level entries: {sorted(f.keys())})")
+                if len(runs) > 1:
+                    raise ValueError(f"{self.path}: holds several runs {runs}; choose one with run=")
+                run = runs[0]
+            elif run not in runs:
+                raise _fail(self.path, f"no torchvertex run {run!r}; runs in the file: {runs}")
+            self.run = run
+            self._validate(f[run])
+
+    def _validate(self, g: h5py.Group) -> None:
+        for name in ("type_names", "dtype", "n_frames", *_SIZE_ATTRS):
+            if name not in g.attrs:
+                raise _fail(self.path, f"run {self.run!r} lacks attribute {name!r}")
+        if int(g.attrs["version"]) > VERSION:
+            raise _fail(self.path, f"run {self.run!r} has format version {g.attrs['version']}, newer than {VERSION}")
+        if "frames" not in g:
+            raise _fail(self.path, f"run {self.run!r} lacks group 'frames'")
+        self.type_names = tuple(json.loads(g.attrs["type_names"]))
+        self.sizes = {n: int(g.attrs[n]) for n in _SIZE_ATTRS}
+        self.metadata = json.loads(g.attrs.get("metadata", "{}"))
+        B, V, E, C, K = (self.sizes[n] for n in _SIZE_ATTRS)
+        shapes = dict(x=(B, V, 3), origin=(B, 2 * E), next=(B, 2 * E), face=(B, 2 * E), face_start=(B, C),
+                      loops=(B, C, K), loop_he=(B, C, K), free=(B, V, 3), cell_type=(B, C), vertex_alive=(B, V),
+                      edge_alive=(B, E), edge_noise=(B, E), edge_t1_count=(B, E), edge_t1_time=(B, E))
+        frames = g["frames"]
+        n = int(g.attrs["n_frames"])
+        for name in ("step", *TISSUE_FIELDS):
+            if name not in frames:
+                raise _fail(self.path, f"run {self.run!r} lacks dataset frames/{name}")
+            ds = frames[name]
+            want = () if name == "step" else shapes.get(name, (B,))
+            if ds.shape[1:] != want:
+                raise _fail(self.path, f"dataset frames/{name} has frame shape {ds.shape[1:]}, expected {want}")
+            if ds.shape[0] < n:
+                raise _fail(self.path, f"dataset frames/{name} holds {ds.shape[0]} frames, the run claims {n} "
+                                       "(truncated write)")
+        self.n_frames = n
+        self.has_tension = "tension" in frames
+        self.has_source = "source" in g
+
+    @property
+    def batch_size(self) -> int:
+        return self.sizes["batch_size"]
+
+    def _frame_index(self, frame: int) -> int:
+        if not -self.n_frames <= frame < self.n_frames:
+            raise IndexError(f"{self.path}: frame {frame} out of range; run {self.run!r} has {self.n_frames} frames")
+        return frame % self.n_frames
+
+    def _read(self, name: str, frame: int | slice) -> np.ndarray:
+        with _open(self.path) as f:
+            try:
+                return f[self.run]["frames"][name][frame]
+            except (OSError, KeyError) as exc:
+                raise _fail(self.path, f"cannot read frames/{name}[{frame}] of run {self.run!r}: {exc}") from None
+
+    @property
+    def steps(self) -> np.ndarray:
+        """``[F]`` global step of each frame."""
+        return self._read("step", slice(0, self.n_frames))
+
+    @property
+    def times(self) -> np.ndarray:
+        """``[F, B]`` simulated time of each tissue at each frame."""
+        return self._read("t", slice(0, self.n_frames))
+
+    def tissue(self, frame: int = -1, device: torch.device | str | None = None) -> Tissue:
+        """The batch at ``frame`` (negative counts from the end) as a :class:`Tissue`."""
+        i = self._frame_index(frame)
+        with _open(self.path) as f:
+            frames = f[self.run]["frames"]
+            try:
+                fields = {name: torch.as_tensor(frames[name][i], device=device) for name in TISSUE_FIELDS}
+            except OSError as exc:
+                raise _fail(self.path, f"cannot read frame {i} of run {self.run!r} (corrupt data?): {exc}") from None
+        return Tissue(**fields, type_names=self.type_names)
+
+    def __iter__(self) -> Iterator[Tissue]:
+        for i in range(self.n_frames):
+            yield self.tissue(i)
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def tension(self, frame: int = -1) -> torch.Tensor | None:
+        """``[B, E]`` recorded edge tensions at ``frame`` (None if none were recorded)."""
+        if not self.has_tension:
+            return None
+        return torch.as_tensor(self._read("tension", self._frame_index(frame)))
+
+    def source(self, device: torch.device | str | None = None) -> Pattern | Params | None:
+        """The run's parameter source (:class:`Pattern` or :class:`Params`), or None if
+        none was stored or it was a callable (``kind = "opaque"``)."""
+        if not self.has_source:
+            return None
+        with _open(self.path) as f:
+            return _read_source(self.path, f[self.run]["source"], device)
+
+
+def read_tissue(path: Path | str, frame: int = -1, run: str | None = None,
+                device: torch.device | str | None = None) -> Tissue:
+    """The batch at ``frame`` of a recorded run (see :class:`Trajectory`)."""
+    return Trajectory(path, run).tissue(frame, device)
+
+
+def write_tissue(path: Path | str, tissue: Tissue, source: Any = None, run: str = "run", step: int = 0,
+                 metadata: Mapping[str, Any] | None = None, mode: str = "a") -> None:
+    """Write one batch as a single-frame run (e.g. a final state) to ``path``."""
+    with TrajectoryWriter(path, every=None, final=False, source=source, run=run, mode=mode,
+                          step_offset=0, metadata=metadata) as rec:
+        rec.write(tissue, step)
+
+
+__all__ = ["TISSUE_FIELDS", "Trajectory", "TrajectoryWriter", "edge_tension", "list_runs", "read_tissue",
+           "write_tissue"]
