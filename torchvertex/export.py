@@ -29,6 +29,8 @@ vertex ids. A time series is a pair of ``.pvd`` collections (``cells.pvd``,
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import xml.etree.ElementTree as ET
@@ -109,9 +111,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
 def tissue_mesh(tissue: Tissue, b: int = 0, source: Any = None) -> meshio.Mesh:
     """Tissue ``b`` of the batch as a meshio polygon mesh with the cell and point data of
     the module docstring (cells grouped into blocks by side count; ``cell_id`` says which)."""
-    one = tissue.select([b])
-    q = {k: _np(v[0]) for k, v in cell_quantities(one, source).items()}
-    polys = one.polygons(0)
+    q = {k: _np(v[b]) for k, v in cell_quantities(tissue, source).items()}
+    polys = tissue.polygons(b)
     sides = np.array([len(p) for p in polys])
     blocks, data = [], {k: [] for k in ("cell_id", *q)}
     for n in np.unique(sides):
@@ -121,9 +122,9 @@ def tissue_mesh(tissue: Tissue, b: int = 0, source: Any = None) -> meshio.Mesh:
         data["cell_id"].append(ids.astype(np.int64))
         for k, v in q.items():
             data[k].append(np.ascontiguousarray(v[ids]))
-    point_data = {"vertex_id": np.arange(one.n_vertices, dtype=np.int64),
-                  "free": _np(one.free[0]).astype(np.int8), "alive": _np(one.vertex_alive[0]).astype(np.int8)}
-    return meshio.Mesh(_np(one.x[0]).astype(np.float64), blocks, point_data=point_data, cell_data=data)
+    point_data = {"vertex_id": np.arange(tissue.n_vertices, dtype=np.int64),
+                  "free": _np(tissue.free[b]).astype(np.int8), "alive": _np(tissue.vertex_alive[b]).astype(np.int8)}
+    return meshio.Mesh(_np(tissue.x[b]).astype(np.float64), blocks, point_data=point_data, cell_data=data)
 
 
 def edge_mesh(tissue: Tissue, b: int = 0, source: Any = None, tension: torch.Tensor | None = None) -> meshio.Mesh:
@@ -207,13 +208,11 @@ def export_trajectory(trajectory: Trajectory | Path | str, out_dir: Path | str, 
     cells, edges = [], []
     for i in range(tr.n_frames) if frames is None else frames:
         i = tr._frame_index(i)
-        t = tr.tissue(i).select([tissue])
-        tension = tr.tension(i)
-        tension = None if tension is None else tension[[tissue]]
+        state = tr.tissue(i)
         name = f"frame_{i:06d}"
-        write_vtu(out / f"{name}.vtu", t, 0, source, tension=tension, step=int(steps[i]))
-        cells.append((float(t.t[0]), f"{name}.vtu"))
-        edges.append((float(t.t[0]), f"{name}_edges.vtu"))
+        write_vtu(out / f"{name}.vtu", state, tissue, source, tension=tr.tension(i), step=int(steps[i]))
+        cells.append((float(state.t[tissue]), f"{name}.vtu"))
+        edges.append((float(state.t[tissue]), f"{name}_edges.vtu"))
     write_pvd(out / "edges.pvd", edges)
     return write_pvd(out / "cells.pvd", cells)
 
@@ -245,10 +244,13 @@ def read_mesh(
         path = Path(mesh)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such mesh file")
+        log = io.StringIO()
         try:
-            mesh = meshio.read(path)
-        except Exception as exc:  # meshio raises many types (ReadError, ValueError, KeyError, XML errors)
-            raise FileFormatError(f"{path}: not a mesh meshio can read: {type(exc).__name__}: {exc}") from None
+            with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+                mesh = meshio.read(path)
+        except (Exception, SystemExit) as exc:  # meshio raises many types, and exits on a failed read
+            why = log.getvalue().strip().replace("\n", " ") or f"{type(exc).__name__}: {exc}"
+            raise FileFormatError(f"{path}: not a mesh meshio can read ({why})") from None
     where = path if path is not None else "mesh"
     blocks = [i for i, c in enumerate(mesh.cells) if c.type in POLYGON_BLOCKS or c.type.startswith("polygon")]
     if not blocks:

@@ -83,13 +83,13 @@ def _cell_colours(tissue: Tissue, b: int, source: Any, color_by: str | torch.Ten
         return colours, ("types", handles)
     if isinstance(color_by, str):
         if color_by == "normal_z":
-            values = cell_quantities(tissue.select([b]))["normal"][0, :, 2]
+            values = cell_quantities(tissue)["normal"][b, :, 2]
         else:
-            q = cell_quantities(tissue.select([b]), source if color_by in ("energy", "energy_density") else None)
+            q = cell_quantities(tissue, source if color_by in ("energy", "energy_density") else None)
             if color_by not in q or color_by in ("normal", "cell_type"):
                 names = sorted(set(q) - {"normal", "cell_type"} | {"type", "normal_z"})
                 raise ValueError(f"unknown color_by {color_by!r}; choose one of {names} or pass a [B, C] tensor")
-            values = q[color_by][0]
+            values = q[color_by][b]
         label = color_by
     else:
         values = torch.as_tensor(color_by)
@@ -109,19 +109,14 @@ def _cell_colours(tissue: Tissue, b: int, source: Any, color_by: str | torch.Ten
 def _edges(tissue: Tissue, b: int, source: Any, tension: torch.Tensor | None, edge_color: str | None,
            tmin: float | None, tmax: float | None) -> tuple[np.ndarray, Any, Any]:
     """Segments ``(E', 2, 3)`` of the live edges, their colours and a colour-bar spec."""
-    one = tissue.select([b])
-    tens = None
-    if tension is not None:
-        tens = torch.as_tensor(tension)
-        tens = tens[[b]] if tens.dim() == 2 else tens.unsqueeze(0)
-    q = edge_quantities(one, source, tens)
-    alive = q["alive"][0].cpu().numpy()
-    ev = one.edge_vertices[0].long().cpu().numpy()[alive]
-    x = one.x[0].detach().cpu().numpy()
+    q = edge_quantities(tissue, source, None if tension is None else torch.as_tensor(tension))
+    alive = q["alive"][b].cpu().numpy()
+    ev = tissue.edge_vertices[b].long().cpu().numpy()[alive]
+    x = tissue.x[b].detach().cpu().numpy()
     segs = x[ev]
     if edge_color != "tension":
         return segs, edge_color, None
-    t = q["tension"][0].detach().cpu().double().numpy()[alive]
+    t = q["tension"][b].detach().cpu().double().numpy()[alive]
     if not np.isfinite(t).any():
         return segs, "k", None
     finite = t[np.isfinite(t)]
@@ -379,8 +374,8 @@ def plot_batch(
     lim = _limits(tissue, idx)
     tens = None
     if edge_color == "tension" and view != "side":
-        q = edge_quantities(tissue.select(idx), source, None if tension is None else torch.as_tensor(tension)[idx])
-        t = q["tension"][q["alive"]].detach().cpu().double().numpy()
+        q = edge_quantities(tissue, source, None if tension is None else torch.as_tensor(tension))
+        t = q["tension"][idx][q["alive"][idx]].detach().cpu().double().numpy()
         t = t[np.isfinite(t)]
         tens = (float(t.min()), float(t.max())) if t.size else None
     for n, b in enumerate(idx):
@@ -455,18 +450,19 @@ def render_movie(
     index = [tr._frame_index(i) for i in (range(tr.n_frames) if frames is None else frames)]
     if not index:
         raise ValueError(f"{tr.path}: no frames to render")
-    states = [tr.tissue(i).select([tissue]) for i in index]
+    states = [tr.tissue(i) for i in index]
     tensions = [tr.tension(i) for i in index]
-    tensions = [None if t is None else t[[tissue]] for t in tensions]
-    lim = np.stack([np.min([_limits(s, 0)[0] for s in states], 0), np.max([_limits(s, 0)[1] for s in states], 0)])
+    b = tissue
+    lim = np.stack([np.min([_limits(s, b)[0] for s in states], 0), np.max([_limits(s, b)[1] for s in states], 0)])
     ranges: dict[str, float] = {}
     if view != "side":
-        ts = [edge_quantities(s, source, t)["tension"].double().numpy() for s, t in zip(states, tensions, strict=True)]
+        ts = [edge_quantities(s, source, t)["tension"][b].double().numpy()
+              for s, t in zip(states, tensions, strict=True)]
         ts = np.concatenate([t[np.isfinite(t)] for t in ts])
         if ts.size:
             ranges.update(tmin=float(ts.min()), tmax=float(ts.max()))
     if color_by != "type":
-        vals = [_cell_colours(s, 0, source, color_by, None, None, None)[1][1].norm for s in states]
+        vals = [_cell_colours(s, b, source, color_by, None, None, None)[1][1].norm for s in states]
         ranges.update(vmin=min(n.vmin for n in vals), vmax=max(n.vmax for n in vals))
     if path.suffix.lower() == ".gif":
         writer: animation.AbstractMovieWriter = animation.PillowWriter(fps=fps)
@@ -480,16 +476,16 @@ def render_movie(
         for n, state in enumerate(states):
             fig.clear()
             if view == "3d":
-                plot_tissue_3d(state, 0, source, color_by, ax=fig.add_subplot(projection="3d"), tension=tensions[n],
+                plot_tissue_3d(state, b, source, color_by, ax=fig.add_subplot(projection="3d"), tension=tensions[n],
                                limits=lim, colorbar=True, **ranges, **kwargs)
             elif view == "top":
-                plot_top_view(state, 0, source, color_by, ax=fig.add_subplot(), tension=tensions[n], limits=lim,
+                plot_top_view(state, b, source, color_by, ax=fig.add_subplot(), tension=tensions[n], limits=lim,
                               **ranges, **kwargs)
             else:
-                plot_side_section(state, 0, source=source, color_by=color_by, ax=fig.add_subplot(),
+                plot_side_section(state, b, source=source, color_by=color_by, ax=fig.add_subplot(),
                                   **{k: v for k, v in ranges.items() if k in ("vmin", "vmax")}, **kwargs)
-            fig.axes[0].set_title(f"tissue {tissue}  frame {index[n]}  t = {float(state.t[0]):.4g}  "
-                                  f"{STATUS_NAMES[int(state.status[0])]}  T1s: {int(state.n_t1[0])}",
+            fig.axes[0].set_title(f"tissue {b}  frame {index[n]}  t = {float(state.t[b]):.4g}  "
+                                  f"{STATUS_NAMES[int(state.status[b])]}  T1s: {int(state.n_t1[b])}",
                                   fontsize="medium")
             writer.grab_frame()
     plt.close(fig)
