@@ -7,12 +7,16 @@ failed, pinched) are frozen with ``torch.where`` while the others go on.
 Integrators (``DynamicsConfig.integrator``):
 
 * ``"euler"`` — explicit Euler, displacement-limited: ``dt = min(dt_max, max_step /
-  max_i |v_i|)`` (and at least ``dt_min``), so no vertex moves more than ``max_step`` per
-  step. With ``dt_min == dt_max`` it is fixed-step Euler. Every step is accepted.
+  max_i |v_i|, stability / λ)`` (and at least ``dt_min``), so no vertex moves more than
+  ``max_step`` per step. ``λ = |v_1 − v_0| / |x_1 − x_0|`` is the secant stiffness along
+  the last step: explicit Euler (and Heun) are stable for ``dt < 2/λ_max``, and the cap
+  keeps the step off that limit, where a stiff mode would otherwise oscillate forever
+  without converging. With ``dt_min == dt_max`` it is fixed-step Euler (no cap). Every
+  step is accepted.
 * ``"heun"`` — embedded Heun–Euler pair (orders 2 and 1). The error estimate is the largest
   vertex displacement difference ``max_i |x_heun − x_euler|``; a step is accepted when it is
   below ``atol``, and the controller sets ``dt_next = dt · clip(0.9 (atol/err)^{1/2}, 0.2, 5)``
-  within ``[dt_min, dt_max]``, per tissue.
+  within ``[dt_min, dt_max]`` and under the same stability cap, per tissue.
 
 The integrator proposes ``(x1, err)``; :func:`control` decides ``accept[B]`` and
 ``dt_next[B]``. A topology pass (any callable ``tissue, params -> tissue``) may run
@@ -37,8 +41,7 @@ from .energy import energy_and_forces
 from .errors import ConfigError
 from .geometry import max_height, tissue_geometry
 from .params import Params
-from .tissue import (EQUILIBRATED, FAILED, MAX_TIME, REASON_AREA, REASON_DT, REASON_NAN, RUNNING,
-                     STATUS_NAMES, Tissue)
+from .tissue import EQUILIBRATED, FAILED, MAX_TIME, REASON_AREA, REASON_DT, REASON_NAN, RUNNING, STATUS_NAMES, Tissue
 
 ParamSource = Callable[[Tissue], Params] | Params
 ExternalForce = torch.Tensor | Callable[[Tissue], torch.Tensor] | None
@@ -57,6 +60,7 @@ class DynamicsConfig:
     dt_min: float = 1e-7
     dt_max: float = 1e-2
     max_step: float = 0.01
+    stability: float = 1.0
     atol: float = 1e-4
     t_max: float = 100.0
     force_tol: float = 1e-5
@@ -68,7 +72,7 @@ class DynamicsConfig:
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
-        for name in ("mobility", "dt0", "dt_min", "dt_max", "max_step", "atol", "t_max", "force_tol"):
+        for name in ("mobility", "dt0", "dt_min", "dt_max", "max_step", "stability", "atol", "t_max", "force_tol"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"dynamics.{name} must be positive, got {getattr(self, name)}")
         if self.dt_min > self.dt_max:
@@ -112,23 +116,36 @@ def control(err: torch.Tensor, dt: torch.Tensor, cfg: DynamicsConfig) -> tuple[t
     return accept, (dt * factor).clamp(cfg.dt_min, cfg.dt_max)
 
 
+def stiffness_estimate(x0: torch.Tensor, v0: torch.Tensor, x1: torch.Tensor, v1: torch.Tensor) -> torch.Tensor:
+    """``[B]`` secant stiffness ``|v1 − v0| / |x1 − x0|`` (0 where the tissue did not move)."""
+    dx = torch.linalg.vector_norm((x1 - x0).flatten(1), dim=1)
+    dv = torch.linalg.vector_norm((v1 - v0).flatten(1), dim=1)
+    return torch.where(dx > 0, dv / dx.clamp_min(1e-300), torch.zeros_like(dx))
+
+
 def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: ExternalForce = None,
-         state: tuple[Params, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-         ) -> tuple[Tissue, torch.Tensor, Params]:
+         state: tuple[Params, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+         stiffness: torch.Tensor | None = None) -> tuple[Tissue, torch.Tensor, Params]:
     """Advance every running tissue by one (proposed) step.
 
+    Args:
+        state: ``(params, energy, force, velocity)`` at the current positions, if known.
+        stiffness: ``[B]`` secant stiffness of the last step (see :func:`stiffness_estimate`)
+            for the stability cap ``dt <= cfg.stability / stiffness``.
     Returns the new tissue, ``accept[B]`` and the parameters the step used.
     """
     params = resolve_params(source, tissue)
     e0, f0, v0 = velocity(tissue, params, cfg, ext) if state is None else state[1:]
     run = tissue.status == RUNNING
+    cap = torch.full_like(tissue.dt, cfg.dt_max) if stiffness is None else \
+        (cfg.stability / stiffness.clamp_min(1e-300)).clamp_max(cfg.dt_max)
     if cfg.integrator == "euler":
-        dt = (cfg.max_step / _vmax(v0).clamp_min(1e-300)).clamp(cfg.dt_min, cfg.dt_max)
+        dt = torch.minimum(cfg.max_step / _vmax(v0).clamp_min(1e-300), cap).clamp(cfg.dt_min, cfg.dt_max)
         x1 = tissue.x + dt.view(-1, 1, 1) * v0
         accept = run
         dt_next = dt
     else:
-        dt = tissue.dt
+        dt = torch.minimum(tissue.dt, cap).clamp(cfg.dt_min, cfg.dt_max)
         xe = tissue.x + dt.view(-1, 1, 1) * v0
         ahead = tissue.replace(x=xe, t=tissue.t + dt)
         _, _, v1 = velocity(ahead, resolve_params(source, ahead), cfg, ext)
@@ -215,13 +232,17 @@ def simulate(
     e, f, v = velocity(tissue, params, cfg, ext)
     tissue = check_status(tissue, e, f, cfg)
     n = 0
+    stiffness = None
     for n in range(1, cfg.max_steps + 1):
         before = tissue.status == RUNNING
-        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v))
+        x_old, v_old = tissue.x, v
+        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v), stiffness=stiffness)
         if topology is not None:
             tissue = topology(tissue, params)
         params = resolve_params(source, tissue)
         e, f, v = velocity(tissue, params, cfg, ext)
+        lam = stiffness_estimate(x_old, v_old, tissue.x, v)
+        stiffness = lam if stiffness is None else torch.where(accept, lam, stiffness)
         tissue = check_status(tissue, e, f, cfg)
         if n % cfg.record_every == 0:
             records.append((n, _record(tissue, e, f, before)))

@@ -51,6 +51,7 @@ def energy_terms(
 
     Names: ``area``, ``perimeter``, ``tension``, ``bending``.
     """
+    params = params.resolve(tissue)
     x = tissue.x if x is None else x
     g = geometry(x, tissue.loops, tissue.loop_mask) if geom is None else geom
     terms = {
@@ -81,7 +82,7 @@ def energy(
     """Total energy per tissue ``[B]`` (or the per-term breakdown when ``per_term``)."""
     if per_term:
         return energy_terms(tissue, params, x)
-    return _total(tissue.x if x is None else x, tissue, params)
+    return _total(tissue.x if x is None else x, tissue, params.resolve(tissue))
 
 
 def energy_and_forces(
@@ -89,8 +90,10 @@ def energy_and_forces(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Energy ``[B]`` and forces ``−∂E/∂x`` ``[B, V, 3]`` from one autograd call.
 
+    ``params`` may also be a :class:`~torchvertex.Pattern` (resolved at the tissue's state).
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
+    params = params.resolve(tissue)
     x = (tissue.x if x is None else x).detach().requires_grad_(True)
     with torch.enable_grad():
         e = _total(x, tissue, params)

@@ -402,7 +402,6 @@ def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
 
     # half-edges: edge e has half-edges 2e and 2e + 1
     keys = sorted(edges)
-    eid = {k: e for e, k in enumerate(keys)}
     n_h = 2 * len(keys)
     origin = np.full(n_h, -1, dtype=np.int64)
     face = np.full(n_h, -1, dtype=np.int64)

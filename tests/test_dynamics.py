@@ -1,0 +1,114 @@
+"""Overdamped dynamics, the FIRE relaxer, batching and failures."""
+
+import math
+
+import numpy as np
+import torch
+
+import torchvertex as tv
+from torchvertex.tissue import EQUILIBRATED, FAILED, MAX_TIME, REASON_AREA, REASON_NAN
+
+
+def noisy(nx=5, ny=5, seed=0, amp=0.05, batch=1):
+    t = tv.hex_sheet(nx, ny, batch_size=batch, seed=seed, z_noise=amp)
+    g = torch.Generator().manual_seed(seed)
+    x = t.x + amp * torch.randn(t.x.shape, generator=g, dtype=t.dtype) * t.free
+    return t.replace(x=x)
+
+
+def test_energy_never_increases_with_constant_parameters():
+    t = noisy(6, 6, amp=0.1)
+    for integ in ("euler", "heun"):
+        cfg = tv.DynamicsConfig(integrator=integ, t_max=3.0, record_every=1, dt_max=0.05)
+        r = tv.simulate(t, tv.Params(c=0.05), cfg)
+        e = r.timeseries["energy"].to_numpy()
+        assert len(e) > 20
+        assert np.all(np.diff(e) <= 1e-12 * abs(e[0])), integ
+        assert e[-1] < e[0]
+
+
+def test_relaxer_and_dynamics_reach_the_same_equilibrium():
+    t = noisy(4, 4, amp=0.08)
+    p = tv.Params(c=0.3, sigma=0.8)
+    relaxed = tv.relax(t, p, tv.FireConfig(force_tol=1e-8))
+    assert int(relaxed.status[0]) == EQUILIBRATED
+    for integ in ("euler", "heun"):
+        cfg = tv.DynamicsConfig(integrator=integ, t_max=2e3, force_tol=1e-8, dt_max=1.0)
+        r = tv.simulate(t, p, cfg)
+        assert r.outcomes == ["equilibrated"], integ
+        assert (r.tissue.x - relaxed.x).abs().max() < 1e-6
+        assert abs(float(tv.energy(r.tissue, p) - tv.energy(relaxed, p))) < 1e-10
+
+
+def test_batch_equals_single_runs():
+    seeds = [3, 4, 5]
+    singles = [noisy(4, 4, seed=s, amp=0.1) for s in seeds]
+    pats = [tv.uniform_pattern(("outside", "patch"), sigma=s, c=0.01 * k) for k, s in enumerate((0.6, 1.0, 1.3))]
+    batch = tv.Tissue.stack(singles)
+    pat = tv.Pattern.stack(pats)
+    e_b, f_b = tv.energy_and_forces(batch, pat)
+    cfg = tv.DynamicsConfig(integrator="heun", t_max=0.5, record_every=2)
+    rb = tv.simulate(batch, pat, cfg)
+    for k, (s, p) in enumerate(zip(singles, pats)):
+        e, f = tv.energy_and_forces(s, p)
+        assert torch.equal(e[0], e_b[k]) and torch.equal(f[0], f_b[k])
+        r = tv.simulate(s, p, cfg)
+        assert torch.allclose(r.tissue.x[0], rb.tissue.x[k], rtol=0, atol=1e-13)
+        assert float(r.tissue.t[0]) == float(rb.tissue.t[k])
+    # each tissue had its own adaptive clock
+    first = rb.timeseries.groupby("tissue").dt.first()
+    assert first.nunique() > 1
+
+
+def test_stretched_sheet_interior_stays_flat():
+    t = tv.hex_sheet(6, 6, stretch=1.04, z_noise=1e-3, seed=2)
+    relaxed = tv.relax(t, tv.Params(), tv.FireConfig(force_tol=1e-9))
+    assert float(tv.max_height(relaxed)[0]) < 1e-7
+
+
+def test_failing_tissue_is_marked_and_the_rest_continue():
+    base = [noisy(4, 4, seed=s, amp=0.05) for s in (1, 2, 3)]
+    batch = tv.Tissue.stack(base)
+    ext = torch.zeros_like(batch.x)
+    ext[1, int(torch.nonzero(batch.free[1, :, 0])[0]), 0] = float("nan")
+    # tissue 2 starts with one crushed cell (area below min_area)
+    x = batch.x.clone()
+    loop = batch.loops[2, 5, :6]
+    centre = x[2, loop].mean(0)
+    x[2, loop] = centre + 1e-3 * (x[2, loop] - centre)
+    batch = batch.replace(x=x)
+    cfg = tv.DynamicsConfig(t_max=1.0)
+    r = tv.simulate(batch, tv.Params(), cfg, ext=ext)
+    assert r.tissue.status.tolist() == [MAX_TIME, FAILED, FAILED]
+    assert r.tissue.reason[1] == REASON_NAN and r.tissue.reason[2] == REASON_AREA
+    alone = tv.simulate(base[0], tv.Params(), cfg)
+    assert torch.allclose(alone.tissue.x[0], r.tissue.x[0], atol=1e-13)
+    assert set(r.timeseries.tissue) == {0, 1, 2}
+
+
+def test_convergence_order_of_fixed_step_integrators():
+    t = noisy(3, 3, amp=0.1)
+    p = tv.Params(c=0.05)
+    T = 0.1
+
+    def run(integ, dt):
+        cfg = tv.DynamicsConfig(integrator=integ, dt0=dt, dt_min=dt, dt_max=dt, max_step=1e9, atol=1e9,
+                                t_max=T, force_tol=1e-14)
+        return tv.simulate(t, p, cfg).tissue.x
+
+    ref = run("heun", 5e-4)
+    for integ, order in (("euler", 1), ("heun", 2)):
+        errs = [float((run(integ, dt) - ref).abs().max()) for dt in (0.02, 0.01, 0.005)]
+        slopes = [math.log2(errs[i] / errs[i + 1]) for i in range(2)]
+        assert all(abs(s - order) < 0.25 for s in slopes), (integ, slopes)
+
+
+def test_external_force_pulls_vertices():
+    t = tv.hex_sheet(5, 5)
+    right = t.x[0, :, 0] > t.x[0, :, 0].max() - 1e-9
+    t = tv.constrain(t, torch.nonzero(right).flatten(), "x")
+    ext = torch.zeros_like(t.x)
+    ext[0, right, 0] = 3.0
+    r = tv.simulate(t, tv.Params(), tv.DynamicsConfig(t_max=2.0), ext=ext)
+    assert float(r.tissue.x[0, right, 0].min()) > float(t.x[0, right, 0].min()) + 1e-3
+    assert torch.equal(r.tissue.x[0, right, 1], t.x[0, right, 1])
