@@ -41,6 +41,7 @@ from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
 from .export import cell_quantities, edge_quantities  # noqa: E402
@@ -136,11 +137,11 @@ def _title(tissue: Tissue, b: int) -> str:
 
 def _legend(ax: Axes, spec: Any, edge_sm: Any, colorbar: bool) -> None:
     if spec[0] == "types":
-        ax.legend(handles=spec[1], loc="upper right", fontsize="small", framealpha=0.8)
+        ax.legend(handles=spec[1], loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize="small", framealpha=0.8)
     elif colorbar:
-        ax.figure.colorbar(spec[1], ax=ax, shrink=0.6, pad=0.02, label=spec[2])
+        ax.figure.colorbar(spec[1], ax=ax, shrink=0.5, fraction=0.04, pad=0.02, label=spec[2])
     if edge_sm is not None and colorbar:
-        ax.figure.colorbar(edge_sm, ax=ax, shrink=0.6, pad=0.02, label="edge tension σ")
+        ax.figure.colorbar(edge_sm, ax=ax, shrink=0.5, fraction=0.04, pad=0.02, label="edge tension σ")
 
 
 def _limits(tissue: Tissue, b: int | Sequence[int] | None = None) -> np.ndarray:
@@ -207,12 +208,14 @@ def plot_tissue_3d(
         ax.add_collection3d(Line3DCollection(segs, colors=colours, linewidths=0.7))
     lim = _limits(tissue, b) if limits is None else np.asarray(limits)
     span = lim[1] - lim[0]
-    pad = 0.02 * span.max()
+    # equal scale on all axes (z times z_scale); a flat sheet still gets a z-range of
+    # 15 % of its width so that the box and its ticks stay legible
+    ranges = np.array([span[0], span[1], max(span[2], 0.15 * span[:2].max() / z_scale)]) + 0.04 * span.max()
     for k, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
         centre = 0.5 * (lim[0, k] + lim[1, k])
-        half = 0.5 * max(span[k], 0.05 * span[:2].max()) + pad
-        setter(centre - half, centre + half)
-    ax.set_box_aspect((max(span[0], 1e-9), max(span[1], 1e-9), max(span[2] * z_scale, 0.05 * span[:2].max())))
+        setter(centre - 0.5 * ranges[k], centre + 0.5 * ranges[k])
+    ax.set_box_aspect((ranges[0], ranges[1], ranges[2] * z_scale))
+    ax.zaxis.set_major_locator(MaxNLocator(3))
     ax.view_init(elev=elev, azim=azim)
     ax.set_xlabel("x")
     ax.set_ylabel("y")

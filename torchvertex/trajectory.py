@@ -209,6 +209,8 @@ class TrajectoryWriter:
         self._file: h5py.File | None = _open(self.path, mode)
         self._t0 = time.perf_counter()
         self._group = self._file.get(run)
+        self._datasets: dict[str, h5py.Dataset] | None = None
+        self._n_frames: int | None = None
         if self._group is not None and self._group.attrs.get("format") != FORMAT:
             raise _fail(self.path, f"group {run!r} exists and is not a torchvertex trajectory")
         last = int(self._group["frames/step"][self.n_frames - 1]) if self._group is not None and self.n_frames else 0
@@ -222,7 +224,9 @@ class TrajectoryWriter:
     @property
     def n_frames(self) -> int:
         """Number of complete frames in the run so far."""
-        return 0 if self._group is None else int(self._group.attrs["n_frames"])
+        if self._n_frames is None:
+            self._n_frames = 0 if self._group is None else int(self._group.attrs["n_frames"])
+        return self._n_frames
 
     # --------------------------------------------------------------- schedule
     def __call__(self, tissue: Tissue, step: int) -> None:
@@ -292,20 +296,21 @@ class TrajectoryWriter:
             self._group = self._create(tissue)
         else:
             self._check_sizes(tissue)
-        frames = self._group["frames"]
+        if self._datasets is None:
+            self._datasets = {name: ds for name, ds in self._group["frames"].items()}
         n = self.n_frames
-        data = {name: getattr(tissue, name) for name in TISSUE_FIELDS}
-        if "tension" in frames:
-            data["tension"] = edge_tension(tissue, self.source) if self.source is not None else \
-                torch.full((tissue.batch_size, tissue.n_edges), math.nan, dtype=tissue.dtype)
+        data = {name: _numpy(getattr(tissue, name)) for name in TISSUE_FIELDS}
+        if "tension" in self._datasets:
+            data["tension"] = _numpy(edge_tension(tissue, self.source)) if self.source is not None else \
+                np.full((tissue.batch_size, tissue.n_edges), np.nan)
+        data["step"] = np.int64(step)
+        data["wall_time"] = np.float64(time.perf_counter() - self._t0)
         for name, v in data.items():
-            ds = frames[name]
+            ds = self._datasets[name]
             ds.resize(n + 1, axis=0)
-            ds[n] = _numpy(v)
-        for name, v in (("step", step), ("wall_time", time.perf_counter() - self._t0)):
-            frames[name].resize(n + 1, axis=0)
-            frames[name][n] = v
+            ds[n] = v
         self._group.attrs["n_frames"] = n + 1
+        self._n_frames = n + 1
         self._file.flush()
         self._last_step = step
 
