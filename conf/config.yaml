@@ -1,0 +1,26 @@
+# torchvertex app: `python -m torchvertex` (the default runs a small budding ensemble).
+# Groups tissue/dynamics/topology/device are overlays inside the experiment node
+# (experiment.tissue, experiment.dynamics, ...): unset = the study's own defaults.
+defaults:
+  - app_schema
+  - experiment: budding
+  - tissue: null
+  - dynamics: null
+  - topology: null
+  - device: null
+  - _self_
+
+threads: 0        # torch threads per job; 0 = from the launcher (cpus_per_task, cores / n_jobs)
+progress: null    # progress bar; null = only on a terminal and not when CI is set
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  callbacks:
+    aggregate:
+      _target_: torchvertex.sweep.AggregateCallback

@@ -1,0 +1,3 @@
+# @package experiment
+device: cpu
+dtype: float64

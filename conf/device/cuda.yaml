@@ -1,0 +1,3 @@
+# @package experiment
+device: cuda
+dtype: float64

@@ -1,0 +1,3 @@
+# @package experiment.topology
+# A fixed T1 length instead of 2 sigma eta dt.
+threshold: 0.02

@@ -1,0 +1,3 @@
+# @package experiment.topology
+# Short edges collapse into 4-fold vertices and rosettes; no T1 resolution.
+policy: merge

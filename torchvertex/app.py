@@ -1,0 +1,108 @@
+"""The Hydra app's runner: one composed config in, one study run in the job's output directory.
+
+``python -m torchvertex experiment=<name> [overrides]`` composes ``conf/config.yaml``;
+:func:`run_job` then
+
+1. sets torch's thread count for this job (:func:`job_threads`), so jobs that a parallel
+   launcher runs side by side do not oversubscribe the cores;
+2. builds the study's frozen ``Config`` from ``cfg.experiment`` (:func:`study_config`);
+3. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .config import build_config
+from .studies import load_study
+
+log = logging.getLogger(__name__)
+
+
+def _launcher_config() -> DictConfig | None:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return HydraConfig.get().launcher
+    except (ValueError, ImportError):
+        return None
+
+
+def job_threads(requested: int = 0, launcher: Any = None, cpu_count: int | None = None) -> int:
+    """Torch threads for one job.
+
+    Args:
+        requested: a positive number is used as it is; 0 means "from the launcher".
+        launcher: the Hydra launcher node (``hydra.launcher``); default the running job's.
+        cpu_count: cores of this machine (default ``os.sched_getaffinity`` / ``os.cpu_count``).
+    Returns:
+        ``requested`` if positive; else submitit's ``cpus_per_task`` (Ray's
+        ``ray.remote.num_cpus``); else the cores divided
+        by joblib's ``n_jobs`` (``-1`` = one job per core); else ``SLURM_CPUS_PER_TASK``;
+        else all cores. At least 1.
+    """
+    if requested > 0:
+        return requested
+    if cpu_count is None:
+        cpu_count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    launcher = _launcher_config() if launcher is None else launcher
+    get = (lambda k: OmegaConf.select(launcher, k)) if isinstance(launcher, DictConfig) else \
+        (lambda k: (launcher or {}).get(k))
+    cpus = get("cpus_per_task") or get("ray.remote.num_cpus")
+    if cpus:
+        return max(1, int(cpus))
+    n_jobs = get("n_jobs")
+    if n_jobs is not None:
+        n_jobs = int(n_jobs)
+        parallel = cpu_count + 1 + n_jobs if n_jobs < 0 else n_jobs
+        return max(1, cpu_count // max(1, parallel))
+    if os.environ.get("SLURM_CPUS_PER_TASK"):
+        return max(1, int(os.environ["SLURM_CPUS_PER_TASK"]))
+    return max(1, cpu_count)
+
+
+def show_progress(requested: bool | None = None) -> bool:
+    """Whether to draw a progress bar: ``requested`` if given, else only on a terminal outside CI."""
+    if requested is not None:
+        return bool(requested)
+    ci = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+    return not ci and sys.stderr.isatty()
+
+
+def study_config(cfg: DictConfig) -> tuple[Any, Any]:
+    """The study module and its frozen ``Config`` built from ``cfg.experiment``."""
+    data = OmegaConf.to_container(cfg.experiment, resolve=True)
+    name = data.pop("name")
+    study = load_study(name)
+    return study, build_config(study.Config, data)
+
+
+def output_dir() -> Path:
+    """The running Hydra job's output directory (the working directory outside Hydra)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:
+        return Path.cwd()
+
+
+def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
+    """Run the study that ``cfg`` (the composed app config) names; returns what the study returns."""
+    threads = job_threads(int(cfg.threads))
+    torch.set_num_threads(threads)
+    study, config = study_config(cfg)
+    out = Path(out_dir) if out_dir is not None else output_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    log.info("experiment %s, %d torch thread(s), output %s", cfg.experiment.name, threads, out)
+    return study.run(config, out_dir=out, progress=show_progress(cfg.progress))
+
+
+__all__ = ["job_threads", "output_dir", "run_job", "show_progress", "study_config"]

@@ -1,0 +1,306 @@
+"""Typed configuration of the Hydra app: schemas derived from the studies' ``Config`` dataclasses.
+
+Every study module (:mod:`torchvertex.studies`) declares a frozen dataclass ``Config``.
+The app validates what Hydra composes against a *schema* made from it:
+:func:`schema_of` copies the dataclass into a mutable one with OmegaConf-compatible
+field types (tuples become lists, nested frozen dataclasses become nested schemas, types
+OmegaConf cannot check become ``Any``), and :func:`register_configs` stores each schema in
+Hydra's ConfigStore as ``experiment/<name>_schema``, which ``conf/experiment/<name>.yaml``
+lists first in its defaults. A misspelt key or a value of the wrong type is then a Hydra
+error that names the key (``Key 'Tt' not in 'BuddingSchema'``,
+``Value 'abc' could not be converted to Float ... full_key: experiment.f``).
+
+The config groups ``tissue``, ``dynamics``, ``topology`` and ``device`` are overlays
+packaged inside the experiment node (``experiment.tissue``, ``experiment.dynamics``, ...):
+an option sets only what it changes, the study's own defaults fill the rest, and a study
+whose ``Config`` has no such field rejects the group by name.
+
+:func:`build_config` turns the composed node back into the study's frozen ``Config``
+(lists into tuples, nested nodes into nested dataclasses), so the study's own
+``__post_init__`` checks run too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import MISSING, dataclass, field
+from typing import Any, Optional, Union
+
+from .errors import ConfigError
+
+#: Field types OmegaConf validates itself.
+_PRIMITIVES = (int, float, bool, str)
+
+_SCHEMAS: dict[type, type] = {}
+
+
+def _schema_type(tp: Any) -> Any:
+    """The OmegaConf-compatible annotation standing for the Python annotation ``tp``."""
+    if tp in _PRIMITIVES or tp is Any:
+        return tp
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return schema_of(tp)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1 and len(args) == 2:
+            inner = _schema_type(rest[0])
+            return Any if inner is Any else Optional[inner]  # noqa: UP045 (OmegaConf reads typing.Optional)
+        return Any
+    if origin in (tuple, list, Sequence, typing.Sequence):
+        items = [a for a in args if a is not Ellipsis]
+        item = _schema_type(items[0]) if len(set(items)) == 1 else Any
+        return list[item] if item in _PRIMITIVES else list[Any] if item is Any else typing.List[item]  # noqa: UP006
+    if origin in (dict, Mapping, typing.Mapping) and args and args[0] is str:
+        return dict[str, _schema_type(args[1])]
+    return Any
+
+
+def _schema_default(value: Any) -> Any:
+    """A schema field default for a study default ``value`` (dataclass defaults become factories)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        schema = schema_of(type(value))
+        data = _plain(value)
+        return field(default_factory=lambda: schema(**data))
+    if isinstance(value, (tuple, list)):
+        items = [_plain(v) for v in value]
+        return field(default_factory=lambda: list(items))
+    if isinstance(value, dict):
+        items = {k: _plain(v) for k, v in value.items()}
+        return field(default_factory=lambda: dict(items))
+    return value
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with dataclasses made dicts and tuples made lists (an OmegaConf-friendly copy)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def schema_of(cls: type, name: str | None = None, extra: Sequence[tuple[str, Any, Any]] = ()) -> type:
+    """A mutable dataclass with the fields of the dataclass ``cls``, for Hydra's ConfigStore.
+
+    Args:
+        cls: a (typically frozen) dataclass; its defaults become the schema's defaults.
+        name: the schema's class name (default ``<cls.__name__>Schema``); Hydra quotes it
+            in errors about unknown keys.
+        extra: ``(name, type, default)`` fields to put first (e.g. the experiment ``name``).
+    """
+    if not (dataclasses.is_dataclass(cls) and isinstance(cls, type)):
+        raise ConfigError(f"{cls!r} is not a dataclass")
+    if cls in _SCHEMAS and name is None and not extra:
+        return _SCHEMAS[cls]
+    hints = typing.get_type_hints(cls)
+    fields_: list[tuple[str, Any, Any]] = [(n, t, field(default=d)) for n, t, d in extra]
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        if f.default is not MISSING:
+            default = _schema_default(f.default)
+        elif f.default_factory is not MISSING:
+            default = _schema_default(f.default_factory())
+        else:
+            default = field(default=MISSING)
+        if not isinstance(default, dataclasses.Field):
+            default = field(default=default)
+        fields_.append((f.name, _schema_type(hints[f.name]), default))
+    schema = dataclasses.make_dataclass(name or f"{cls.__name__}Schema", fields_)
+    schema.__doc__ = f"Hydra schema of {cls.__module__}.{cls.__qualname__}."
+    if name is None and not extra:
+        _SCHEMAS[cls] = schema
+    return schema
+
+
+def build_config(cls: type, data: Mapping[str, Any], where: str = "experiment") -> Any:
+    """Instantiate the dataclass ``cls`` from a plain mapping (nested mappings into nested dataclasses).
+
+    Raises:
+        ConfigError: ``data`` has a key that ``cls`` lacks (the message names ``where.key``).
+    """
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown key {where}.{unknown[0]} for {cls.__qualname__}; known keys: {sorted(names)}")
+    return cls(**{k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()})
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    if value is None:
+        return None
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where} must be a mapping of {tp.__qualname__} fields, got {value!r}")
+        return build_config(tp, value, where)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        rest = [a for a in args if a is not type(None)]
+        return _convert(rest[0], value, where) if len(rest) == 1 else value
+    if origin in (tuple, Sequence, typing.Sequence) and isinstance(value, (list, tuple)):
+        if origin is tuple and args and Ellipsis not in args and len(args) == len(value):
+            return tuple(_convert(a, v, where) for a, v in zip(args, value, strict=True))
+        item = args[0] if args else Any
+        return tuple(_convert(item, v, where) for v in value)
+    if origin is list and isinstance(value, (list, tuple)):
+        return [_convert(args[0] if args else Any, v, where) for v in value]
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+@dataclass(frozen=True)
+class SheetConfig:
+    """A hexagonal sheet with a central patch (the ``tissue`` config group; DESIGN.md §4).
+
+    Attributes:
+        nx, ny: columns and rows of hexagons.
+        patch_radius: cells whose centres lie within this many cell spacings of the centre
+            form the patch (3.1 gives 34 cells, 2.1 gives 14).
+        z_noise: amplitude of the uniform initial z-perturbation of the free vertices.
+        stretch: scale of the fixed boundary relative to the equilibrium size.
+        max_sides: loop capacity per cell (T1s make cells with more sides).
+    """
+
+    nx: int = 20
+    ny: int = 23
+    patch_radius: float = 3.1
+    z_noise: float = 0.01
+    stretch: float = 1.0
+    max_sides: int = 12
+
+    def __post_init__(self) -> None:
+        if self.nx < 2 or self.ny < 2:
+            raise ConfigError(f"tissue.nx and tissue.ny must be >= 2, got {self.nx} x {self.ny}")
+        if self.patch_radius < 0 or self.z_noise < 0 or self.stretch <= 0:
+            raise ConfigError("tissue.patch_radius and tissue.z_noise must be >= 0, tissue.stretch > 0")
+
+    def build(self, seeds: Sequence[int], side: float | None = None, dtype: Any = None, device: Any = None) -> Any:
+        """A batch of ``len(seeds)`` such sheets (:func:`torchvertex.hex_sheet`), one seed each."""
+        import torch
+
+        from .tissue import hex_sheet
+
+        return hex_sheet(self.nx, self.ny, side=side, patch_radius=self.patch_radius, stretch=self.stretch,
+                         z_noise=self.z_noise, batch_size=len(seeds), seed=list(seeds),
+                         max_sides=self.max_sides, dtype=dtype or torch.float64, device=device)
+
+
+@dataclass(frozen=True)
+class PinchConfig:
+    """Pinch-off and in-plane collapse detection (:class:`torchvertex.topology.PinchCriterion`).
+
+    Attributes:
+        enabled: detect them at all.
+        neck_fraction: pinched when the ring is shorter than this fraction of the perimeter
+            of a flat disc of the patch's area.
+        collapse_fraction: collapsed when the mean patch area falls below this fraction of
+            A0 while the patch is flat (within ``flat_height``); 0 disables it.
+        every: test every this many steps.
+    """
+
+    enabled: bool = True
+    neck_fraction: float = 0.1
+    collapse_fraction: float = 0.1
+    flat_height: float = 0.05
+    every: int = 10
+
+
+@dataclass(frozen=True)
+class TopologyConfig:
+    """T1 policy and threshold (the ``topology`` config group; :class:`torchvertex.topology.T1Pass`).
+
+    Attributes:
+        policy: ``intercalate``, ``merge`` or ``stochastic`` (noisy resolution of stubborn
+            junctions, which breaks T1 storms on the cable).
+        threshold: a fixed T1 length, or ``None`` for ``threshold_factor · |σ| · η · Δt``.
+        threshold_factor: the 2 of ``2 σ η Δt``.
+        new_length_factor: new edge length over the old one.
+        window_steps, flip_probability, max_angle, length_spread: the stochastic
+            resolution (:class:`torchvertex.topology.StochasticResolution`).
+        max_events: T1 candidate slots per tissue and step.
+        pinch: pinch-off / collapse detection.
+    """
+
+    policy: str = "stochastic"
+    threshold: float | None = None
+    threshold_factor: float = 2.0
+    new_length_factor: float = 2.2
+    window_steps: float = 20.0
+    flip_probability: float = 0.5
+    max_angle: float = 30.0
+    length_spread: float = 1.0
+    max_events: int = 16
+    pinch: PinchConfig = field(default_factory=PinchConfig)
+
+    def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
+        """The :class:`torchvertex.topology.T1Pass` these settings describe."""
+        from .topology import PinchCriterion, StochasticResolution, T1Pass
+
+        p = self.pinch
+        pinch = PinchCriterion(patch=patch, neck_fraction=p.neck_fraction, collapse_fraction=p.collapse_fraction,
+                               flat_height=p.flat_height, every=p.every) if p.enabled else None
+        stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
+                                          max_angle=self.max_angle, length_spread=self.length_spread)
+        return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
+                      threshold_factor=self.threshold_factor, new_length_factor=self.new_length_factor,
+                      stochastic=stochastic, pattern=pattern, pinch=pinch, max_events=self.max_events)
+
+
+def torch_dtype(name: str) -> Any:
+    """The torch floating dtype called ``name`` (``float64``, ``float32``)."""
+    import torch
+
+    dtype = getattr(torch, name, None)
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ConfigError(f"unknown dtype {name!r}; use float64 or float32")
+    return dtype
+
+
+@dataclass
+class AppConfig:
+    """The app's top-level schema (``conf/config.yaml``).
+
+    Attributes:
+        experiment: the study's node; its schema is the study's ``Config`` plus ``name``.
+        threads: torch threads per job; 0 takes them from the launcher (submitit's
+            ``cpus_per_task``, the cores divided by joblib's ``n_jobs``) or all cores.
+        progress: show a progress bar; ``None`` shows it only on a terminal outside CI.
+    """
+
+    experiment: Any = MISSING
+    threads: int = 0
+    progress: Optional[bool] = None  # noqa: UP045 (OmegaConf reads typing.Optional)
+
+
+def register_configs() -> None:
+    """Store the app schema and one ``experiment/<name>_schema`` per study in Hydra's ConfigStore.
+
+    Studies whose module cannot be imported (not written yet, or a missing optional
+    dependency) are skipped; composing their experiment then fails naming the schema.
+    """
+    from hydra.core.config_store import ConfigStore
+
+    from .studies import STUDIES, load_study
+
+    cs = ConfigStore.instance()
+    cs.store(name="app_schema", node=AppConfig)
+    for name in STUDIES:
+        try:
+            study = load_study(name)
+        except (ImportError, ConfigError):
+            continue
+        camel = "".join(p.capitalize() for p in name.split("_"))
+        schema = schema_of(study.Config, name=f"{camel}Schema", extra=[("name", str, name)])
+        cs.store(group="experiment", name=f"{name}_schema", node=schema)
+
+
+__all__ = ["AppConfig", "PinchConfig", "SheetConfig", "TopologyConfig", "build_config", "register_configs", "schema_of",
+           "torch_dtype"]

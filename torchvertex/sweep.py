@@ -1,0 +1,262 @@
+"""Aggregate a Hydra sweep of budding jobs: one tidy table and the phase diagram ``T_crit(c, f)``.
+
+``python -m torchvertex.sweep <sweep dir>`` (and :class:`AggregateCallback`, which Hydra
+calls at the end of a multirun) gathers every job's ``results.parquet`` below the sweep
+directory into ``sweep_results.parquet``, whatever jobs finished: a job that failed or was
+killed contributes the rows it wrote before. Then, per outer point (``c``, ``f`` by default),
+it estimates the critical cable tension ``T_crit`` at which pinch-off starts (3D tissues
+only, when a ``dim`` column says which):
+
+* **bracket**: ``T_lo`` the largest simulated T below every pinching T (no seed pinched at
+  it or below), ``T_hi`` the smallest T at which some seed pinched;
+* **logistic fit** of the pinch-off probability ``p(T) = 1 / (1 + exp(−(T − T50) / w))``:
+  the posterior of ``(T50, w)`` on a grid, flat in ``T50`` over the simulated range widened
+  by one grid step, log-uniform in ``w`` from a twentieth of the grid step to the range.
+  ``T_crit`` is the posterior median of ``T50`` and ``[T_crit_lo, T_crit_hi]`` its central
+  95 % interval. With complete separation (every seed pinches above some T, none below) the
+  maximum-likelihood fit has no finite answer, while this posterior spreads ``T50`` over the
+  gap between ``T_lo`` and ``T_hi``: the interval then says how well the grid and the seeds
+  pin ``T_crit`` down. Points where nothing (or everything) pinched are censored: ``T_crit``
+  is NaN and ``censored`` says ``above`` (or ``below``) the range.
+
+It writes ``tcrit.csv`` (one row per outer point), ``phase_diagram.png`` (``T_crit`` against
+``c``, one line per ``f``, error bars from the interval) and, when 2D twins were run,
+``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+log = logging.getLogger(__name__)
+
+RESULTS = "results.parquet"
+SWEEP_RESULTS = "sweep_results.parquet"
+TCRIT = "tcrit.csv"
+PHASE_DIAGRAM = "phase_diagram.png"
+ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
+DEFAULT_BY = ("c", "f")
+
+
+def collect(sweep_dir: Path | str) -> pd.DataFrame:
+    """Every job's ``results.parquet`` below ``sweep_dir``, concatenated, with a ``job`` column.
+
+    Files that cannot be read (a job killed before its first write completes leaves none;
+    a foreign file may be corrupt) are skipped with a warning.
+    """
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"sweep directory {root} does not exist")
+    frames = []
+    for path in sorted(root.rglob(RESULTS)):
+        if path.parent == root:
+            continue
+        try:
+            df = pd.read_parquet(path)
+        except (OSError, ValueError) as exc:
+            log.warning("skipping unreadable %s: %s", path, exc)
+            continue
+        df.insert(0, "job", str(path.parent.relative_to(root)))
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame(columns=["job"])
+    return pd.concat([f for f in frames if len(f)] or frames[:1], ignore_index=True)
+
+
+def logistic_posterior(T: Sequence[float], pinched: Sequence[bool], n_grid: int = 401,
+                       n_width: int = 60) -> dict[str, float]:
+    """Posterior median and 95 % interval of the 50 % point of a logistic pinch-off curve.
+
+    Args:
+        T: cable tension of each tissue.
+        pinched: whether each tissue pinched off.
+        n_grid, n_width: grid points in ``T50`` and in ``log w``.
+    Returns:
+        ``{"T_crit", "T_crit_lo", "T_crit_hi", "width"}`` (``width`` the posterior median of
+        ``w``); all NaN for fewer than two distinct T.
+    """
+    T = np.asarray(T, dtype=float)
+    y = np.asarray(pinched, dtype=float)
+    levels = np.unique(T)
+    nan = {"T_crit": math.nan, "T_crit_lo": math.nan, "T_crit_hi": math.nan, "width": math.nan}
+    if len(levels) < 2:
+        return nan
+    step = float(np.min(np.diff(levels)))
+    span = float(levels[-1] - levels[0])
+    t50 = np.linspace(levels[0] - step, levels[-1] + step, n_grid)
+    width = np.geomspace(step / 20, span, n_width)
+    z = (T[None, None, :] - t50[:, None, None]) / width[None, :, None]
+    # log p = -softplus(-z), log(1 - p) = -softplus(z)
+    loglik = -(y * np.logaddexp(0, -z) + (1 - y) * np.logaddexp(0, z)).sum(-1)
+    post = np.exp(loglik - loglik.max())
+    post /= post.sum()
+    cdf = np.cumsum(post.sum(1))
+    wcdf = np.cumsum(post.sum(0))
+
+    def quantile(grid: np.ndarray, c: np.ndarray, q: float) -> float:
+        return float(np.interp(q, c, grid))
+
+    return {"T_crit": quantile(t50, cdf, 0.5), "T_crit_lo": quantile(t50, cdf, 0.025),
+            "T_crit_hi": quantile(t50, cdf, 0.975), "width": quantile(width, wcdf, 0.5)}
+
+
+def tcrit_table(results: pd.DataFrame, by: Sequence[str] = DEFAULT_BY, tension: str = "T") -> pd.DataFrame:
+    """``T_crit`` per outer point of ``results`` (one row per tissue, with ``outcome``).
+
+    Only 3D tissues count when a ``dim`` column is present. Columns: the ``by`` keys,
+    ``n_tissues``, ``n_T``, ``n_seeds``, ``n_pinched``, ``n_collapsed``, ``T_min``, ``T_max``,
+    ``T_lo``, ``T_hi`` (the bracket), ``T_crit``, ``T_crit_lo``, ``T_crit_hi``, ``width``,
+    ``censored`` ("", "above" or "below").
+    """
+    if tension not in results or "outcome" not in results:
+        raise KeyError(f"results need columns {tension!r} and 'outcome' to compute T_crit")
+    df = results[results["dim"] == 3] if "dim" in results else results
+    keys = [k for k in by if k in df]
+    rows = []
+    groups = df.groupby(keys, sort=True) if keys else [((), df)]
+    for key, g in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        T = g[tension].to_numpy(float)
+        pinched = (g["outcome"] == "pinched").to_numpy()
+        row: dict[str, Any] = dict(zip(keys, key, strict=True))
+        levels = np.unique(T)
+        row.update(n_tissues=len(g), n_T=len(levels),
+                   n_seeds=int(g.groupby(tension).size().max()) if len(g) else 0,
+                   n_pinched=int(pinched.sum()), n_collapsed=int((g["outcome"] == "collapsed").sum()),
+                   T_min=float(levels.min()), T_max=float(levels.max()))
+        hit = T[pinched]
+        t_hi = float(hit.min()) if hit.size else math.nan
+        below = levels[levels < t_hi] if hit.size else levels
+        row.update(T_lo=float(below.max()) if below.size else math.nan, T_hi=t_hi)
+        fit = logistic_posterior(T, pinched)
+        censored = "above" if not pinched.any() else "below" if pinched.all() else ""
+        if censored:
+            fit = {k: math.nan for k in fit}
+        row.update(fit, censored=censored)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def energy_comparison(results: pd.DataFrame, tension: str = "T") -> pd.DataFrame:
+    """Final energy of each 3D tissue next to its 2D-confined twin (same job, T and seed)."""
+    if "dim" not in results or not {2, 3} <= set(results["dim"].unique()):
+        return pd.DataFrame()
+    keys = [k for k in ("job", tension, "seed") if k in results]
+    cols = [*keys, *[k for k in DEFAULT_BY if k in results and k not in keys]]
+    three = results[results["dim"] == 3][[*cols, "energy", "outcome"]]
+    two = results[results["dim"] == 2][[*keys, "energy", "outcome"]]
+    out = three.merge(two, on=keys, suffixes=("_3d", "_2d"))
+    out["energy_difference"] = out["energy_3d"] - out["energy_2d"]
+    return out
+
+
+def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line: str = "f") -> Path:
+    """Save ``T_crit`` against ``x`` with one line per ``line`` value and the 95 % intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+    lines = sorted(tcrit[line].unique(), reverse=True) if line in tcrit else [None]
+    for value in lines:
+        g = tcrit if value is None else tcrit[tcrit[line] == value]
+        g = g.sort_values(x) if x in g else g
+        xs = g[x].to_numpy(float) if x in g else np.zeros(len(g))
+        y = g["T_crit"].to_numpy(float)
+        err = np.stack([y - g["T_crit_lo"].to_numpy(float), g["T_crit_hi"].to_numpy(float) - y])
+        label = "" if value is None else f"{line} = {value:g}"
+        bar = ax.errorbar(xs, y, yerr=err, marker="o", capsize=3, label=label)
+        above = g["censored"].to_numpy() == "above"
+        if above.any():
+            ax.scatter(xs[above], g["T_max"].to_numpy(float)[above], marker="^", color=bar[0].get_color(),
+                       label=f"{label}: no pinch-off up to" if label else "no pinch-off up to")
+    ax.set_xlabel(f"bending {x}" if x == "c" else x)
+    ax.set_ylabel("critical cable tension $T_{crit}$")
+    ax.set_title("budding: onset of pinch-off (95 % interval)")
+    if any(lines):
+        ax.legend(fontsize=8)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool = True) -> dict[str, Any]:
+    """Gather a sweep and write its tables and figure into ``sweep_dir``.
+
+    Returns ``{"results": DataFrame, "tcrit": DataFrame | None, "energy": DataFrame, "paths": [...]}``.
+    """
+    root = Path(sweep_dir)
+    results = collect(root)
+    paths = []
+    from .results import write_parquet
+
+    paths.append(write_parquet(results, root / SWEEP_RESULTS))
+    tcrit = None
+    if {"T", "outcome"} <= set(results.columns) and len(results):
+        tcrit = tcrit_table(results, by)
+        tcrit.to_csv(root / TCRIT, index=False)
+        paths.append(root / TCRIT)
+        if plot:
+            paths.append(plot_phase_diagram(tcrit, root / PHASE_DIAGRAM))
+    energy = energy_comparison(results) if len(results) else pd.DataFrame()
+    if len(energy):
+        energy.to_csv(root / ENERGY_COMPARISON, index=False)
+        paths.append(root / ENERGY_COMPARISON)
+    log.info("aggregated %d rows from %s", len(results), root)
+    return {"results": results, "tcrit": tcrit, "energy": energy, "paths": paths}
+
+
+try:
+    from hydra.experimental.callback import Callback as _Callback
+except ImportError:  # pragma: no cover - hydra is a dependency
+    _Callback = object
+
+
+class AggregateCallback(_Callback):
+    """Hydra callback: :func:`aggregate` the sweep directory when a multirun ends.
+
+    Hydra calls it only when every job succeeded; run ``python -m torchvertex.sweep <dir>``
+    by hand on a partial sweep.
+    """
+
+    def __init__(self, by: Sequence[str] = DEFAULT_BY) -> None:
+        self.by = tuple(by)
+
+    def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
+        """Aggregate ``config.hydra.sweep.dir``."""
+        out = aggregate(config.hydra.sweep.dir, self.by)
+        print(f"aggregated {len(out['results'])} tissues into {Path(config.hydra.sweep.dir) / SWEEP_RESULTS}")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line: ``python -m torchvertex.sweep SWEEP_DIR [--by c f] [--no-plot]``."""
+    parser = argparse.ArgumentParser(prog="python -m torchvertex.sweep", description=__doc__.split("\n")[0])
+    parser.add_argument("sweep_dir", type=Path, help="a Hydra multirun directory (hydra.sweep.dir)")
+    parser.add_argument("--by", nargs="+", default=list(DEFAULT_BY), help="outer parameters (default: c f)")
+    parser.add_argument("--no-plot", action="store_true", help="skip the phase-diagram figure")
+    args = parser.parse_args(argv)
+    out = aggregate(args.sweep_dir, args.by, plot=not args.no_plot)
+    print(f"{len(out['results'])} tissues from {out['results']['job'].nunique() if len(out['results']) else 0} jobs")
+    if out["tcrit"] is not None:
+        with pd.option_context("display.width", 160, "display.max_columns", 20):
+            print(out["tcrit"].to_string(index=False))
+    for p in out["paths"]:
+        print(f"wrote {p}")
+
+
+__all__ = ["AggregateCallback", "aggregate", "collect", "energy_comparison", "logistic_posterior",
+           "plot_phase_diagram", "tcrit_table"]
+
+
+if __name__ == "__main__":
+    main()
