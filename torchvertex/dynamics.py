@@ -68,6 +68,8 @@ class DynamicsConfig:
     max_steps: int = 1_000_000
     record_every: int = 20
     check_every: int = 100
+    compile: bool = False
+    chunk_size: int | None = None
 
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -100,7 +102,7 @@ def _external(ext: ExternalForce, tissue: Tissue) -> torch.Tensor | float:
 def velocity(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,
              x: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Energy ``[B]``, masked force ``[B, V, 3]`` and velocity ``η (f + f_ext)`` at ``x``."""
-    e, f = energy_and_forces(tissue, params, x)
+    e, f = energy_and_forces(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size)
     f = (f + _external(ext, tissue)) * tissue.free
     return e, f, cfg.mobility * f
 

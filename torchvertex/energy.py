@@ -33,10 +33,13 @@ def line_tension_energy(edge_length: torch.Tensor, weighted_sigma: torch.Tensor 
 def bending_energy(normal: torch.Tensor, tissue: Tissue, c: Value) -> torch.Tensor:
     """``[B, E]`` ``c (1 − n_α·n_β)`` for the two cells of each live interior edge."""
     faces = tissue.edge_faces.long()
-    b, e, _ = faces.shape
-    idx = faces.clamp_min(0).reshape(b, 2 * e, 1).expand(b, 2 * e, 3)
-    n = normal.gather(1, idx).view(b, e, 2, 3)
-    interior = (faces >= 0).all(-1) & tissue.edge_alive
+    return _pair_bending(normal, faces, (faces >= 0).all(-1) & tissue.edge_alive, c)
+
+
+def _pair_bending(normal: torch.Tensor, faces: torch.Tensor, interior: torch.Tensor, c: Value) -> torch.Tensor:
+    """``[B, E]`` bending of the cell pairs ``faces [B, E, 2]`` where ``interior [B, E]``."""
+    B, E, _ = faces.shape
+    n = normal.gather(1, faces.clamp_min(0).reshape(B, 2 * E, 1).expand(B, 2 * E, 3)).view(B, E, 2, 3)
     return c * (1.0 - (n[:, :, 0] * n[:, :, 1]).sum(-1)) * interior
 
 
@@ -66,14 +69,57 @@ def energy_terms(
     return terms
 
 
-def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
-    g = geometry(x, tissue.loops, tissue.loop_mask)
-    cell = area_elasticity_energy(g.area, params.a, params.A0) + perimeter_elasticity_energy(g.perimeter, params.b)
-    cell = cell + line_tension_energy(g.edge_length, loop_tension(tissue, params.sigma))
-    total = cell.sum(-1)
-    if _has_bending(params.c):
-        total = total + bending_energy(g.normal, tissue, params.c).sum(-1)
+def _batched(v: Value, batch: int, n: int) -> Value:
+    """A per-element parameter as a ``[B, n]`` view (numbers stay numbers)."""
+    return v.expand(batch, n) if isinstance(v, torch.Tensor) else v
+
+
+def _kernel_args(tissue: Tissue, params: Params) -> tuple:
+    """The tensors the energy kernel needs, every batched one with the batch first."""
+    B, C = tissue.batch_size, tissue.n_cells
+    c = params.c if _has_bending(params.c) else None
+    faces = interior = None
+    if c is not None:
+        faces = tissue.edge_faces.long()
+        interior = (faces >= 0).all(-1) & tissue.edge_alive
+        c = _batched(c, B, tissue.n_edges)
+        if not isinstance(c, torch.Tensor):
+            c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
+    return (tissue.loops, tissue.loop_mask, loop_tension(tissue, params.sigma).expand(tissue.loops.shape),
+            _batched(params.a, B, C), _batched(params.b, B, C), _batched(params.A0, B, C), c, faces, interior)
+
+
+def _kernel(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value, b: Value,
+            A0: Value, c: torch.Tensor | None, faces: torch.Tensor | None, interior: torch.Tensor | None
+            ) -> torch.Tensor:
+    """Total energy ``[B]`` from plain tensors (the function that autograd and compile see)."""
+    g = geometry(x, loops, mask)
+    cell = area_elasticity_energy(g.area, a, A0) + perimeter_elasticity_energy(g.perimeter, b)
+    total = (cell + line_tension_energy(g.edge_length, wsig)).sum(-1)
+    if c is not None:
+        total = total + _pair_bending(g.normal, faces, interior, c).sum(-1)
     return total
+
+
+def _kernel_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor]:
+    x = x.detach().requires_grad_(True)
+    with torch.enable_grad():
+        e = _kernel(x, *args)
+        (grad,) = torch.autograd.grad(e.sum(), x)
+    return e.detach(), -grad
+
+
+_COMPILED: dict[str, object] = {}
+
+
+def _compiled_kernel() -> object:
+    if "kernel" not in _COMPILED:
+        _COMPILED["kernel"] = torch.compile(_kernel_energy_and_forces, dynamic=False)
+    return _COMPILED["kernel"]
+
+
+def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
+    return _kernel(x, *_kernel_args(tissue, params))
 
 
 def energy(
@@ -86,19 +132,32 @@ def energy(
 
 
 def energy_and_forces(
-    tissue: Tissue, params: Params, x: torch.Tensor | None = None
+    tissue: Tissue, params: Params, x: torch.Tensor | None = None, compile: bool = False,
+    chunk_size: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Energy ``[B]`` and forces ``−∂E/∂x`` ``[B, V, 3]`` from one autograd call.
 
-    ``params`` may also be a :class:`~torchvertex.Pattern` (resolved at the tissue's state).
+    Args:
+        params: :class:`Params`, or a :class:`~torchvertex.Pattern` (resolved at the tissue's state).
+        x: positions ``[B, V, 3]`` to evaluate at (default ``tissue.x``).
+        compile: evaluate with a ``torch.compile``-d kernel (same result to rounding; the
+            first call per shape compiles for tens of seconds).
+        chunk_size: evaluate the batch in chunks of this many tissues, which keeps the
+            intermediates in cache at large batch (one autograd call per chunk).
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
     params = params.resolve(tissue)
-    x = (tissue.x if x is None else x).detach().requires_grad_(True)
-    with torch.enable_grad():
-        e = _total(x, tissue, params)
-        (grad,) = torch.autograd.grad(e.sum(), x)
-    return e.detach(), -grad
+    x = tissue.x if x is None else x
+    args = _kernel_args(tissue, params)
+    fn = _compiled_kernel() if compile else _kernel_energy_and_forces
+    B = x.shape[0]
+    if chunk_size is None or chunk_size >= B:
+        return fn(x, *args)
+    parts = []
+    for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
+        sl = slice(lo, lo + chunk_size)
+        parts.append(fn(x[sl], *(a[sl] if isinstance(a, torch.Tensor) else a for a in args)))
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:
