@@ -96,8 +96,13 @@ def test_float32_and_merged_state_round_trip(tmp_path: Path) -> None:
     alive[1, 3] = False
     tissue = tissue.replace(vertex_alive=alive, status=torch.tensor([tv.tissue.PINCHED, tv.tissue.FAILED]),
                             reason=torch.tensor([0, tv.tissue.REASON_AREA]))
-    trajectory.write_tissue(tmp_path / "one.h5", tissue, source=tv.Params(sigma=torch.ones(2, tissue.n_edges)))
-    _assert_same(trajectory.read_tissue(tmp_path / "one.h5"), tissue)
+    path = tmp_path / "one.h5"
+    trajectory.write_tissue(path, tv.hex_sheet(3, 3), run="final")
+    trajectory.write_tissue(path, tissue, source=tv.Params(sigma=torch.ones(2, tissue.n_edges)), run="final")
+    trajectory.write_tissue(path, tissue, run="other")
+    assert sorted(trajectory.list_runs(path)) == ["final", "other"]
+    _assert_same(trajectory.read_tissue(path, run="final"), tissue)
+    assert Trajectory(path, "final").n_frames == 1
 
 
 def test_resumed_run_equals_uninterrupted(tmp_path: Path) -> None:
@@ -116,6 +121,26 @@ def test_resumed_run_equals_uninterrupted(tmp_path: Path) -> None:
     assert sorted(trajectory.list_runs(path)) == ["resumed", "run"]
     assert Trajectory(path, "resumed").steps.tolist() == [100, 150]
 
+
+def test_resumed_run_with_t1_transitions_equals_uninterrupted(tmp_path: Path) -> None:
+    topology = pytest.importorskip("torchvertex.topology")
+    tissue = tv.hex_sheet(6, 7, batch_size=2, seed=[3, 4])
+    mid = tv.edge_midpoints(tissue)[0, :, :2].norm(dim=-1)
+    central = int(torch.where((tissue.edge_faces[0] >= 0).all(-1), mid, torch.inf).argmin())
+    sigma = torch.ones(2, tissue.n_edges, dtype=torch.float64)
+    sigma[:, central] = 8.0  # the junction flips back and forth: many T1s, random resolutions
+    params = tv.Params(sigma=sigma)
+    cfg = tv.DynamicsConfig(t_max=1e9, force_tol=1e-14, max_steps=160, check_every=40)
+    path = tmp_path / "t1.h5"
+    with TrajectoryWriter(path, every=40, source=params, mode="w") as rec:
+        full = tv.simulate(tissue, params, cfg, topology=topology.T1Pass("stochastic"), on_check=rec)
+    tr = Trajectory(path)
+    middle = tr.tissue(0)
+    assert tr.steps.tolist() == [40, 80, 120, 160] and int(middle.n_t1.min()) > 0
+    rest = tv.simulate(middle, tr.source(), dataclasses.replace(cfg, max_steps=120),
+                       topology=topology.T1Pass("stochastic"))
+    assert int(full.tissue.n_t1.min()) > int(middle.n_t1.max())
+    _assert_same(rest.tissue, full.tissue)
 
 def test_writer_schedule_times_final_and_append(tmp_path: Path) -> None:
     tissue, pat = _sheet(2)

@@ -76,7 +76,9 @@ def _open(path: Path | str, mode: str = "r") -> h5py.File:
     if mode == "r" and not path.exists():
         raise FileNotFoundError(f"{path}: no such trajectory file")
     try:
-        return h5py.File(path, mode)
+        # readers do not take the HDF5 file lock, so a run can be inspected while a job
+        # still writes it (the writer flushes after every frame)
+        return h5py.File(path, mode, locking=False) if mode == "r" else h5py.File(path, mode)
     except OSError as exc:
         if mode == "r" or path.exists():
             raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
@@ -458,9 +460,18 @@ def read_tissue(path: Path | str, frame: int = -1, run: str | None = None,
 
 
 def write_tissue(path: Path | str, tissue: Tissue, source: Any = None, run: str = "run", step: int = 0,
-                 metadata: Mapping[str, Any] | None = None, mode: str = "a") -> None:
-    """Write one batch as a single-frame run (e.g. a final state) to ``path``."""
-    with TrajectoryWriter(path, every=None, final=False, source=source, run=run, mode=mode,
+                 metadata: Mapping[str, Any] | None = None, overwrite: bool = True) -> None:
+    """Write one batch as a single-frame run ``run`` (e.g. a final state) to ``path``.
+
+    Other runs in the file are kept; an existing run of the same name is replaced
+    (``overwrite``) or, if not, appended to (its sizes must agree).
+    """
+    path = Path(path)
+    if overwrite and path.exists():
+        with _open(path, "a") as f:
+            if run in f:
+                del f[run]
+    with TrajectoryWriter(path, every=None, final=False, source=source, run=run, mode="a",
                           step_offset=0, metadata=metadata) as rec:
         rec.write(tissue, step)
 
