@@ -76,9 +76,16 @@ def _open(path: Path | str, mode: str = "r") -> h5py.File:
     if mode == "r" and not path.exists():
         raise FileNotFoundError(f"{path}: no such trajectory file")
     try:
-        # readers do not take the HDF5 file lock, so a run can be inspected while a job
-        # still writes it (the writer flushes after every frame)
-        return h5py.File(path, mode, locking=False) if mode == "r" else h5py.File(path, mode)
+        if mode == "r":
+            # readers do not take the HDF5 file lock, so a run can be inspected while a job
+            # still writes it (the writer flushes after every frame); a file this process
+            # already holds open must be reopened with the lock setting it has
+            try:
+                return h5py.File(path, mode, locking=False)
+            except OSError as exc:
+                if "locking flag" not in str(exc):
+                    raise
+        return h5py.File(path, mode)
     except OSError as exc:
         if mode == "r" or path.exists():
             raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
