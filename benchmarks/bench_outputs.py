@@ -1,6 +1,6 @@
 """Cost of the outputs: recording a trajectory during a run, and rendering a large sheet.
 
-    python benchmarks/bench_outputs.py [--steps 1000] [--batch 8] [--repeats 3]
+    python benchmarks/bench_outputs.py [--steps 600] [--batch 4] [--repeats 3]
 
 1. Slowdown of :func:`torchvertex.simulate` on a 16 x 19 sheet (304 cells, a cable
    around a 14-cell patch) from recording one frame every 100 steps with
@@ -87,8 +87,8 @@ def bench_render(repeats: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--batch", type=int, default=4)
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
     torch.set_num_threads(1)

@@ -198,13 +198,16 @@ def plot_tissue_3d(
         ax = fig.add_subplot(projection="3d")
     polys = _polys(tissue, b)
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
-    edges_drawn = edge_color is not None
-    coll = Poly3DCollection(polys, facecolors=faces, edgecolors=faces if edges_drawn else (0, 0, 0, 0.6),
-                            linewidths=0.3)
-    ax.add_collection3d(coll)
-    edge_sm = None
-    if edges_drawn:
-        segs, colours, edge_sm = _edges(tissue, b, source, tension, edge_color, tmin, tmax)
+    segs, colours, edge_sm = (None, None, None) if edge_color is None else \
+        _edges(tissue, b, source, tension, edge_color, tmin, tmax)
+    if edge_sm is None:
+        # one colour for all edges: drawn as the polygons' outlines, which mplot3d sorts
+        # by depth together with the faces
+        outline = (0, 0, 0, 0.6) if colours is None else colours
+        ax.add_collection3d(Poly3DCollection(polys, facecolors=faces, edgecolors=outline, linewidths=0.4))
+    else:
+        # edges coloured one by one (tension) are a separate collection drawn over the faces
+        ax.add_collection3d(Poly3DCollection(polys, facecolors=faces, edgecolors=faces, linewidths=0.3))
         ax.add_collection3d(Line3DCollection(segs, colors=colours, linewidths=0.7))
     lim = _limits(tissue, b) if limits is None else np.asarray(limits)
     span = lim[1] - lim[0]
