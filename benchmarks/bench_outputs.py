@@ -44,26 +44,31 @@ def bench_recording(steps: int, batch: int, repeats: int) -> None:
     pattern = tv.Pattern.build(("outside", "patch"), tension={("outside", "patch"): 2.5}).expand(batch)
     cfg = tv.DynamicsConfig(t_max=1e9, force_tol=1e-14, max_steps=steps, check_every=100)
     tv.simulate(tissue, pattern, tv.DynamicsConfig(max_steps=20, check_every=10))  # warm-up
-    base, rec, inside, frames = [], [], [], 0
+    base, rec, base_cpu, rec_cpu, inside, frames = [], [], [], [], [], 0
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             tv.simulate(tissue, pattern, cfg)
             base.append(time.perf_counter() - t0)
+            base_cpu.append(time.process_time() - c0)
             path = Path(tmp) / f"run{r}.h5"
             with TrajectoryWriter(path, every=100, source=pattern, mode="w") as writer:
                 hook = _TimedWriter(writer)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 tv.simulate(tissue, pattern, cfg, on_check=hook)
                 rec.append(time.perf_counter() - t0)
+                rec_cpu.append(time.process_time() - c0)
             inside.append(hook.seconds)
             frames = hook.frames
             size = path.stat().st_size
     b, w = min(base), min(rec)
+    bc, wc = min(base_cpu), min(rec_cpu)
     print(f"recording: {tissue.n_cells} cells x batch {batch}, {steps} steps, {frames} frames "
           f"({size / 1e6:.2f} MB file)")
-    print(f"  run without writer: {b:.3f} s   with writer: {w:.3f} s   (min of {repeats})")
-    print(f"  slowdown (wall, min vs min): {100 * (w - b) / b:+.1f} %")
+    print(f"  run without writer: {b:.3f} s wall, {bc:.3f} s CPU   with writer: {w:.3f} s wall, {wc:.3f} s CPU"
+          f"   (min of {repeats})")
+    print(f"  slowdown: {100 * (w - b) / b:+.1f} % wall, {100 * (wc - bc) / bc:+.1f} % CPU time "
+          "(wall time is noisy on a shared machine)")
     print(f"  time inside the writer: {min(inside) * 1e3:.1f} ms = {100 * min(inside) / b:.2f} % of the run "
           f"({min(inside) / max(frames, 1) * 1e3:.2f} ms per frame)   target <= 10 %")
 
