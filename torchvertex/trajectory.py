@@ -27,7 +27,18 @@ job killed mid-run leaves every frame written before the kill readable.
 Every dataclass field of :class:`~torchvertex.Tissue` is stored, so a frame read back
 with :meth:`Trajectory.tissue` continues exactly as the uninterrupted run would (with
 ``integrator="euler"``; :func:`~torchvertex.simulate` restarts a heun run's step size at
-``cfg.dt0``).
+``cfg.dt0``). Recording and resuming::
+
+    rec = TrajectoryWriter(run_dir / "trajectory.h5", every=100, source=pattern)
+    rec.write(tissue, 0)                                   # the initial state
+    result = simulate(tissue, pattern, cfg, on_check=rec)
+    rec.close()
+
+    tr = Trajectory(run_dir / "trajectory.h5")
+    start, step = tr.tissue(3), int(tr.steps[3])           # any recorded frame
+    with TrajectoryWriter(tr.path, every=100, source=tr.source(), run="resumed",
+                          step_offset=step) as rec:
+        rest = simulate(start, tr.source(), cfg, on_check=rec)
 """
 
 from __future__ import annotations
@@ -185,7 +196,8 @@ class TrajectoryWriter:
         mode: ``"w"`` replace the file; ``"a"`` add the run to an existing file, or append
             frames to it if the group already exists (resuming; sizes must agree).
         step_offset: added to the step numbers passed to the hook (default: 0 for a new
-            run, the last recorded step when appending).
+            run, the last recorded step when appending). A run resumed from an earlier
+            frame should pass that frame's step.
         metadata: JSON-serialisable mapping stored with the run (e.g. the config).
         compression: h5py compression filter for the frame data (None, "lzf", "gzip").
     """
