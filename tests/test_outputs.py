@@ -414,4 +414,5 @@ def test_render_cli_on_a_run_directory(recorded: Path, tmp_path: Path) -> None:
                         "--movie", "--format", "gif", "--movie-view", "side", "--dpi", "30"]) == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == ["run_frame000003_side.png", "run_frame000003_top.png", "run_tissue1.gif"]
-
+    (tmp_path / "bad.h5").write_text("not a trajectory")
+    assert render.main([str(tmp_path / "bad.h5")]) == 2

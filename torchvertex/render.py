@@ -44,6 +44,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
+from .errors import TorchvertexError  # noqa: E402
 from .export import cell_quantities, edge_quantities  # noqa: E402
 from .tissue import STATUS_NAMES, Tissue  # noqa: E402
 from .trajectory import Trajectory, list_runs  # noqa: E402
@@ -579,6 +580,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="output folder (default: <trajectory folder>/render)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    try:
+        written = _render_run(args)
+    except (TorchvertexError, FileNotFoundError, IndexError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for w in written:
+        print(w)
+    return 0
+
+
+def _render_run(args: argparse.Namespace) -> list[Path]:
     h5 = find_trajectory(args.path)
     runs = list_runs(h5) if args.run is None else [args.run]
     out = Path(args.out) if args.out else h5.parent / "render"
@@ -601,9 +613,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 written.append(render_movie(tr, out / f"{run}_tissue{b}.{args.format}", tissue=b,
                                             view=args.movie_view, fps=args.fps, color_by=args.color_by,
                                             dpi=args.dpi, **extra))
-    for w in written:
-        print(w)
-    return 0
+    return written
 
 
 if __name__ == "__main__":
