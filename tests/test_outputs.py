@@ -378,9 +378,11 @@ def test_batch_grid_and_run_figures(tmp_path: Path) -> None:
     fig = render.plot_batch(tissue, pat, view="top", ncols=2, panel_size=(3, 3))
     assert len([a for a in fig.axes if a.get_label() != "<colorbar>"]) == 3
     render.save_figure(fig, tmp_path / "grid.png", dpi=50)
-    written = render.write_run_figures(tmp_path / "run", tissue, pat)
+    written = render.write_run_figures(tmp_path / "run", tissue, pat, indices=[0, 2], dpi=40)
     assert [p.name for p in written] == ["final_3d.png", "final_top.png", "final_side.png"]
-    assert all(p.stat().st_size > 5_000 for p in written)
+    assert all(p.stat().st_size > 2_000 for p in written)
+    with pytest.raises(ValueError, match="needs the run's trajectory_path"):
+        render.write_run_figures(tmp_path / "run", tissue, pat, indices=[0], movie=True)
     with pytest.raises(ValueError, match="unknown color_by 'colour'"):
         render.plot_top_view(tissue, 0, pat, color_by="colour")
 
