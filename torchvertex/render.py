@@ -527,6 +527,8 @@ def write_run_figures(
     Returns:
         the paths written.
     """
+    if movie and trajectory_path is None:
+        raise ValueError("a movie needs the run's trajectory_path (record one with TrajectoryWriter)")
     run_dir = Path(run_dir)
     idx = list(range(min(4, tissue.batch_size))) if indices is None else list(indices)
     out = []
@@ -535,8 +537,6 @@ def write_run_figures(
                          panel_size=(5.0, 4.0) if view != "side" else (9.0, 3.0))
         out.append(save_figure(fig, run_dir / f"final_{view}.png", dpi))
     if movie:
-        if trajectory_path is None:
-            raise ValueError("a movie needs the run's trajectory_path (record one with TrajectoryWriter)")
         out.append(render_movie(trajectory_path, run_dir / f"movie.{movie_format}", tissue=movie_tissue,
                                 source=source, dpi=dpi))
     return out
