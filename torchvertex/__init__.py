@@ -9,10 +9,23 @@ from .boundary import confine_to_plane, constrain, equilibrium_side, hexagon_cel
 from .dynamics import DynamicsConfig, FireConfig, SimResult, relax, simulate, step
 from .energy import energy, energy_and_forces, energy_terms, forces
 from .errors import ConfigError, FileFormatError, MeshError, ParameterError, TorchvertexError
+from .export import export_trajectory, read_mesh, write_vtu
 from .geometry import Geometry, cell_centroids, edge_lengths, edge_midpoints, geometry, max_height, tissue_geometry
 from .params import Params
 from .patterning import MidlineProfile, Pattern, Ramp, uniform_pattern
 from .tissue import STATUS_NAMES, Tissue, hex_sheet
+from .trajectory import Trajectory, TrajectoryWriter, read_tissue, write_tissue
+
+_RENDER = ("plot_tissue_3d", "plot_top_view", "plot_side_section", "plot_batch", "render_movie", "write_run_figures")
+
+
+def __getattr__(name: str) -> object:
+    """Rendering functions load matplotlib only when first used."""
+    if name in _RENDER:
+        from . import render
+
+        return getattr(render, name)
+    raise AttributeError(f"module 'torchvertex' has no attribute {name!r}")
 
 __version__ = "0.1.0"
 
@@ -22,4 +35,6 @@ __all__ = [
     "cell_centroids", "confine_to_plane", "constrain", "edge_lengths", "edge_midpoints", "energy",
     "energy_and_forces", "energy_terms", "equilibrium_side", "forces", "geometry", "hex_sheet",
     "hexagon_cell_energy", "max_height", "relax", "simulate", "step", "tissue_geometry", "uniform_pattern",
+    "Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue", "export_trajectory", "read_mesh", "write_vtu",
+    *_RENDER,
 ]

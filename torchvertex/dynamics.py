@@ -52,11 +52,16 @@ INTEGRATORS = ("euler", "heun")
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """Settings of :func:`simulate` (times in units of 1/η·energy/length²)."""
+    """Settings of :func:`simulate` (times in units of 1/η·energy/length²).
+
+    ``dt0`` is the first step of the heun integrator; ``None`` keeps each tissue's own
+    ``dt`` (constructors start at 1e-3), so a run resumed from a saved state continues
+    exactly. ``compile``/``chunk_size`` are passed to :func:`~torchvertex.energy_and_forces`.
+    """
 
     integrator: str = "euler"
     mobility: float = 1.0
-    dt0: float = 1e-3
+    dt0: float | None = None
     dt_min: float = 1e-7
     dt_max: float = 1e-2
     max_step: float = 0.01
@@ -74,7 +79,9 @@ class DynamicsConfig:
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
-        for name in ("mobility", "dt0", "dt_min", "dt_max", "max_step", "stability", "atol", "t_max", "force_tol"):
+        if self.dt0 is not None and not self.dt0 > 0:
+            raise ConfigError(f"dynamics.dt0 must be positive or None, got {self.dt0}")
+        for name in ("mobility", "dt_min", "dt_max", "max_step", "stability", "atol", "t_max", "force_tol"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"dynamics.{name} must be positive, got {getattr(self, name)}")
         if self.dt_min > self.dt_max:
@@ -223,7 +230,8 @@ def simulate(
         ``tissue, step, t, dt, energy, force_norm, height, n_t1``.
     """
     t_start = time.perf_counter()
-    tissue = tissue.replace(dt=torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt))
+    if cfg.dt0 is not None:
+        tissue = tissue.replace(dt=torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt))
     records: list[tuple[int, torch.Tensor]] = []
     bar = None
     if progress:
