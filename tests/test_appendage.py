@@ -1,0 +1,191 @@
+"""Appendage study (DESIGN.md §6.4): layout, ensemble features, reproducibility.
+
+The default tests run the study's own sheet (13 × 10 cells) with 3 replicas over a short
+time (the first intercalation happens at t ≈ 0.6); the full 12-replica ensemble, with the
+out-of-plane growth of the appendage, is marked slow (``pytest -m slow``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from torchvertex import stats
+from torchvertex.errors import ConfigError
+from torchvertex.geometry import edge_midpoints
+from torchvertex.studies import appendage as ap
+
+torch.set_num_threads(1)
+
+SHORT = ap.Config(replicas=3, t_max=3.0)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("appendage_a")
+    return ap.run(SHORT, out_dir=out), out
+
+
+@pytest.fixture(scope="module")
+def short_again(tmp_path_factory):
+    out = tmp_path_factory.mktemp("appendage_b")
+    return ap.run(SHORT, out_dir=out), out
+
+
+@pytest.fixture(scope="module")
+def other_seeds():
+    return ap.run(ap.Config(replicas=3, t_max=3.0, seed=100))
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# ------------------------------------------------------------------ layout
+def test_config_rejects_bad_layouts():
+    with pytest.raises(ConfigError, match="odd"):
+        ap.Config(nx=11)
+    with pytest.raises(ConfigError, match="n_appendage"):
+        ap.Config(n_appendage=4)
+    with pytest.raises(ConfigError, match="appendage_row"):
+        ap.Config(appendage_row=8)
+    with pytest.raises(ConfigError, match="crush_fraction"):
+        ap.Config(crush_fraction=1.5)
+
+
+def test_layout_and_cable_profile():
+    cfg = ap.Config(replicas=2)
+    tissue, pat = ap.build(cfg)
+    types = tissue.cell_type[0]
+    assert int((types == ap.APPENDAGE).sum()) == 5 and int((types == ap.FLOOR).sum()) == 7
+    n_cable, off = ap.contacts(tissue)
+    assert off.tolist() == [0, 0]  # every appendage cell touches the floor
+    params = pat.resolve(tissue)
+    t0, t1, boundary = pat.edge_types(tissue)
+    pair = torch.sort(torch.stack([t0, t1], -1), -1).values
+    cable = (pair[..., 0] == ap.FLOOR) & (pair[..., 1] == ap.APPENDAGE) & ~boundary
+    sig = params.sigma[0][cable[0]]
+    assert int(cable[0].sum()) == int(n_cable[0]) == 9
+    # the tension peaks (1.4 + 2) on the one cable edge that crosses the midline, whose
+    # midpoint lies straight above the appendage centre
+    assert float(sig.max()) == pytest.approx(3.4)
+    mid = edge_midpoints(tissue)[0][cable[0]]
+    top = int(sig.argmax())
+    centre = pat.profiles[0].centre[0]
+    assert float(mid[top, 0]) == pytest.approx(float(centre[0]), abs=1e-9)
+    assert float(mid[top, 1]) > float(centre[1])
+    assert (torch.sort(sig).values[:-1] < 1.41).all()
+    ring = (pair[..., 1] != ap.SURROUNDING) & (pair[..., 0] == ap.SURROUNDING) & ~boundary
+    assert torch.allclose(params.sigma[0][ring[0]], torch.tensor(1.4, dtype=torch.float64))
+    soft = (pair[..., 1] == ap.SURROUNDING) & ~boundary
+    assert torch.allclose(params.sigma[0][soft[0]], torch.tensor(0.1, dtype=torch.float64))
+    # the initial z-noise is the replica's own: different seeds, different noise
+    assert not torch.equal(tissue.x[0, :, 2], tissue.x[1, :, 2])
+    assert float(tissue.x[..., 2].abs().max()) <= cfg.z_noise
+
+
+# ----------------------------------------------------------------- ensemble
+def test_every_replica_intercalates(short_run):
+    res, _ = short_run
+    results, events = res["results"], res["events"]
+    assert len(results) == SHORT.replicas
+    assert (results["n_t1"] >= 1).all()
+    t1 = events[events["kind"] == "t1"]
+    assert sorted(t1["tissue"].unique()) == list(range(SHORT.replicas))
+    # the first T1 removes the central appendage cell from the floor
+    assert (results["appendage_off_floor"] >= 1).all()
+    assert results["first_t1"].between(0.0, SHORT.t_max).all()
+
+
+def test_profiles_differ_but_share_main_features(short_run):
+    res, _ = short_run
+    ts, results = res["timeseries"], res["results"]
+    profiles = [sub["energy"].to_numpy() for _, sub in ts.groupby("tissue")]
+    for i in range(len(profiles)):
+        for j in range(i + 1, len(profiles)):
+            n = min(len(profiles[i]), len(profiles[j]))
+            assert not np.array_equal(profiles[i][:n], profiles[j][:n])
+    change = (results["energy"] - results["energy_start"]).to_numpy()
+    assert (change < 0).all()
+    spread = results["energy"].max() - results["energy"].min()
+    assert spread < 0.05 * abs(change.mean())
+    # the kink: the energy drops faster around the first T1 than after it
+    for b, sub in ts.groupby("tissue"):
+        t_first = float(results.loc[b, "first_t1"])
+        e = np.interp([t_first - 0.2, t_first + 0.2, t_first + 1.2], sub["t"], sub["energy"])
+        assert (e[0] - e[1]) > (e[1] - e[2]) > 0
+
+
+def test_appendage_moves_out_of_plane(short_run):
+    res, _ = short_run
+    assert (res["results"]["appendage_height"] > 0).all()
+    start = ap.build(SHORT)[0]
+    app = (res["tissue"].cell_type == ap.APPENDAGE).unsqueeze(-1) & res["tissue"].loop_mask
+    loops = res["tissue"].loops
+    dz = (res["tissue"].x[..., 2] - start.x[..., 2]).gather(1, loops.flatten(1)).view_as(loops)
+    assert ((dz.abs() * app).flatten(1).amax(1) > 0).all()
+
+
+def test_outputs_written(short_run):
+    res, out = short_run
+    for name in ("results.parquet", "timeseries.parquet", "events.parquet", "appendage_height.parquet",
+                 "energy_profiles.png", "final_3d.png", "appendage_config.json", "stats/outcomes.csv"):
+        assert (out / name).exists(), name
+    assert list(res["results"].columns) == ap.RESULT_COLUMNS
+    assert res["results"]["seed"].tolist() == SHORT.seeds
+    assert set(res["stats"]) >= {"outcomes", "t1_counts", "attempts", "first_t1"}
+
+
+# ---------------------------------------------------------- reproducibility
+def test_same_seed_twice_is_bit_identical(short_run, short_again):
+    (a, out_a), (b, out_b) = short_run, short_again
+    pd.testing.assert_frame_equal(a["results"], b["results"], check_exact=True)
+    assert _digest(out_a / "results.parquet") == _digest(out_b / "results.parquet")
+    pd.testing.assert_frame_equal(pd.read_parquet(out_a / "results.parquet"),
+                                  pd.read_parquet(out_b / "results.parquet"), check_exact=True)
+    pd.testing.assert_frame_equal(a["timeseries"], b["timeseries"], check_exact=True)
+    pd.testing.assert_frame_equal(a["events"], b["events"], check_exact=True)
+    assert torch.equal(a["tissue"].x, b["tissue"].x)
+
+
+def test_other_seeds_differ_but_are_compatible(short_run, other_seeds):
+    a, b = short_run[0]["results"], other_seeds["results"]
+    assert b["seed"].tolist() == [100, 101, 102]
+    assert not np.array_equal(a["energy"].to_numpy(), b["energy"].to_numpy())
+    assert not np.array_equal(a["first_t1"].to_numpy(), b["first_t1"].to_numpy())
+    # compatible: final energies and first-T1 times agree within a few standard errors
+    for col in ("energy", "first_t1"):
+        x, y = a[col].to_numpy(), b[col].to_numpy()
+        se = math.sqrt(x.var(ddof=1) / x.size + y.var(ddof=1) / y.size)
+        assert abs(x.mean() - y.mean()) <= 4 * se + 1e-9 * abs(x.mean())
+    fa = stats.outcome_fractions(a, by=(), outcomes=["max_time", "collapsed"])
+    fb = stats.outcome_fractions(b, by=(), outcomes=["max_time", "collapsed"])
+    lo_a, hi_a, lo_b, hi_b = (f[c].to_numpy() for f in (fa, fb) for c in ("lower", "upper"))
+    assert ((lo_a <= hi_b) & (lo_b <= hi_a)).all()
+
+
+# ------------------------------------------------------------ full ensemble
+@pytest.mark.slow
+def test_full_ensemble(tmp_path):
+    t0 = time.perf_counter()
+    res = ap.run(ap.Config(), out_dir=tmp_path)
+    wall = time.perf_counter() - t0
+    results = res["results"]
+    print(f"\nappendage ensemble: {len(results)} replicas, {res['steps']} steps, {wall:.1f} s wall")
+    print(results[["replica", "seed", "outcome", "t_end", "n_t1", "n_attempts", "appendage_height"]].to_string())
+    assert wall < 600
+    assert len(results) == 12 and (results["n_t1"] >= 1).all()
+    change = (results["energy"] - results["energy_start"]).to_numpy()
+    assert (results["energy"].max() - results["energy"].min()) < 0.1 * abs(change.mean())
+    assert (results["appendage_height"] > 0).all()
+    # out of plane: after the initial z-noise has relaxed, the appendage rises again
+    h = res["appendage_height"]
+    rise = h.groupby("tissue")["appendage_height"].agg(lambda s: s.iloc[-1] / s.min())
+    assert (rise > 1.0).mean() >= 0.5
+    assert (results["appendage_height"] > SHORT.z_noise).sum() >= 3

@@ -1,0 +1,473 @@
+"""Appendage (DESIGN.md §6.4): a row of stiff cells on a row of floor cells, pulled by a
+midline cable, with stochastic T1 resolution; an ensemble of replicas in one batch.
+
+The paper's figure is not available; :class:`Config` states our reading of its legend. In
+short: a flat sheet of soft *surrounding* cells holds a horizontal row of *appendage*
+cells lying along (just below) a longer row of *floor* cells. The edges between appendage
+and floor cells are the cable, whose tension ``T(φ) = 1.4 + 2 exp(−φ²/200)`` peaks where
+the cable crosses the vertical line through the appendage's centre and is re-evaluated
+every step from the current positions (an active parameter, see
+:mod:`torchvertex.patterning`). The central cable edge shrinks, the appendage cell under it
+intercalates away from the floor (a T1; the energy shows a kink), its neighbours close
+over it and their cable edges move towards the midline, where they gain tension. Each
+replica differs only in its seed: the seed draws the initial z-noise of the free vertices
+and the stochastic resolution of stubborn junctions (:class:`~torchvertex.topology.
+StochasticResolution`), so the replicas share their main features and differ in detail.
+
+Outputs (:func:`run`): a per-replica results table, the time series, the T1 event log, the
+ensemble statistics of :mod:`torchvertex.stats`, a figure of the energy profiles with the
+intercalation times marked and a rendering of the final 3D configurations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+
+from .. import stats
+from ..dynamics import DynamicsConfig, SimResult, simulate
+from ..energy import energy
+from ..errors import ConfigError
+from ..geometry import max_height, tissue_geometry
+from ..params import Params
+from ..patterning import Pattern
+from ..tissue import COLLAPSED, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue, hex_sheet
+from ..topology import StochasticResolution, T1Pass
+
+TYPES = ("surrounding", "floor", "appendage")
+SURROUNDING, FLOOR, APPENDAGE = 0, 1, 2
+
+RESULT_COLUMNS = ["tissue", "replica", "seed", "z_noise", "cable_amp", "outcome", "reason", "t_end", "energy",
+                  "energy_start", "height", "appendage_height", "n_t1", "n_attempts", "first_t1",
+                  "appendage_floor_edges", "appendage_off_floor"]
+
+
+@dataclass(frozen=True)
+class Config:
+    """Settings of the appendage study, with our reading of DESIGN.md §6.4.
+
+    Sheet: ``nx × ny`` flat-top regular hexagons (hex_sheet: columns of cells, odd columns
+    half a cell up) at the reference equilibrium side ℓ0, outer boundary fixed. Column
+    ``i`` and row ``j`` count from the sheet's lower-left cell; ``c0 = nx // 2`` is the
+    central column (it must be even, so that the central appendage cell's top edge is a
+    horizontal cable edge whose midpoint lies on the midline). The *appendage* cells are
+    the ``n_appendage`` cells of row ``appendage_row`` in the columns centred on ``c0``;
+    the *floor* cells are the ``n_floor`` cells of row ``appendage_row + 1`` in the
+    columns centred on ``c0``, so the floor row lies along the upper side of the appendage
+    row and overhangs it by ``(n_floor − n_appendage) / 2`` cells at each end. Every
+    other cell is *surrounding*.
+
+    Mechanics (c = 0 everywhere):
+
+    * appendage cells ``a = 1, b = 0.1`` (A0 = 3√3/2 for every type), σ = 1 between two
+      appendage cells;
+    * floor cells: not given by the legend; we give them the appendage's mechanics,
+      ``a = 1, b = 0.1``, σ = 1 between two floor cells;
+    * surrounding cells ``a = 0.1, b = 0.01``, σ = 0.1 between two surrounding cells and
+      on the outer boundary. That is the reference scaled by 0.1, so its equilibrium side is
+      ℓ0 and the fixed boundary is at equilibrium size;
+    * floor–surrounding edges σ = 1.4; appendage–surrounding edges: not given; we take
+      the same 1.4, so the stiff region (appendage ∪ floor) is ringed by σ = 1.4;
+    * appendage–floor edges: the cable, ``T(φ) = cable_base + cable_amp exp(−φ²/cable_width)``
+      with φ in degrees between the +y axis through the appendage centre (the centroid of
+      the appendage cells at t = 0, fixed) and the line from that centre to the edge's
+      midpoint. A T1 that turns a cable edge into an appendage–appendage edge drops its
+      tension to 1: the appendage cell has left the floor.
+
+    Out-of-plane seed: the free vertices start with a uniform z-noise in
+    ``[−z_noise, z_noise]`` drawn from each replica's own seed (the first draw of its
+    counter-based stream). Replica ``k`` has seed ``seed + k``.
+
+    Topology: policy ``"stochastic"`` with the default threshold ``2 σ η Δt``; a junction
+    that is short again within ``stubborn_steps`` steps of its last change is resolved with
+    a flip probability ``flip_probability``, a random rotation of the new edge by up to
+    ``max_angle`` degrees and a random length up to ``(1 + length_spread)`` × 2.2 × the old
+    length (:class:`~torchvertex.topology.StochasticResolution`). ``max_events`` caps the
+    candidate T1s per tissue and step (further short edges wait a step).
+
+    Crushing: the cable converges on the midline and squeezes the floor cell there (after
+    the central appendage cell has left the floor, that floor cell has two cable edges
+    meeting at the midline). Its apical area then shrinks towards zero, the model's picture
+    of a floor cell slipping beneath the appendage. The vertex model has no cell extrusion
+    (T2), so a tissue stops with outcome ``collapsed`` once any cell's area falls below
+    ``crush_fraction · A0`` (checked after every ``crush_every`` topology passes), before
+    the integrator would fail on a degenerate cell.
+
+    Dynamics: displacement-limited explicit Euler (no vertex moves more than ``max_step``
+    per step, ``dt ≤ dt_max``) up to ``t_max``, or until the largest force is below
+    ``force_tol``.
+    """
+
+    nx: int = 13
+    ny: int = 10
+    n_appendage: int = 5
+    n_floor: int = 7
+    appendage_row: int = 4
+    replicas: int = 12
+    seed: int = 0
+    z_noise: float = 0.02
+    appendage_a: float = 1.0
+    appendage_b: float = 0.1
+    appendage_sigma: float = 1.0
+    floor_a: float = 1.0
+    floor_b: float = 0.1
+    floor_sigma: float = 1.0
+    surrounding_a: float = 0.1
+    surrounding_b: float = 0.01
+    surrounding_sigma: float = 0.1
+    floor_surrounding_sigma: float = 1.4
+    appendage_surrounding_sigma: float = 1.4
+    cable_base: float = 1.4
+    cable_amp: float = 2.0
+    cable_width: float = 200.0
+    stubborn_steps: float = 20.0
+    flip_probability: float = 0.5
+    max_angle: float = 30.0
+    length_spread: float = 1.0
+    max_events: int = 16
+    crush_fraction: float = 0.02
+    crush_every: int = 5
+    t_max: float = 60.0
+    dt_max: float = 0.01
+    max_step: float = 0.01
+    force_tol: float = 1e-5
+    record_every: int = 20
+    dtype: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.nx < 5 or self.ny < 4:
+            raise ConfigError(f"appendage.nx, ny must be at least 5 x 4, got {self.nx} x {self.ny}")
+        if (self.nx // 2) % 2:
+            raise ConfigError(f"appendage.nx = {self.nx} puts the central column nx // 2 = {self.nx // 2} in an "
+                              "odd (shifted) column; choose nx with nx // 2 even (e.g. 9, 13, 17)")
+        for name in ("n_appendage", "n_floor"):
+            n = getattr(self, name)
+            if n < 1 or n % 2 == 0:
+                raise ConfigError(f"appendage.{name} must be a positive odd number (centred rows), got {n}")
+        if self.n_floor > self.nx - 2 or self.n_appendage > self.n_floor:
+            raise ConfigError(f"need n_appendage ({self.n_appendage}) <= n_floor ({self.n_floor}) <= nx - 2 "
+                              f"({self.nx - 2})")
+        if not 1 <= self.appendage_row <= self.ny - 3:
+            raise ConfigError(f"appendage.appendage_row must lie in 1..{self.ny - 3} (floor row above it and "
+                              f"surrounding cells around both), got {self.appendage_row}")
+        if self.replicas < 1:
+            raise ConfigError(f"appendage.replicas must be >= 1, got {self.replicas}")
+        for name in ("t_max", "dt_max", "max_step", "force_tol", "cable_width"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"appendage.{name} must be positive, got {getattr(self, name)}")
+        if self.z_noise < 0:
+            raise ConfigError(f"appendage.z_noise must be >= 0, got {self.z_noise}")
+        if self.dtype not in ("float32", "float64"):
+            raise ConfigError(f"appendage.dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        for name in ("record_every", "max_events", "crush_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"appendage.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.crush_fraction < 1:
+            raise ConfigError(f"appendage.crush_fraction must lie in [0, 1), got {self.crush_fraction}")
+
+    @property
+    def seeds(self) -> list[int]:
+        """Seed of each replica."""
+        return [self.seed + k for k in range(self.replicas)]
+
+
+# ----------------------------------------------------------------- building
+def cell_types(config: Config) -> np.ndarray:
+    """``(nx · ny,)`` type of each cell of the sheet (indices into :data:`TYPES`).
+
+    Cell ``c`` of :func:`~torchvertex.hex_sheet` sits in column ``c // ny`` and row
+    ``c % ny``.
+    """
+    col, row = np.divmod(np.arange(config.nx * config.ny), config.ny)
+    c0 = config.nx // 2
+    types = np.full(col.shape, SURROUNDING, dtype=np.int64)
+    types[(row == config.appendage_row + 1) & (np.abs(col - c0) <= config.n_floor // 2)] = FLOOR
+    types[(row == config.appendage_row) & (np.abs(col - c0) <= config.n_appendage // 2)] = APPENDAGE
+    return types
+
+
+def build(config: Config) -> tuple[Tissue, Pattern]:
+    """The batch of ``config.replicas`` sheets (one seed each, z-noise drawn) and its pattern."""
+    dtype = getattr(torch, config.dtype)
+    tissue = hex_sheet(config.nx, config.ny, z_noise=config.z_noise, batch_size=config.replicas, seed=config.seeds,
+                       type_names=TYPES, dtype=dtype)
+    types = torch.as_tensor(cell_types(config)).expand(config.replicas, -1).clone()
+    tissue = tissue.replace(cell_type=types)
+    s, f, a = TYPES
+    pat = Pattern.build(
+        TYPES,
+        cells={s: {"a": config.surrounding_a, "b": config.surrounding_b},
+               f: {"a": config.floor_a, "b": config.floor_b},
+               a: {"a": config.appendage_a, "b": config.appendage_b}},
+        tension={(s, s): config.surrounding_sigma, (f, f): config.floor_sigma, (a, a): config.appendage_sigma,
+                 (f, s): config.floor_surrounding_sigma, (a, s): config.appendage_surrounding_sigma,
+                 (a, f): config.cable_base},
+        profiles=[{"pair": (a, f), "base": config.cable_base, "amp": config.cable_amp,
+                   "width": config.cable_width}],
+        dtype=dtype,
+    )
+    pat = pat.expand(config.replicas).with_centre_from(tissue, a)
+    return tissue, pat
+
+
+def t1_pass(config: Config) -> T1Pass:
+    """The stochastic T1 pass of the study."""
+    return T1Pass("stochastic", stochastic=StochasticResolution(
+        window_steps=config.stubborn_steps, flip_probability=config.flip_probability,
+        max_angle=config.max_angle, length_spread=config.length_spread), max_events=config.max_events)
+
+
+class CrushedCellStop:
+    """Topology hook: the T1 pass, then ``COLLAPSED`` for running tissues with a crushed cell.
+
+    A cell is crushed when its area is below ``fraction · A0``; the test runs every
+    ``every`` calls (tensor ops only, no host sync). ``events()`` is the T1 pass's log.
+    """
+
+    def __init__(self, t1: T1Pass, fraction: float, every: int) -> None:
+        self.t1, self.fraction, self.every = t1, fraction, every
+        self._calls = 0
+
+    def __call__(self, tissue: Tissue, params: Params) -> Tissue:
+        tissue = self.t1(tissue, params)
+        self._calls += 1
+        if self.fraction > 0 and self._calls % self.every == 0:
+            area = tissue_geometry(tissue).area
+            crushed = (area < self.fraction * params.A0).any(1) & (tissue.status == RUNNING)
+            tissue = tissue.replace(status=torch.where(crushed, COLLAPSED, tissue.status))
+        return tissue
+
+    def events(self) -> pd.DataFrame:
+        """The T1 event log (:meth:`~torchvertex.topology.T1Pass.events`)."""
+        return self.t1.events()
+
+
+def topology_pass(config: Config) -> CrushedCellStop:
+    """The study's topology hook: stochastic T1s and the crushed-cell stop."""
+    return CrushedCellStop(t1_pass(config), config.crush_fraction, config.crush_every)
+
+
+def dynamics(config: Config) -> DynamicsConfig:
+    """The integrator settings of the study."""
+    return DynamicsConfig(integrator="euler", dt0=config.dt_max, dt_max=config.dt_max, max_step=config.max_step,
+                          t_max=config.t_max, force_tol=config.force_tol, record_every=config.record_every,
+                          check_every=config.record_every)
+
+
+# ------------------------------------------------------------------ measures
+def appendage_height(tissue: Tissue) -> torch.Tensor:
+    """``[B]`` largest |z| of an appendage-cell vertex above the plane of the fixed boundary."""
+    fixed = (~tissue.free[..., 2]).to(tissue.dtype)
+    z_ref = (tissue.x[..., 2] * fixed).sum(1) / fixed.sum(1).clamp_min(1)
+    z = tissue.x[..., 2].gather(1, tissue.loops.flatten(1)).view_as(tissue.loops) - z_ref.view(-1, 1, 1)
+    on = (tissue.cell_type == APPENDAGE).unsqueeze(-1) & tissue.loop_mask
+    return (z.abs() * on).flatten(1).amax(1)
+
+
+def contacts(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[B]`` number of live appendage–floor edges and of appendage cells with no floor contact."""
+    faces = tissue.edge_faces.long()
+    t = tissue.cell_type.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
+    inner = (faces >= 0).all(-1) & tissue.edge_alive
+    pair = torch.sort(t, -1).values
+    cable = inner & (pair[..., 0] == FLOOR) & (pair[..., 1] == APPENDAGE)
+    touch = torch.zeros(tissue.batch_size, tissue.n_cells + 1, dtype=torch.long, device=tissue.device)
+    app_side = torch.where(t == APPENDAGE, faces, tissue.n_cells)
+    touch.scatter_add_(1, torch.where(cable.unsqueeze(-1), app_side, tissue.n_cells).flatten(1),
+                       torch.ones_like(faces).flatten(1))
+    touch = touch[:, :-1]
+    off = ((tissue.cell_type == APPENDAGE) & (touch == 0)).sum(1)
+    return cable.sum(1), off
+
+
+# ---------------------------------------------------------------------- run
+def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.DataFrame,
+                  e_start: torch.Tensor) -> pd.DataFrame:
+    """One row per replica (columns :data:`RESULT_COLUMNS`), deterministic given the seeds."""
+    end = sim.tissue
+    ts = sim.timeseries
+    last = ts.groupby("tissue").tail(1).set_index("tissue")
+    t1 = events[events["kind"] == "t1"] if len(events) else events
+    first = t1.groupby("tissue")["time"].min() if len(t1) else pd.Series(dtype=float)
+    attempts = events.groupby("tissue").size() if len(events) else pd.Series(dtype=int)
+    n_cable, off = contacts(end)
+    B = end.batch_size
+    return pd.DataFrame({
+        "tissue": np.arange(B),
+        "replica": np.arange(B),
+        "seed": start.seed.cpu().numpy().astype(np.int64),
+        "z_noise": config.z_noise,
+        "cable_amp": config.cable_amp,
+        "outcome": [STATUS_NAMES[int(s)] for s in end.status.cpu()],
+        "reason": [REASON_NAMES[int(r)] for r in end.reason.cpu()],
+        "t_end": end.t.detach().cpu().double().numpy(),
+        "energy": last["energy"].reindex(range(B)).to_numpy(dtype=float),
+        "energy_start": e_start.detach().cpu().double().numpy(),
+        "height": max_height(end).detach().cpu().double().numpy(),
+        "appendage_height": appendage_height(end).detach().cpu().double().numpy(),
+        "n_t1": end.n_t1.cpu().numpy().astype(np.int64),
+        "n_attempts": attempts.reindex(range(B)).fillna(0).to_numpy(dtype=np.int64),
+        "first_t1": first.reindex(range(B)).to_numpy(dtype=float),
+        "appendage_floor_edges": n_cable.cpu().numpy().astype(np.int64),
+        "appendage_off_floor": off.cpu().numpy().astype(np.int64),
+    })[RESULT_COLUMNS]
+
+
+def run(config: Config = Config(), out_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
+    """Run the ensemble in one batch; write its tables and figures into ``out_dir``.
+
+    Returns ``{"results", "timeseries", "events", "appendage_height", "stats", "figures",
+    "tissue", "pattern", "steps", "wall_time"}``. ``results`` has one row per replica
+    (:data:`RESULT_COLUMNS`); ``timeseries`` the columns of :func:`~torchvertex.simulate`
+    plus ``energy_change`` (E − E(0)); ``appendage_height`` is ``tissue, step, t,
+    appendage_height`` sampled every ``record_every`` steps; ``stats`` the tables of
+    :func:`torchvertex.stats.ensemble_report` (on the T1 events); ``figures`` the
+    ``energy_profiles``, ``final_3d`` (close-up of the most raised replica) and
+    ``final_3d_all`` (every replica) figures. Files in ``out_dir``: ``results.parquet``,
+    ``timeseries.parquet``, ``events.parquet``, ``appendage_height.parquet``,
+    ``appendage_config.json``, ``stats/`` and ``<figure>.png``. ``wall_time`` (seconds) is
+    kept out of the results table so that the table is reproducible bit for bit.
+    """
+    t0 = time.perf_counter()
+    tissue, pat = build(config)
+    topo = topology_pass(config)
+    e_start = energy(tissue, pat.resolve(tissue))
+    heights: list[tuple[int, np.ndarray, np.ndarray]] = []
+
+    def on_check(t: Tissue, step: int) -> None:
+        heights.append((step, t.t.detach().cpu().double().numpy(),
+                        appendage_height(t).detach().cpu().double().numpy()))
+
+    sim = simulate(tissue, pat, dynamics(config), topology=topo, on_check=on_check, progress=progress)
+    events = topo.events()
+    ts = sim.timeseries.copy()
+    ts["energy_change"] = ts["energy"] - ts["tissue"].map(dict(enumerate(e_start.cpu().double().numpy())))
+    results = results_table(config, tissue, sim, events, e_start)
+    hz = pd.DataFrame([(b, s, tt[b], h[b]) for s, tt, h in heights for b in range(len(h))],
+                      columns=["tissue", "step", "t", "appendage_height"]).drop_duplicates(["tissue", "t"])
+    t1_events = events[events["kind"] == "t1"] if len(events) else events
+    report = stats.ensemble_report(results, t1_events, ts, by=(), rng=config.seed)
+    tables = {k: v for k, v in report.items() if isinstance(v, pd.DataFrame)}
+    top = int(results["appendage_height"].to_numpy().argmax())
+    figures = {"energy_profiles": plot_energy_profiles(ts, events),
+               "final_3d": plot_close_up(sim.tissue, pat, top), "final_3d_all": plot_final(sim.tissue, pat)}
+    wall = time.perf_counter() - t0
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "appendage_config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+        results.to_parquet(out / "results.parquet", index=False)
+        ts.to_parquet(out / "timeseries.parquet", index=False)
+        events.to_parquet(out / "events.parquet", index=False)
+        hz.to_parquet(out / "appendage_height.parquet", index=False)
+        stats.write_outputs(report, out / "stats")
+        for name, fig in figures.items():
+            fig.savefig(out / f"{name}.png", dpi=120)
+    return {"results": results, "timeseries": ts, "events": events, "appendage_height": hz, "stats": tables,
+            "figures": figures, "tissue": sim.tissue, "pattern": pat, "steps": sim.steps, "wall_time": wall}
+
+
+# ------------------------------------------------------------------ figures
+def plot_energy_profiles(timeseries: pd.DataFrame, events: pd.DataFrame) -> Figure:
+    """``E(t) − E(0)`` of every replica overlaid, T1 times marked (dots) and stochastic
+    attempts that kept the neighbours marked (crosses); below, the number of T1s."""
+    fig = Figure(figsize=(8, 6.5), layout="constrained")
+    ax, ax2 = fig.subplots(2, 1, sharex=True, height_ratios=(3, 1))
+    n = timeseries["tissue"].nunique()
+    cmap = colormaps["tab20" if n > 10 else "tab10"].resampled(max(n, 1))
+    for k, (b, sub) in enumerate(timeseries.groupby("tissue", sort=True)):
+        colour = cmap(k)
+        t = np.concatenate([[0.0], sub["t"].to_numpy(dtype=float)])
+        e = np.concatenate([[0.0], sub["energy_change"].to_numpy(dtype=float)])
+        ax.plot(t, e, color=colour, lw=1.0, label=f"replica {b}")
+        ax2.step(t, np.concatenate([[0.0], sub["n_t1"].to_numpy(dtype=float)]), where="post", color=colour, lw=1.0)
+        ev = events[events["tissue"] == b] if len(events) else events
+        for kind, marker in (("t1", "o"), ("kept", "x")):
+            times = ev.loc[ev["kind"] == kind, "time"].to_numpy(dtype=float) if len(ev) else np.zeros(0)
+            if times.size:
+                ax.plot(times, np.interp(times, t, e), marker, color=colour, ms=4,
+                        mfc="none" if kind == "kept" else colour)
+    ax.set_ylabel("E(t) − E(0)")
+    ax.set_title("appendage replicas: energy (o: T1, x: stochastic attempt that kept the neighbours)",
+                 fontsize="medium")
+    ax.legend(fontsize="x-small", ncol=3)
+    ax2.set_xlabel("time")
+    ax2.set_ylabel("T1s")
+    return fig
+
+
+def _region(tissue: Tissue, b: int, margin: float = 1.5) -> np.ndarray:
+    """``(2, 3)`` box around the floor and appendage cells of tissue ``b``."""
+    x = tissue.x[b].detach().cpu().double().numpy()
+    sel = ((tissue.cell_type[b] != SURROUNDING).unsqueeze(-1) & tissue.loop_mask[b]).cpu().numpy()
+    pts = x[tissue.loops[b].cpu().numpy()[sel]]
+    lo, hi = pts.min(0), pts.max(0)
+    lo[:2] -= margin
+    hi[:2] += margin
+    return np.stack([lo, hi])
+
+
+def plot_close_up(tissue: Tissue, pat: Pattern, b: int = 0, z_scale: float = 6.0) -> Figure:
+    """Tissue ``b`` at the end: a 3D close-up of the patterned region (z exaggerated
+    ``z_scale`` times, edges coloured by tension) and its top view
+    (:mod:`torchvertex.render`)."""
+    from ..render import plot_tissue_3d, plot_top_view
+
+    fig = Figure(figsize=(12, 5), layout="constrained")
+    lim = _region(tissue, b)
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    plot_tissue_3d(tissue, b, pat, ax=ax3, limits=lim, z_scale=z_scale, elev=25, azim=-70, colorbar=False)
+    ax3.set_title(f"replica {b}, final 3D shape (z × {z_scale:g})", fontsize="medium")
+    ax2 = fig.add_subplot(1, 2, 2)
+    plot_top_view(tissue, b, pat, ax=ax2, limits=lim)
+    ax2.set_title(f"replica {b}, top view", fontsize="medium")
+    return fig
+
+
+def plot_final(tissue: Tissue, pat: Pattern, indices: list[int] | None = None) -> Figure:
+    """The final 3D configuration of the replicas side by side (at most 12), with
+    :func:`torchvertex.render.plot_batch`."""
+    from ..render import plot_batch
+
+    idx = list(range(min(tissue.batch_size, 12))) if indices is None else indices
+    return plot_batch(tissue, pat, indices=idx, view="3d", ncols=4, z_scale=3.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m torchvertex.studies.appendage [OUT_DIR] [--replicas N] [--t-max T] [--seed S]``:
+    run the ensemble, write it to OUT_DIR and print the wall time and T1 counts."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m torchvertex.studies.appendage", description=main.__doc__)
+    parser.add_argument("out_dir", nargs="?", default="appendage_out")
+    parser.add_argument("--replicas", type=int, default=Config.replicas)
+    parser.add_argument("--t-max", type=float, default=Config.t_max)
+    parser.add_argument("--seed", type=int, default=Config.seed)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    res = run(Config(replicas=args.replicas, t_max=args.t_max, seed=args.seed), out_dir=args.out_dir)
+    cols = ["replica", "seed", "outcome", "t_end", "n_t1", "n_attempts", "first_t1", "appendage_height"]
+    print(res["results"][cols].to_string(index=False))
+    print(f"appendage ensemble: {args.replicas} replicas in one batch, {res['steps']} steps, "
+          f"{res['wall_time']:.1f} s wall ({torch.get_num_threads()} thread(s)); written to {args.out_dir}")
+    return 0
+
+
+__all__ = ["Config", "CrushedCellStop", "RESULT_COLUMNS", "TYPES", "appendage_height", "build", "cell_types",
+           "contacts", "dynamics", "plot_close_up", "plot_energy_profiles", "plot_final", "results_table", "run",
+           "t1_pass", "topology_pass"]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
