@@ -251,3 +251,52 @@ def test_grouping_on_a_gathered_sweep_key(results, events):
     assert table["events"].tolist() == [2, 1, 1, 0]
     dist = stats.attempts_distribution(ev, res, by="T", key=("job", "tissue"))
     assert set(dist["T"]) == {1.0, 2.0, 11.0}
+
+
+def test_wilson_bounds_are_exact_at_the_edges():
+    lo, hi = stats.wilson_interval(np.array([0, 12]), np.array([12, 12]))
+    assert lo[0] == 0.0 and hi[1] == 1.0
+
+
+def test_report_uses_t1_rows_for_first_times_and_all_rows_for_attempts(results, events):
+    ev = events.assign(kind=["kept", "t1", "t1", "t1", "t1", "t1", "kept"])
+    out = stats.ensemble_report(results, ev, by="T", rng=0)
+    r1 = out["first_t1"][out["first_t1"]["T"] == 1.0].iloc[0]
+    assert r1["mean"] == pytest.approx((1.5 + 0.5) / 2)  # tissue 0's first T1 is at 1.5, not the attempt at 1.0
+    assert out["attempts"]["attempts"].max() == 3
+
+
+def _write_job(path, results, events):
+    path.mkdir(parents=True)
+    results.to_parquet(path / "results.parquet", index=False)
+    events.to_parquet(path / "events.parquet", index=False)
+
+
+def test_load_tables_of_a_job_and_of_a_sweep(results, events, tmp_path):
+    _write_job(tmp_path / "job", results, events)
+    tables, key = stats.load_tables(tmp_path / "job")
+    assert key == ["tissue"] and tables["timeseries"] is None
+    pd.testing.assert_frame_equal(tables["results"], results)
+    sweep = tmp_path / "sweep"
+    _write_job(sweep / "0", results, events)
+    _write_job(sweep / "1", results.assign(T=results["T"] + 10), events.iloc[:2])
+    tables, key = stats.load_tables(sweep)
+    assert key == ["job", "tissue"]
+    assert len(tables["results"]) == 40 and sorted(tables["results"]["job"].unique()) == ["0", "1"]
+    assert len(tables["events"]) == len(events) + 2
+    with pytest.raises(FileNotFoundError):
+        stats.load_tables(tmp_path / "nothing")
+
+
+def test_command_line_report(results, events, tmp_path, capsys):
+    sweep = tmp_path / "sweep"
+    _write_job(sweep / "0", results, events)
+    _write_job(sweep / "1", results.assign(T=results["T"] + 10), events)
+    assert stats.main([str(sweep), "--by", "T", "--x", "T", "--out", str(tmp_path / "report")]) == 0
+    text = capsys.readouterr().out
+    assert "== outcomes" in text and "== first_t1" in text
+    table = pd.read_csv(tmp_path / "report" / "outcomes.csv")
+    assert sorted(table["T"].unique()) == [1.0, 2.0, 11.0, 12.0]
+    assert (tmp_path / "report" / "fig_outcomes.png").exists()
+    assert stats.main([str(tmp_path / "missing")]) == 2
+    assert "error:" in capsys.readouterr().err

@@ -32,6 +32,7 @@ no global state); ``savefig`` renders them with Agg.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -46,9 +47,12 @@ from .errors import ConfigError
 
 #: Columns of a results table that are outputs or identifiers, not parameters.
 OUTPUT_COLUMNS = frozenset({
-    "tissue", "job", "job_id", "seed", "outcome", "status", "reason", "t_end", "energy", "energy_2d",
-    "height", "n_t1", "steps", "wall_time", "force_norm", "run", "replica",
+    "tissue", "job", "job_id", "seed", "outcome", "status", "reason", "t_end", "step_end", "energy", "energy_2d",
+    "energy_start", "height", "n_t1", "steps", "wall_time", "force_norm", "run", "replica", "n_attempts",
+    "first_t1", "appendage_height", "appendage_floor_edges", "appendage_off_floor",
 })
+#: File names of a job's tables (DESIGN.md §7, the Hydra app).
+TABLE_FILES = {"results": "results.parquet", "events": "events.parquet", "timeseries": "timeseries.parquet"}
 #: Outcome names in display order (others are appended alphabetically).
 OUTCOME_ORDER = ("equilibrated", "pinched", "collapsed", "max_time", "failed", "running")
 
@@ -135,7 +139,8 @@ def wilson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float 
         denom = 1 + z**2 / n
         centre = (p + z**2 / (2 * n)) / denom
         half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
-    lo, hi = np.clip(centre - half, 0, 1), np.clip(centre + half, 0, 1)
+    lo = np.where(k == 0, 0.0, np.clip(centre - half, 0, 1))
+    hi = np.where(k == n, 1.0, np.clip(centre + half, 0, 1))
     empty = n == 0
     return np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)
 
@@ -549,12 +554,14 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
                     timeseries: pd.DataFrame | None = None, by: str | Sequence[str] | None = None,
                     key: Sequence[str] = ("tissue",), x: str | None = None, out_dir: str | Path | None = None,
                     confidence: float = 0.95, method: str = "wilson", n_resamples: int = 2000,
-                    rng: RNGLike = 0) -> dict[str, pd.DataFrame | Figure]:
+                    rng: RNGLike = 0, kind: str = "kind") -> dict[str, pd.DataFrame | Figure]:
     """All the tables and figures of this module for one ensemble.
 
     Tables: ``outcomes``, ``t1_counts``, ``t1_summary``, ``pinch_time``; with ``events``
     also ``attempts``, ``first_t1``; with ``timeseries`` too ``aligned`` and
-    ``aligned_summary`` (energy on the first T1). Figures (``fig_…``): outcome fractions
+    ``aligned_summary`` (energy on the first T1). When the event log has a ``kind`` column
+    (the topology pass's ``t1`` / ``kept`` / ``merge``), attempts per junction count every
+    event and the first-T1 times and alignment use the ``t1`` rows only. Figures (``fig_…``): outcome fractions
     (against ``x`` when given), T1-count histogram, attempts histogram, aligned profiles.
     With ``out_dir``, tables are written as ``<name>.csv`` and ``<name>.txt`` (aligned
     text columns) and figures as ``<name>.png``.
@@ -572,18 +579,92 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
     if "t_end" in results.columns:
         out["pinch_time"] = time_to_outcome(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
     if events is not None:
+        t1 = events[events[kind].astype(str) == "t1"] if kind in events.columns else events
         out["attempts"] = attempts_distribution(events, results, cols, key)
         out["fig_attempts"] = plot_count_distribution(out["attempts"], count="attempts")
         if "t_end" in results.columns:
-            out["first_t1"] = time_to_first_t1(results, events, cols, key, confidence=confidence,
+            out["first_t1"] = time_to_first_t1(results, t1, cols, key, confidence=confidence,
                                                n_resamples=n_resamples, rng=gen)
         if timeseries is not None:
-            out["aligned"] = align_profiles(timeseries, events, key)
+            out["aligned"] = align_profiles(timeseries, t1, key)
             out["aligned_summary"] = profile_summary(out["aligned"], results, cols, key)
             out["fig_aligned"] = plot_aligned_profiles(out["aligned"], out["aligned_summary"], key)
     if out_dir is not None:
         write_outputs(out, out_dir)
     return out
+
+
+def load_tables(path: str | Path) -> tuple[dict[str, pd.DataFrame | None], list[str]]:
+    """The ``results``, ``events`` and ``timeseries`` tables of a job or of a whole sweep.
+
+    ``path`` is a job directory (it holds ``results.parquet``): the tables are read as
+    they are and the tissue key is ``["tissue"]``. Otherwise every job directory below
+    ``path`` is read and its rows get a ``job`` column (the directory relative to
+    ``path``), and the key is ``["job", "tissue"]``. Missing or unreadable events and
+    time-series files give None (a job killed early may lack them).
+
+    Returns ``(tables, key)``.
+    Raises:
+        FileNotFoundError: no ``results.parquet`` at or below ``path``.
+    """
+    root = Path(path)
+    if (root / TABLE_FILES["results"]).is_file():
+        tables: dict[str, pd.DataFrame | None] = {}
+        for name, file in TABLE_FILES.items():
+            tables[name] = _read(root / file)
+        return tables, ["tissue"]
+    jobs = sorted(p.parent for p in root.rglob(TABLE_FILES["results"]))
+    if not jobs:
+        raise FileNotFoundError(f"no {TABLE_FILES['results']} at or below {root}")
+    tables = {}
+    for name, file in TABLE_FILES.items():
+        frames = []
+        for job in jobs:
+            df = _read(job / file)
+            if df is not None:
+                frames.append(df.assign(job=str(job.relative_to(root))))
+        tables[name] = pd.concat(frames, ignore_index=True) if frames else None
+    return tables, ["job", "tissue"]
+
+
+def _read(path: Path) -> pd.DataFrame | None:
+    try:
+        return pd.read_parquet(path) if path.is_file() else None
+    except (OSError, ValueError):
+        return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m torchvertex.stats RUN_OR_SWEEP_DIR [--by COL ...] [--x COL] [--out DIR]``:
+    the ensemble report of a job or a sweep, printed and written to ``--out``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m torchvertex.stats", description=main.__doc__)
+    parser.add_argument("path", help="a job directory (results.parquet) or a sweep directory")
+    parser.add_argument("--by", nargs="*", default=None,
+                        help="grouping (parameter) columns; default: inferred; give none for one group")
+    parser.add_argument("--x", default=None, help="parameter on the x axis of the outcome figure")
+    parser.add_argument("--out", default=None, help="where to write the tables and figures (default PATH/stats)")
+    parser.add_argument("--method", default="wilson", choices=sorted(_INTERVALS))
+    parser.add_argument("--confidence", type=float, default=0.95)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap generator")
+    args = parser.parse_args(argv)
+    try:
+        tables, key = load_tables(args.path)
+        results = tables["results"]
+        by = None if args.by is None else args.by
+        out_dir = Path(args.out) if args.out else Path(args.path) / "stats"
+        report = ensemble_report(results, tables["events"], tables["timeseries"], by=by, key=key, x=args.x,
+                                 out_dir=out_dir, confidence=args.confidence, method=args.method, rng=args.seed)
+    except (FileNotFoundError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for name in ("outcomes", "t1_summary", "first_t1", "pinch_time"):
+        if name in report:
+            print(f"== {name}")
+            print(report[name].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
+    print(f"tables and figures written to {out_dir}")
+    return 0
 
 
 def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path) -> None:
@@ -599,9 +680,14 @@ def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path
 
 
 __all__ = [
-    "OUTCOME_ORDER", "OUTPUT_COLUMNS", "align_profiles", "attempts_distribution", "binomial_interval",
-    "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary", "ensemble_report",
-    "first_event_times", "junction_attempts", "outcome_fractions", "parameter_columns", "plot_aligned_profiles",
-    "plot_count_distribution", "plot_outcome_fractions", "plot_time_to_event", "profile_summary",
-    "time_to_first_t1", "time_to_outcome", "wilson_interval", "write_outputs",
+    "OUTCOME_ORDER", "OUTPUT_COLUMNS", "TABLE_FILES", "align_profiles", "attempts_distribution",
+    "binomial_interval", "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary",
+    "ensemble_report", "first_event_times", "junction_attempts", "load_tables", "main", "outcome_fractions",
+    "parameter_columns", "plot_aligned_profiles", "plot_count_distribution", "plot_outcome_fractions",
+    "plot_time_to_event", "profile_summary", "time_to_first_t1", "time_to_outcome", "wilson_interval",
+    "write_outputs",
 ]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -331,7 +331,7 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     (:data:`RESULT_COLUMNS`); ``timeseries`` the columns of :func:`~torchvertex.simulate`
     plus ``energy_change`` (E − E(0)); ``appendage_height`` is ``tissue, step, t,
     appendage_height`` sampled every ``record_every`` steps; ``stats`` the tables of
-    :func:`torchvertex.stats.ensemble_report` (on the T1 events); ``figures`` the
+    :func:`torchvertex.stats.ensemble_report`; ``figures`` the
     ``energy_profiles``, ``final_3d`` (close-up of the most raised replica) and
     ``final_3d_all`` (every replica) figures. Files in ``out_dir``: ``results.parquet``,
     ``timeseries.parquet``, ``events.parquet``, ``appendage_height.parquet``,
@@ -355,8 +355,7 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     results = results_table(config, tissue, sim, events, e_start)
     hz = pd.DataFrame([(b, s, tt[b], h[b]) for s, tt, h in heights for b in range(len(h))],
                       columns=["tissue", "step", "t", "appendage_height"]).drop_duplicates(["tissue", "t"])
-    t1_events = events[events["kind"] == "t1"] if len(events) else events
-    report = stats.ensemble_report(results, t1_events, ts, by=(), rng=config.seed)
+    report = stats.ensemble_report(results, events, ts, by=(), rng=config.seed)
     tables = {k: v for k, v in report.items() if isinstance(v, pd.DataFrame)}
     top = int(results["appendage_height"].to_numpy().argmax())
     figures = {"energy_profiles": plot_energy_profiles(ts, events),
