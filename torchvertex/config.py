@@ -62,9 +62,7 @@ def _schema_type(tp: Any) -> Any:
 def _schema_default(value: Any) -> Any:
     """A schema field default for a study default ``value`` (dataclass defaults become factories)."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        schema = schema_of(type(value))
-        data = _plain(value)
-        return field(default_factory=lambda: schema(**data))
+        return field(default_factory=lambda: _schema_instance(value))
     if isinstance(value, (tuple, list)):
         items = [_plain(v) for v in value]
         return field(default_factory=lambda: list(items))
@@ -72,6 +70,16 @@ def _schema_default(value: Any) -> Any:
         items = {k: _plain(v) for k, v in value.items()}
         return field(default_factory=lambda: dict(items))
     return value
+
+
+def _schema_instance(value: Any) -> Any:
+    """The schema instance holding the values of the dataclass instance ``value``."""
+    data = {}
+    for f in dataclasses.fields(value):
+        if f.init:
+            v = getattr(value, f.name)
+            data[f.name] = _schema_instance(v) if dataclasses.is_dataclass(v) else _plain(v)
+    return schema_of(type(value))(**data)
 
 
 def _plain(value: Any) -> Any:
@@ -172,7 +180,7 @@ class SheetConfig:
     nx: int = 20
     ny: int = 23
     patch_radius: float = 3.1
-    z_noise: float = 0.01
+    z_noise: float = 0.1
     stretch: float = 1.0
     max_sides: int = 12
 
@@ -225,7 +233,10 @@ class TopologyConfig:
         new_length_factor: new edge length over the old one.
         window_steps, flip_probability, max_angle, length_spread: the stochastic
             resolution (:class:`torchvertex.topology.StochasticResolution`).
-        max_events: T1 candidate slots per tissue and step.
+        max_events: T1 candidate slots per tissue and step. The default 1 resolves one T1
+            per tissue and step: with more, two T1s that share a cell can be selected in
+            the same pass and corrupt the mesh (cells overflow ``max_sides``), see the
+            topology issue.
         pinch: pinch-off / collapse detection.
     """
 
@@ -237,7 +248,7 @@ class TopologyConfig:
     flip_probability: float = 0.5
     max_angle: float = 30.0
     length_spread: float = 1.0
-    max_events: int = 16
+    max_events: int = 1
     pinch: PinchConfig = field(default_factory=PinchConfig)
 
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:

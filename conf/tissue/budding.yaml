@@ -3,4 +3,4 @@
 nx: 20
 ny: 23
 patch_radius: 3.1
-z_noise: 0.01
+z_noise: 0.1

@@ -11,33 +11,56 @@ to those modules; :func:`load_study` imports one by name.
 from __future__ import annotations
 
 import importlib
-from types import ModuleType
+from dataclasses import dataclass
+from typing import Any
 
 from ..errors import ConfigError
 
-#: Experiment name -> module implementing it (``Config`` and ``run``).
-STUDIES: dict[str, str] = {
-    "budding": "torchvertex.studies.budding",
-    "cable_buckling": "torchvertex.studies.buckling",
-    "stiffness_buckling": "torchvertex.studies.buckling",
-    "intercalation": "torchvertex.studies.intercalation",
-    "appendage": "torchvertex.studies.appendage",
+
+@dataclass(frozen=True)
+class Study:
+    """Where a study lives: its module and the names of its config class and run function."""
+
+    module: str
+    config: str = "Config"
+    run: str = "run"
+
+
+@dataclass(frozen=True)
+class LoadedStudy:
+    """An imported study: ``Config`` (the frozen config dataclass) and ``run(config, out_dir, progress)``."""
+
+    name: str
+    module: str
+    Config: type
+    run: Any
+
+
+#: Experiment name -> where its ``Config`` and ``run`` live.
+STUDIES: dict[str, Study] = {
+    "budding": Study("torchvertex.studies.budding"),
+    "cable_buckling": Study("torchvertex.studies.buckling", "CableConfig", "run_cable"),
+    "stiffness_buckling": Study("torchvertex.studies.buckling", "StiffnessConfig", "run_stiffness"),
+    "intercalation": Study("torchvertex.studies.intercalation"),
+    "appendage": Study("torchvertex.studies.appendage"),
 }
 
 
-def load_study(name: str) -> ModuleType:
-    """Import the module of the study ``name`` (a key of :data:`STUDIES`).
+def load_study(name: str) -> LoadedStudy:
+    """Import the study ``name`` (a key of :data:`STUDIES`).
 
     Raises:
-        ConfigError: the name is not registered, or its module lacks ``Config`` or ``run``.
+        ConfigError: the name is not registered, or its module lacks the config class or
+            the run function.
     """
     if name not in STUDIES:
         raise ConfigError(f"unknown study {name!r}; known studies: {sorted(STUDIES)}")
-    module = importlib.import_module(STUDIES[name])
-    for attr in ("Config", "run"):
+    entry = STUDIES[name]
+    module = importlib.import_module(entry.module)
+    for attr in (entry.config, entry.run):
         if not hasattr(module, attr):
             raise ConfigError(f"study module {module.__name__} has no {attr!r}")
-    return module
+    return LoadedStudy(name, entry.module, getattr(module, entry.config), getattr(module, entry.run))
 
 
-__all__ = ["STUDIES", "load_study"]
+__all__ = ["STUDIES", "LoadedStudy", "Study", "load_study"]
