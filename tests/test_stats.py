@@ -300,3 +300,27 @@ def test_command_line_report(results, events, tmp_path, capsys):
     assert (tmp_path / "report" / "fig_outcomes.png").exists()
     assert stats.main([str(tmp_path / "missing")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_kaplan_meier_by_hand():
+    # times 1, 2, 2 (censored), 3, 4 (censored): S = 4/5 after t = 1, then 4/5 · 3/4 = 0.6 after
+    # t = 2 (the censoring at 2 counts as still at risk), then 0.6 · 1/2 = 0.3 after t = 3
+    km = stats.kaplan_meier([1, 2, 2, 3, 4], [True, True, False, True, False])
+    assert km["time"].tolist() == [1.0, 2.0, 3.0]
+    assert km["at_risk"].tolist() == [5, 4, 2]
+    assert km["events"].tolist() == [1, 1, 1]
+    assert km["survival"].tolist() == pytest.approx([0.8, 0.6, 0.3])
+    assert stats.kaplan_meier_median([1, 2, 2, 3, 4], [True, True, False, True, False]) == 3.0
+    assert math.isnan(stats.kaplan_meier_median([1, 5, 5], [True, False, False]))
+    # without censoring the KM median is the lower sample median
+    assert stats.kaplan_meier_median([4, 1, 3, 2], [True] * 4) == 2.0
+
+
+def test_km_median_in_time_tables(results, events):
+    table = stats.time_to_outcome(results, by="T", rng=0)
+    # T = 2: pinch times 1..8 and two censored at 50 -> S drops by 1/10 per event, 0.5 at t = 5
+    assert table.loc[table["T"] == 2.0, "km_median"].item() == 5.0
+    # T = 1: 3 of 10 pinched, KM never reaches 0.5
+    assert math.isnan(table.loc[table["T"] == 1.0, "km_median"].item())
+    first = stats.time_to_first_t1(results, events, by="T", rng=0)
+    assert math.isnan(first.loc[first["T"] == 1.0, "km_median"].item())

@@ -343,8 +343,37 @@ def first_event_times(results: pd.DataFrame, events: pd.DataFrame, key: Sequence
     return out
 
 
-def _time_summary(df: pd.DataFrame, cols: list[str], time_col: str, hit_col: str, confidence: float,
-                  n_resamples: int, gen: np.random.Generator) -> pd.DataFrame:
+def kaplan_meier(time: Sequence[float] | np.ndarray, observed: Sequence[bool] | np.ndarray) -> pd.DataFrame:
+    """Kaplan–Meier estimate of the survival ``S(t) = P(T > t)`` from right-censored times.
+
+    ``time`` is each tissue's event time, or its censoring time (e.g. ``t_end`` of a run
+    that never pinched) where ``observed`` is false. At a time with both, events count
+    before censorings. Returns one row per distinct event time: ``time, at_risk, events,
+    survival`` (``S`` just after that time).
+    """
+    t = np.asarray(time, dtype=float)
+    d = np.asarray(observed, dtype=bool)
+    if t.shape != d.shape:
+        raise ConfigError(f"time and observed differ in shape: {t.shape} vs {d.shape}")
+    keep = ~np.isnan(t)
+    t, d = t[keep], d[keep]
+    grid = np.unique(t[d])
+    at_risk = np.array([(t >= u).sum() for u in grid], dtype=int)
+    events = np.array([((t == u) & d).sum() for u in grid], dtype=int)
+    survival = np.cumprod(1.0 - events / np.maximum(at_risk, 1))
+    return pd.DataFrame({"time": grid, "at_risk": at_risk, "events": events, "survival": survival})
+
+
+def kaplan_meier_median(time: Sequence[float] | np.ndarray, observed: Sequence[bool] | np.ndarray) -> float:
+    """The first time at which the Kaplan–Meier survival falls to 0.5 or below (NaN when it
+    never does: fewer than half the tissues had the event before they were censored)."""
+    km = kaplan_meier(time, observed)
+    hit = km.loc[km["survival"] <= 0.5 + 1e-12, "time"]
+    return float(hit.iloc[0]) if len(hit) else np.nan
+
+
+def _time_summary(df: pd.DataFrame, cols: list[str], time_col: str, hit_col: str, censor_col: str,
+                  confidence: float, n_resamples: int, gen: np.random.Generator) -> pd.DataFrame:
     rows = []
     for values, sub in _grouped(df, cols):
         times = sub.loc[sub[hit_col], time_col].to_numpy(dtype=float)
@@ -352,10 +381,12 @@ def _time_summary(df: pd.DataFrame, cols: list[str], time_col: str, hit_col: str
         med, dlo, dhi = bootstrap_interval(times, np.median, n_resamples, confidence, gen)
         k, n = times.size, len(sub)
         flo, fhi = wilson_interval(k, n, confidence)
-        rows.append((*values, n, k, k / n if n else np.nan, float(flo), float(fhi), mean, mlo, mhi, med, dlo, dhi))
+        km = kaplan_meier_median(sub[censor_col].to_numpy(dtype=float), sub[hit_col].to_numpy(dtype=bool))
+        rows.append((*values, n, k, k / n if n else np.nan, float(flo), float(fhi), mean, mlo, mhi, med, dlo, dhi,
+                     km))
     return pd.DataFrame(rows, columns=[*cols, "n", "events", "fraction", "fraction_lower", "fraction_upper",
                                        "mean", "mean_lower", "mean_upper", "median", "median_lower",
-                                       "median_upper"])
+                                       "median_upper", "km_median"])
 
 
 def time_to_first_t1(results: pd.DataFrame, events: pd.DataFrame, by: str | Sequence[str] | None = None,
@@ -365,15 +396,17 @@ def time_to_first_t1(results: pd.DataFrame, events: pd.DataFrame, by: str | Sequ
 
     Mean and median are over the tissues that had a T1 (``events`` of them); tissues
     without one are right-censored at ``t_end`` and counted in ``n`` only, so read the
-    times together with ``fraction`` (Wilson interval).
+    times together with ``fraction`` (Wilson interval). ``km_median`` is the
+    Kaplan–Meier median over all tissues, censored ones included (:func:`kaplan_meier`).
 
     Returns columns ``by…, n, events, fraction, fraction_lower, fraction_upper, mean,
-    mean_lower, mean_upper, median, median_lower, median_upper``.
+    mean_lower, mean_upper, median, median_lower, median_upper, km_median``.
     """
     key = _columns(key)
     cols = _by(results, by, key)
     df = first_event_times(results, events, key, time, t_end)
-    return _time_summary(df, cols, "first_time", "had_event", confidence, n_resamples, _generator(rng))
+    return _time_summary(df, cols, "first_time", "had_event", "observed_time", confidence, n_resamples,
+                         _generator(rng))
 
 
 def time_to_outcome(results: pd.DataFrame, by: str | Sequence[str] | None = None, outcome_value: str = "pinched",
@@ -384,7 +417,7 @@ def time_to_outcome(results: pd.DataFrame, by: str | Sequence[str] | None = None
     cols = _by(results, by)
     _require(results, [outcome, t_end], "results")
     df = results.assign(_hit=results[outcome].astype(str) == outcome_value)
-    return _time_summary(df, cols, t_end, "_hit", confidence, n_resamples, _generator(rng))
+    return _time_summary(df, cols, t_end, "_hit", t_end, confidence, n_resamples, _generator(rng))
 
 
 # -------------------------------------------------------- aligned profiles
@@ -517,7 +550,7 @@ def plot_time_to_event(table: pd.DataFrame, x: str, stat: str = "median", ax: Ax
     """``stat`` (``mean`` or ``median``) of a time-to-event table against parameter ``x``."""
     fig, ax = _axes(ax)
     skip = {"n", "events", "fraction", "fraction_lower", "fraction_upper", "mean", "mean_lower", "mean_upper",
-            "median", "median_lower", "median_upper", x}
+            "median", "median_lower", "median_upper", "km_median", x}
     fixed = [c for c in table.columns if c not in skip]
     for values, sub in _grouped(table, fixed):
         sub = sub.sort_values(x)
@@ -682,10 +715,10 @@ def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path
 __all__ = [
     "OUTCOME_ORDER", "OUTPUT_COLUMNS", "TABLE_FILES", "align_profiles", "attempts_distribution",
     "binomial_interval", "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary",
-    "ensemble_report", "first_event_times", "junction_attempts", "load_tables", "main", "outcome_fractions",
-    "parameter_columns", "plot_aligned_profiles", "plot_count_distribution", "plot_outcome_fractions",
-    "plot_time_to_event", "profile_summary", "time_to_first_t1", "time_to_outcome", "wilson_interval",
-    "write_outputs",
+    "ensemble_report", "first_event_times", "junction_attempts", "kaplan_meier", "kaplan_meier_median",
+    "load_tables", "main", "outcome_fractions", "parameter_columns", "plot_aligned_profiles",
+    "plot_count_distribution", "plot_outcome_fractions", "plot_time_to_event", "profile_summary",
+    "time_to_first_t1", "time_to_outcome", "wilson_interval", "write_outputs",
 ]
 
 
