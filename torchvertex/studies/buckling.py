@@ -1,0 +1,424 @@
+"""Buckling of a patch by a cable (scan T) or by soft surroundings (scan f), DESIGN.md §6.1-6.2.
+
+Both studies live in this module: :class:`CableConfig` + :func:`run_cable` and
+:class:`StiffnessConfig` + :func:`run_stiffness` (the study contract of
+:mod:`torchvertex.studies`: a frozen config dataclass and
+``run(config, out_dir=None, progress=False)``; ``run_cable``/``run_stiffness`` are those
+``run`` functions).
+
+A sheet of ``nx × ny`` hexagons with a roughly circular ``patch`` (cell centres within
+``patch_radius`` spacings of the centre) in ``outside`` cells, boundary vertices fixed.
+Four cases: the boundary at the equilibrium size (stretch 1) or stretched ×1.04, bending
+c = 0 or 0.03 between every pair of adjacent cells.
+
+* Cable: edges between patch and outside cells have tension ``T``; all else reference
+  (a = 1, b = 0.1, σ = 1, A0 = 3√3/2).
+* Stiffness: outside cells have ``a = f·a``, ``b = f·b`` and edges between two outside
+  cells ``σ = f·σ``; patch cells and the patch-boundary edges keep the reference values
+  (``cable_tension`` on the boundary, default σ = 1). Scaling all outside parameters by
+  ``f`` leaves the equilibrium side unchanged, so "equilibrium size" is the same sheet.
+
+All grid values × cases of one scan are one batch. Per tissue:
+
+1. the flat equilibrium (z held at 0; :func:`torchvertex.stability.flat_equilibrium`)
+   and λ_m, the leading eigenvalue of ``J = −η H`` there (out-of-plane block, see
+   :mod:`torchvertex.stability`);
+2. the 3D equilibrium from the flat one plus uniform z noise of amplitude ``z_noise``
+   (batched FIRE that drops converged tissues), and ``h``, the largest ``|z|`` of a
+   patch vertex above the plane of the fixed boundary.
+
+Critical values per case: ``crit_lambda`` where λ_m crosses 0 (linear interpolation on
+the grid) and ``crit_h`` from the onset of ``h > h_tol``: the first grid point (from the
+stable side) above the tolerance, refined by ``n_bisect`` bisections of the bracket (all
+cases bisected together in one batch); the midpoint of the final bracket is reported.
+They *agree* when they differ by at most the grid spacing of the bracket.
+
+Outputs (``out_dir``): ``{name}_tissues.{parquet,csv}`` (one row per tissue),
+``{name}_critical.{parquet,csv}`` (one row per case), ``{name}_height.png``,
+``{name}_lambda.png`` and ``{name}_render.png`` (a buckled patch in 3D), with ``name``
+``cable`` or ``stiffness``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ..dynamics import FireConfig
+from ..errors import ConfigError
+from ..patterning import Pattern
+from ..stability import StabilityConfig, add_z_noise, crossing, flat_equilibrium, leading_eigenvalue, relax_batch
+from ..tissue import EQUILIBRATED, RUNNING, Tissue, hex_sheet
+
+TYPES = ("outside", "patch")
+CASE_STYLES = (("tab:blue", "-", "o"), ("tab:orange", "--", "s"), ("tab:green", "-.", "^"), ("tab:red", ":", "D"))
+
+
+def _grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.round(np.linspace(lo, hi, n), 10))
+
+
+@dataclass(frozen=True)
+class _Common:
+    """Fields shared by both studies (see the subclasses)."""
+
+    nx: int = 16
+    ny: int = 19
+    patch_radius: float = 2.1
+    stretches: tuple[float, ...] = (1.0, 1.04)
+    bendings: tuple[float, ...] = (0.0, 0.03)
+    z_noise: float = 1e-2
+    h_tol: float = 0.05
+    n_bisect: int = 4
+    seed: int = 0
+    flat_force_tol: float = 1e-6
+    force_tol: float = 1e-7
+    max_steps: int = 30_000
+    relax_chunk: int = 50
+    fire_dt_max: float = 0.2
+    eig_method: str = "auto"
+    render: bool = True
+    dtype: str = "float64"
+
+    def _check(self, values: tuple[float, ...], name: str) -> None:
+        if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
+            raise ConfigError(f"{name} must be at least two increasing values, got {values}")
+        if self.nx < 3 or self.ny < 3:
+            raise ConfigError(f"the sheet needs nx, ny >= 3, got {self.nx} x {self.ny}")
+        if not self.stretches or not self.bendings:
+            raise ConfigError("stretches and bendings must be non-empty")
+        if not (self.z_noise > 0 and self.h_tol > self.z_noise):
+            raise ConfigError(f"need 0 < z_noise < h_tol, got z_noise={self.z_noise}, h_tol={self.h_tol}")
+        if self.n_bisect < 0 or self.max_steps < 1 or self.relax_chunk < 1:
+            raise ConfigError("n_bisect must be >= 0, max_steps and relax_chunk >= 1")
+        if self.dtype not in ("float64", "float32"):
+            raise ConfigError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
+
+
+@dataclass(frozen=True)
+class CableConfig(_Common):
+    """Cable buckling (DESIGN.md §6.1): scan the tension ``T`` of the patch-boundary edges.
+
+    Attributes:
+        T_values: increasing grid of cable tensions.
+        nx, ny, patch_radius: sheet of ``nx × ny`` hexagons, patch radius in cell spacings.
+        stretches, bendings: the cases are all (stretch, c) pairs.
+        z_noise: amplitude of the uniform z seed of the 3D relaxation.
+        h_tol: patch height above which a tissue counts as buckled (must exceed z_noise).
+        n_bisect: bisection steps refining the onset of h.
+        seed: base seed; tissue ``i`` of the batch uses ``seed + i``.
+        flat_force_tol, force_tol: FIRE force tolerances of the flat and 3D relaxations.
+        max_steps: FIRE step cap per relaxation. relax_chunk: steps between compactions.
+        fire_dt_max: largest FIRE step (``FireConfig.dt_max``; 0.2 is stable for these sheets).
+        eig_method: ``auto``, ``dense`` or ``lanczos`` (:class:`~torchvertex.stability.StabilityConfig`).
+        render: draw a 3D picture of one buckled patch (the largest value, first case).
+        dtype: ``float64`` or ``float32``.
+    """
+
+    T_values: tuple[float, ...] = field(default_factory=lambda: _grid(1.0, 3.5, 24))
+
+    def __post_init__(self) -> None:
+        self._check(self.T_values, "T_values")
+
+
+@dataclass(frozen=True)
+class StiffnessConfig(_Common):
+    """Stiffness buckling (DESIGN.md §6.2): scan the softening factor ``f`` of outside cells.
+
+    Attributes:
+        f_values: increasing grid of factors in (0, ∞).
+        cable_tension: tension of the patch-boundary edges (σ = 1: no cable).
+        (other fields as :class:`CableConfig`)
+    """
+
+    f_values: tuple[float, ...] = field(default_factory=lambda: _grid(0.05, 1.0, 24))
+    cable_tension: float = 1.0
+
+    def __post_init__(self) -> None:
+        self._check(self.f_values, "f_values")
+        if min(self.f_values) <= 0:
+            raise ConfigError(f"f_values must be positive, got {self.f_values}")
+
+
+@dataclass
+class BucklingResult:
+    """What a buckling study returns.
+
+    Attributes:
+        tissues: one row per tissue: ``case, stretch, c, <T|f>, h, h_sheet, lambda_m,
+            flat_converged, buckled_converged, seed``.
+        critical: one row per case: ``case, stretch, c, crit_lambda, crit_h, crit_h_lo,
+            crit_h_hi, spacing, agree``.
+        timings: seconds: ``flat_relax, eigensolver, relax_3d, bisection, total``.
+        flat, buckled: the flat and 3D equilibria of the scan batch (same order as ``tissues``).
+        files: paths written to ``out_dir``.
+    """
+
+    tissues: pd.DataFrame
+    critical: pd.DataFrame
+    timings: dict[str, float]
+    flat: Tissue
+    buckled: Tissue
+    files: list[Path] = field(default_factory=list)
+
+
+# ------------------------------------------------------------------ building
+def cable_pattern(T: float, c: float) -> Pattern:
+    """Batch-1 pattern: reference cells, cable tension ``T`` on patch/outside edges, bending ``c``."""
+    return Pattern.build(TYPES, tension={("outside", "patch"): T}, default_bending=c)
+
+
+def stiffness_pattern(f: float, c: float, cable_tension: float = 1.0) -> Pattern:
+    """Batch-1 pattern: outside cells softened by ``f`` (a, b and outside/outside σ), bending ``c``."""
+    return Pattern.build(TYPES, cells={"outside": {"a": f, "b": 0.1 * f}},
+                         tension={("outside", "outside"): f, ("outside", "patch"): cable_tension},
+                         default_bending=c)
+
+
+def case_label(stretch: float, c: float) -> str:
+    """Human-readable case name, e.g. ``"stretch 1.04, c 0.03"``."""
+    return f"stretch {stretch:g}, c {c:g}"
+
+
+def patch_vertices(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
+    """``[B, V]`` bool, vertices of cells of type ``cell_type``."""
+    sel = (tissue.cell_type == cell_type).unsqueeze(-1) & tissue.loop_mask
+    out = torch.zeros(tissue.batch_size, tissue.n_vertices, dtype=torch.long, device=tissue.device)
+    return out.scatter_add_(1, tissue.loops.flatten(1), sel.flatten(1).long()) > 0
+
+
+def patch_height(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
+    """``[B]`` largest ``|z|`` of a patch vertex above the mean plane of the fixed boundary vertices."""
+    z = tissue.x[..., 2]
+    fixed = (~tissue.free[..., 2]).to(z.dtype)
+    z_ref = (z * fixed).sum(1) / fixed.sum(1).clamp_min(1)
+    return ((z - z_ref.unsqueeze(1)).abs() * patch_vertices(tissue, cell_type)).amax(1)
+
+
+def _sheets(cfg: _Common, cases: list[tuple[float, float]], n_per_case: int, seed0: int) -> Tissue:
+    dtype = getattr(torch, cfg.dtype)
+    sheets = [hex_sheet(cfg.nx, cfg.ny, patch_radius=cfg.patch_radius, stretch=s, batch_size=n_per_case,
+                        seed=[seed0 + i * n_per_case + k for k in range(n_per_case)], dtype=dtype)
+              for i, (s, _) in enumerate(cases)]
+    return Tissue.stack(sheets)
+
+
+@dataclass(frozen=True)
+class _Equilibria:
+    flat: Tissue
+    buckled: Tissue
+    lam: torch.Tensor
+    h: torch.Tensor
+    t_flat: float
+    t_eig: float
+    t_3d: float
+
+
+def _equilibria(cfg: _Common, tissue: Tissue, pattern: Pattern, with_lambda: bool = True) -> _Equilibria:
+    """Flat equilibrium, λ_m there, and the 3D equilibrium from a z seed, for a whole batch."""
+    t0 = time.perf_counter()
+    fire_flat = FireConfig(force_tol=cfg.flat_force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+    flat = flat_equilibrium(tissue, pattern, fire_flat, cfg.relax_chunk)
+    t1 = time.perf_counter()
+    if with_lambda:
+        stab = leading_eigenvalue(flat, pattern, cfg.eig_method, "auto", config=StabilityConfig())
+        lam = stab.lambda_max
+    else:
+        lam = torch.full((tissue.batch_size,), math.nan, dtype=tissue.dtype)
+    t2 = time.perf_counter()
+    seeded = add_z_noise(flat.replace(status=torch.full_like(flat.status, RUNNING)), cfg.z_noise)
+    fire_3d = FireConfig(force_tol=cfg.force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+    buckled = relax_batch(seeded, pattern, fire_3d, cfg.relax_chunk)
+    t3 = time.perf_counter()
+    return _Equilibria(flat, buckled, lam, patch_height(buckled), t1 - t0, t2 - t1, t3 - t2)
+
+
+def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unstable_above: bool,
+         out_dir: str | Path | None, progress: bool) -> BucklingResult:
+    t_start = time.perf_counter()
+    column = "T" if name == "cable" else "f"
+    cases = [(s, c) for s in cfg.stretches for c in cfg.bendings]
+    n = len(values)
+
+    def say(msg: str) -> None:
+        if progress:
+            print(f"[{name} {time.perf_counter() - t_start:7.1f}s] {msg}", flush=True)
+
+    tissue = _sheets(cfg, cases, n, cfg.seed)
+    pattern = Pattern.stack([make_pattern(v, c) for _, c in cases for v in values])
+    say(f"scan: {len(cases)} cases x {n} values = {tissue.batch_size} tissues, {tissue.n_cells} cells each")
+    eq = _equilibria(cfg, tissue, pattern)
+    say(f"flat {eq.t_flat:.1f}s, eigensolver {eq.t_eig:.1f}s, 3D relaxation {eq.t_3d:.1f}s")
+    h = eq.h.view(len(cases), n).cpu().numpy()
+    lam = eq.lam.view(len(cases), n).cpu().numpy()
+    flat_ok = (eq.flat.status == EQUILIBRATED).view(len(cases), n).cpu().numpy()
+    buck_ok = (eq.buckled.status == EQUILIBRATED).view(len(cases), n).cpu().numpy()
+    h_sheet = _sheet_height(eq.buckled).view(len(cases), n).cpu().numpy()
+
+    # onset of h: first grid point from the stable side above h_tol, bracketed by its predecessor
+    vals = np.asarray(values)
+    order = np.arange(n) if unstable_above else np.arange(n)[::-1]
+    lo = np.full(len(cases), math.nan)
+    hi = np.full(len(cases), math.nan)
+    for i in range(len(cases)):  # per case bookkeeping on a few numbers, not a hot loop
+        above = [k for k in order if h[i, k] > cfg.h_tol]
+        if above and above[0] != order[0]:
+            k = above[0]
+            prev = order[list(order).index(k) - 1]
+            lo[i], hi[i] = sorted((vals[prev], vals[k]))
+    spacing = hi - lo
+    t0 = time.perf_counter()
+    live = np.flatnonzero(np.isfinite(lo))
+    for step in range(cfg.n_bisect if live.size else 0):
+        mid = 0.5 * (lo[live] + hi[live])
+        sub_cases = [cases[i] for i in live]
+        t_sub = Tissue.stack([_sheets(cfg, [cs], 1, cfg.seed + 10_000 * (step + 1) + i)
+                              for i, cs in zip(live, sub_cases)])
+        p_sub = Pattern.stack([make_pattern(float(m), cs[1]) for m, cs in zip(mid, sub_cases)])
+        hb = _equilibria(cfg, t_sub, p_sub, with_lambda=False).h.cpu().numpy()
+        buckled_mid = hb > cfg.h_tol
+        if unstable_above:
+            hi[live] = np.where(buckled_mid, mid, hi[live])
+            lo[live] = np.where(buckled_mid, lo[live], mid)
+        else:
+            lo[live] = np.where(buckled_mid, mid, lo[live])
+            hi[live] = np.where(buckled_mid, hi[live], mid)
+        say(f"bisection {step + 1}/{cfg.n_bisect}: brackets {np.round(np.c_[lo[live], hi[live]], 4).tolist()}")
+    t_bisect = time.perf_counter() - t0
+
+    rows = []
+    for i, (s, c) in enumerate(cases):
+        for k, v in enumerate(values):
+            rows.append(dict(case=case_label(s, c), stretch=s, c=c, **{column: v}, h=float(h[i, k]),
+                             h_sheet=float(h_sheet[i, k]), lambda_m=float(lam[i, k]),
+                             flat_converged=bool(flat_ok[i, k]), buckled_converged=bool(buck_ok[i, k]),
+                             seed=cfg.seed + i * n + k))
+    tissues = pd.DataFrame(rows)
+    crit_rows = []
+    for i, (s, c) in enumerate(cases):
+        cl = crossing(vals, lam[i], unstable_above)
+        ch = 0.5 * (lo[i] + hi[i])
+        crit_rows.append(dict(case=case_label(s, c), stretch=s, c=c, crit_lambda=cl, crit_h=ch, crit_h_lo=lo[i],
+                              crit_h_hi=hi[i], spacing=spacing[i],
+                              agree=bool(np.isfinite(cl) and np.isfinite(ch) and abs(cl - ch) <= spacing[i])))
+    critical = pd.DataFrame(crit_rows)
+    timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect)
+    timings["total"] = time.perf_counter() - t_start
+    result = BucklingResult(tissues, critical, timings, eq.flat, eq.buckled)
+    if out_dir is not None:
+        result.files = _write(result, name, column, cfg, Path(out_dir))
+    say(f"done in {timings['total']:.1f}s")
+    return result
+
+
+def _sheet_height(tissue: Tissue) -> torch.Tensor:
+    z = tissue.x[..., 2]
+    fixed = (~tissue.free[..., 2]).to(z.dtype)
+    z_ref = (z * fixed).sum(1) / fixed.sum(1).clamp_min(1)
+    return (z - z_ref.unsqueeze(1)).abs().amax(1)
+
+
+def run_cable(config: CableConfig = CableConfig(), out_dir: str | Path | None = None,
+              progress: bool = False) -> BucklingResult:
+    """Run the cable-buckling scan (DESIGN.md §6.1); see the module docstring for outputs."""
+    return _run(config, "cable", config.T_values, cable_pattern, True, out_dir, progress)
+
+
+def run_stiffness(config: StiffnessConfig = StiffnessConfig(), out_dir: str | Path | None = None,
+                  progress: bool = False) -> BucklingResult:
+    """Run the stiffness-buckling scan (DESIGN.md §6.2); see the module docstring for outputs."""
+    def make(f: float, c: float) -> Pattern:
+        return stiffness_pattern(f, c, config.cable_tension)
+
+    return _run(config, "stiffness", config.f_values, make, False, out_dir, progress)
+
+
+# ------------------------------------------------------------------- output
+def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for key, df in (("tissues", result.tissues), ("critical", result.critical)):
+        for ext in ("parquet", "csv"):
+            p = out / f"{name}_{key}.{ext}"
+            df.to_parquet(p, index=False) if ext == "parquet" else df.to_csv(p, index=False)
+            files.append(p)
+    label = {"T": "cable tension T", "f": "stiffness factor f"}[column]
+    for quantity, ylabel, fname in (("h", "patch height h", "height"), ("lambda_m", "λ_m of J = −ηH", "lambda")):
+        fig, ax = plt.subplots(figsize=(6, 4.2), dpi=110)
+        for (case, df), (colour, ls, marker) in zip(result.tissues.groupby("case", sort=False), CASE_STYLES):
+            ax.plot(df[column], df[quantity], color=colour, ls=ls, marker=marker, ms=4, label=case)
+            crit = result.critical.set_index("case").loc[case]
+            x_c = crit["crit_lambda"] if quantity == "lambda_m" else crit["crit_h"]
+            if np.isfinite(x_c):
+                ax.axvline(x_c, color=colour, ls=ls, lw=0.8, alpha=0.6)
+        if quantity == "lambda_m":
+            ax.axhline(0.0, color="k", lw=0.8)
+        else:
+            ax.axhline(cfg.h_tol, color="grey", lw=0.8, ls=(0, (1, 3)), label=f"h_tol = {cfg.h_tol:g}")
+        ax.set_xlabel(label)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{name} buckling: {ylabel} vs {column}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = out / f"{name}_{fname}.png"
+        fig.savefig(p)
+        plt.close(fig)
+        files.append(p)
+    if cfg.render:
+        hs = result.tissues["h"].to_numpy()
+        b = int(np.argmax(hs))
+        row = result.tissues.iloc[b]
+        p = out / f"{name}_render.png"
+        render_patch(result.buckled, b, p, title=f"{row['case']}, {column} = {row[column]:g}, h = {row['h']:.3f}")
+        files.append(p)
+    return files
+
+
+def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> Path:
+    """Draw tissue ``b`` in 3D (patch cells orange, outside cells grey) to a PNG.
+
+    A minimal Axes3D / Poly3DCollection picture; z is exaggerated ×2 for visibility.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    x = tissue.x[b].detach().cpu().numpy().copy()
+    x[:, 2] *= 2.0
+    polys = tissue.polygons(b)
+    types = tissue.cell_type[b].cpu().numpy()
+    fig = plt.figure(figsize=(6.5, 5), dpi=110)
+    ax = fig.add_subplot(projection="3d")
+    faces = [x[p] for p in polys]
+    colours = ["tab:orange" if t == 1 else "lightgrey" for t in types]
+    ax.add_collection3d(Poly3DCollection(faces, facecolors=colours, edgecolors="k", linewidths=0.3, alpha=0.95))
+    lo, hi = x.min(0), x.max(0)
+    span = (hi - lo).max() / 2
+    mid = (hi + lo) / 2
+    ax.set_xlim(mid[0] - span, mid[0] + span)
+    ax.set_ylim(mid[1] - span, mid[1] + span)
+    ax.set_zlim(mid[2] - span / 3, mid[2] + span / 3)
+    ax.set_box_aspect((1, 1, 1 / 3))
+    ax.view_init(elev=28, azim=-60)
+    ax.set_title(title + " (z ×2)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return Path(path)
+
+
+__all__ = ["BucklingResult", "CableConfig", "StiffnessConfig", "cable_pattern", "case_label", "patch_height",
+           "patch_vertices", "render_patch", "run_cable", "run_stiffness", "stiffness_pattern"]
