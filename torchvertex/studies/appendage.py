@@ -141,7 +141,7 @@ class Config:
     dt_max: float = 0.01
     max_step: float = 0.01
     force_tol: float = 1e-5
-    record_every: int = 20
+    record_every: int = 5
     dtype: str = "float64"
 
     def __post_init__(self) -> None:
@@ -396,6 +396,9 @@ def plot_energy_profiles(timeseries: pd.DataFrame, events: pd.DataFrame) -> Figu
             if times.size:
                 ax.plot(times, np.interp(times, t, e), marker, color=colour, ms=4,
                         mfc="none" if kind == "kept" else colour)
+    t1_times = events.loc[events["kind"] == "t1", "time"].to_numpy(dtype=float) if len(events) else np.zeros(0)
+    if t1_times.size:
+        _zoom_first_t1(ax, timeseries, float(t1_times.min()), cmap)
     ax.set_ylabel("E(t) − E(0)")
     ax.set_title("appendage replicas: energy (o: T1, x: stochastic attempt that kept the neighbours)",
                  fontsize="medium")
@@ -403,6 +406,18 @@ def plot_energy_profiles(timeseries: pd.DataFrame, events: pd.DataFrame) -> Figu
     ax2.set_xlabel("time")
     ax2.set_ylabel("T1s")
     return fig
+
+
+def _zoom_first_t1(ax: Any, timeseries: pd.DataFrame, t_first: float, cmap: Any, before: float = 0.3,
+                   after: float = 0.6) -> None:
+    """Inset of the energy around the first T1 of the ensemble (its kink)."""
+    inset = ax.inset_axes((0.3, 0.42, 0.32, 0.4))
+    for k, (_, sub) in enumerate(timeseries.groupby("tissue", sort=True)):
+        near = sub[(sub["t"] >= t_first - before) & (sub["t"] <= t_first + after)]
+        inset.plot(near["t"], near["energy_change"], color=cmap(k), lw=0.8, marker=".", ms=2)
+    inset.axvline(t_first, color="k", lw=0.6, ls=":")
+    inset.set_title("first T1 (dotted)", fontsize="x-small")
+    inset.tick_params(labelsize="x-small")
 
 
 def _region(tissue: Tissue, b: int, margin: float = 1.5) -> np.ndarray:
