@@ -324,3 +324,8 @@ def test_km_median_in_time_tables(results, events):
     assert math.isnan(table.loc[table["T"] == 1.0, "km_median"].item())
     first = stats.time_to_first_t1(results, events, by="T", rng=0)
     assert math.isnan(first.loc[first["T"] == 1.0, "km_median"].item())
+
+
+def test_attempts_distribution_without_zero_rows(events, results):
+    dist = stats.attempts_distribution(events, results, by="T", zeros=False)
+    assert dist[["T", "attempts", "junctions"]].values.tolist() == [[1.0, 1, 2], [1.0, 3, 1], [2.0, 2, 1]]

@@ -308,11 +308,13 @@ def junction_attempts(events: pd.DataFrame, key: Sequence[str] = ("tissue",), ju
 
 def attempts_distribution(events: pd.DataFrame, results: pd.DataFrame | None = None,
                           by: str | Sequence[str] | None = None, key: Sequence[str] = ("tissue",),
-                          junction: str = "edge", attempt: str | None = "attempt") -> pd.DataFrame:
+                          junction: str = "edge", attempt: str | None = "attempt", zeros: bool = True
+                          ) -> pd.DataFrame:
     """Histogram of attempts per junction per parameter point.
 
-    Returns columns ``by…, attempts, junctions, fraction`` (from 1 to the group's maximum).
-    Parameter points whose tissues had no events do not appear.
+    Returns columns ``by…, attempts, junctions, fraction`` (from 1 to the group's maximum;
+    with ``zeros=False`` only the attempt numbers that occur). Parameter points whose
+    tissues had no events do not appear.
     """
     key = _columns(key)
     cols = [] if by is None and results is None else (_by(results, by, key) if results is not None else _columns(by))
@@ -321,7 +323,8 @@ def attempts_distribution(events: pd.DataFrame, results: pd.DataFrame | None = N
     for values, sub in _grouped(table, cols):
         hist = np.bincount(sub["attempts"].to_numpy(dtype=int))
         for v in range(1, hist.size):
-            rows.append((*values, v, int(hist[v]), hist[v] / len(sub)))
+            if zeros or hist[v]:
+                rows.append((*values, v, int(hist[v]), hist[v] / len(sub)))
     return pd.DataFrame(rows, columns=[*cols, "attempts", "junctions", "fraction"])
 
 
@@ -613,7 +616,7 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
         out["pinch_time"] = time_to_outcome(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
     if events is not None:
         t1 = events[events[kind].astype(str) == "t1"] if kind in events.columns else events
-        out["attempts"] = attempts_distribution(events, results, cols, key)
+        out["attempts"] = attempts_distribution(events, results, cols, key, zeros=False)
         out["fig_attempts"] = plot_count_distribution(out["attempts"], count="attempts")
         if "t_end" in results.columns:
             out["first_t1"] = time_to_first_t1(results, t1, cols, key, confidence=confidence,
