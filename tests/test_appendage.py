@@ -187,5 +187,5 @@ def test_full_ensemble(tmp_path):
     # out of plane: after the initial z-noise has relaxed, the appendage rises again
     h = res["appendage_height"]
     rise = h.groupby("tissue")["appendage_height"].agg(lambda s: s.iloc[-1] / s.min())
-    assert (rise > 1.0).mean() >= 0.5
+    assert (rise > 2.0).mean() >= 0.5
     assert (results["appendage_height"] > SHORT.z_noise).sum() >= 3
