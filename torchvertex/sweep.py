@@ -10,8 +10,9 @@ only, when a ``dim`` column says which):
 * **bracket**: ``T_lo`` the largest simulated T below every pinching T (no seed pinched at
   it or below), ``T_hi`` the smallest T at which some seed pinched;
 * **logistic fit** of the pinch-off probability ``p(T) = 1 / (1 + exp(−(T − T50) / w))``:
-  the posterior of ``(T50, w)`` on a grid, flat in ``T50`` over the simulated range widened
-  by one grid step, log-uniform in ``w`` from a twentieth of the grid step to the range.
+  the posterior of ``(T50, w)`` on a grid, flat in ``T50`` over the simulated range of T
+  (the sweep says nothing about T beyond it), log-uniform in ``w`` from a twentieth of the
+  smallest grid step to the range.
   ``T_crit`` is the posterior median of ``T50`` and ``[T_crit_lo, T_crit_hi]`` its central
   95 % interval. With complete separation (every seed pinches above some T, none below) the
   maximum-likelihood fit has no finite answer, while this posterior spreads ``T50`` over the
@@ -91,7 +92,7 @@ def logistic_posterior(T: Sequence[float], pinched: Sequence[bool], n_grid: int 
         return nan
     step = float(np.min(np.diff(levels)))
     span = float(levels[-1] - levels[0])
-    t50 = np.linspace(levels[0] - step, levels[-1] + step, n_grid)
+    t50 = np.linspace(levels[0], levels[-1], n_grid)
     width = np.geomspace(step / 20, span, n_width)
     z = (T[None, None, :] - t50[:, None, None]) / width[None, :, None]
     # log p = -softplus(-z), log(1 - p) = -softplus(z)

@@ -1,0 +1,176 @@
+"""The Hydra app: config composition, typed errors, threads per job, crash-safe job output."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from torchvertex.__main__ import CONFIG_DIR
+from torchvertex.app import job_threads, show_progress, study_config
+from torchvertex.config import register_configs
+from torchvertex.errors import ConfigError
+from torchvertex.studies import STUDIES
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+
+#: A budding job of seconds: the tiny sheet, one tissue, a short t_max.
+QUICK = ["tissue=tiny", "experiment.T=[2.0]", "experiment.n_seeds=1", "experiment.dynamics.t_max=0.5",
+         "experiment.dynamics.record_every=5", "experiment.compare_2d=false", "threads=1", "progress=false"]
+
+
+def _compose(overrides: list[str]):
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose("config", overrides=overrides)
+
+
+def _app(args: list[str], **kw) -> subprocess.CompletedProcess:
+    env = {**os.environ, "CI": "true", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "-m", "torchvertex", *args], cwd=kw.pop("cwd", ROOT), env=env,
+                          capture_output=True, text=True, timeout=kw.pop("timeout", 120), **kw)
+
+
+def test_every_registered_study_has_an_experiment_config():
+    assert set(STUDIES) == set(EXPERIMENTS)
+
+
+@pytest.mark.parametrize("name", EXPERIMENTS)
+def test_each_experiment_composes_into_its_study_config(name):
+    pytest.importorskip(STUDIES[name].module)
+    cfg = _compose([f"experiment={name}"])
+    assert cfg.experiment.name == name
+    study, config = study_config(cfg)
+    assert isinstance(config, study.Config)
+    assert study.module == STUDIES[name].module and study.name == name
+
+
+def test_default_is_budding_and_groups_overlay_the_study_defaults():
+    cfg = _compose([])
+    assert cfg.experiment.name == "budding"
+    small = _compose(["tissue=small", "topology=merge", "dynamics=heun", "device=cpu32", "experiment.c=0.1"])
+    _, config = study_config(small)
+    assert (config.tissue.nx, config.tissue.ny, config.tissue.patch_radius) == (12, 13, 2.1)
+    assert config.tissue.z_noise == cfg.experiment.tissue.z_noise  # untouched keys keep the study default
+    assert config.topology.policy == "merge" and config.dynamics.integrator == "heun"
+    assert config.dtype == "float32" and config.c == 0.1
+    assert isinstance(config.T, tuple)
+
+
+@pytest.mark.parametrize("override, key", [
+    ("experiment.Tt=3", "experiment.Tt"),
+    ("experiment.tissue.nxx=3", "experiment.tissue.nxx"),
+    ("experiment.dynamics.tmax=3", "experiment.dynamics.tmax"),
+    ("tisue=small", "tisue"),
+])
+def test_misspelt_key_is_an_error_naming_it(override, key):
+    with pytest.raises(ConfigCompositionException, match=key.replace(".", r"\.")):
+        _compose([override])
+
+
+def test_appended_unknown_key_is_rejected_by_the_study_config():
+    cfg = _compose(["+experiment.Tt=3"])
+    with pytest.raises(ConfigError, match=r"experiment\.Tt"):
+        study_config(cfg)
+
+
+def test_wrong_type_is_an_error_naming_the_key():
+    with pytest.raises(ConfigCompositionException) as info:
+        _compose(["experiment.f=abc"])
+    assert "experiment.f" in str(info.value.__cause__)
+    with pytest.raises(ConfigCompositionException) as info:
+        _compose(["experiment.n_seeds=1.5"])
+    assert "experiment.n_seeds" in str(info.value.__cause__)
+
+
+def test_study_checks_run_on_the_composed_values():
+    with pytest.raises(ConfigError, match="n_seeds"):
+        study_config(_compose(["experiment.n_seeds=0"]))
+
+
+def test_group_unknown_to_a_study_is_rejected():
+    pytest.importorskip(STUDIES["intercalation"].module)
+    with pytest.raises(ConfigCompositionException, match="tissue"):
+        _compose(["experiment=intercalation", "tissue=small"])
+
+
+def test_cfg_job_prints_the_resolved_config():
+    out = _app(["--cfg", "job", "tissue=small"])
+    assert out.returncode == 0, out.stderr
+    cfg = OmegaConf.create(out.stdout)
+    assert cfg.experiment.name == "budding" and cfg.experiment.tissue.nx == 12
+
+
+def test_cli_error_names_the_misspelt_key():
+    out = _app(["experiment.Tt=3"])
+    assert out.returncode != 0
+    assert "experiment.Tt" in out.stderr
+
+
+def test_threads_follow_the_launcher():
+    assert job_threads(3) == 3
+    assert job_threads(0, {"cpus_per_task": 4}, cpu_count=16) == 4
+    assert job_threads(0, {"n_jobs": 2}, cpu_count=16) == 8
+    assert job_threads(0, {"n_jobs": -1}, cpu_count=16) == 1
+    assert job_threads(0, {"n_jobs": 32}, cpu_count=16) == 1
+    assert job_threads(0, OmegaConf.create({"ray": {"remote": {"num_cpus": 2}}}), cpu_count=16) == 2
+    assert job_threads(0, {}, cpu_count=6) == 6
+
+
+def test_progress_is_quiet_in_ci(monkeypatch):
+    monkeypatch.setenv("CI", "true")
+    assert not show_progress()
+    assert show_progress(True)
+    monkeypatch.setenv("CI", "false")
+    assert show_progress() == sys.stderr.isatty()
+
+
+def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
+    out = _app([*QUICK, f"hydra.run.dir={tmp_path}"])
+    assert out.returncode == 0, out.stderr
+    for name in ("results.parquet", "timeseries.parquet", "events.parquet", "final_geometry.npz", "final.h5",
+                 ".hydra/config.yaml"):
+        assert (tmp_path / name).is_file(), name
+    results = pd.read_parquet(tmp_path / "results.parquet")
+    assert len(results) == 1
+    assert {"T", "seed", "c", "f", "outcome", "t_end", "energy", "height", "n_t1"} <= set(results.columns)
+    ts = pd.read_parquet(tmp_path / "timeseries.parquet")
+    assert {"tissue", "t", "energy", "force_norm", "height", "n_t1"} <= set(ts.columns) and len(ts) > 1
+
+
+def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
+    # tissue 0 (T = 0.5) relaxes to the flat state within a few hundred steps; tissue 1 (T = 2)
+    # buckles slowly and runs on until killed
+    args = ["tissue=tiny", "experiment.T=[0.5,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
+            "experiment.dynamics.t_max=1e6",
+            "experiment.dynamics.check_every=20", "threads=1", "progress=false", f"hydra.run.dir={tmp_path}"]
+    env = {**os.environ, "CI": "true"}
+    proc = subprocess.Popen([sys.executable, "-m", "torchvertex", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    results = tmp_path / "results.parquet"
+    try:
+        deadline = time.time() + 90
+        rows = pd.DataFrame()
+        while time.time() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+            if results.is_file():
+                rows = pd.read_parquet(results)
+                if len(rows):
+                    break
+        assert proc.poll() is None, "the job ended before it could be killed: " + proc.stderr.read().decode()
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    rows = pd.read_parquet(results)
+    assert list(rows["tissue"]) == [0]
+    assert rows["outcome"].iloc[0] == "equilibrated"
+    assert (tmp_path / "timeseries.parquet").is_file() and (tmp_path / "final_geometry.npz").is_file()
+    assert not (tmp_path / "final.h5").exists()
