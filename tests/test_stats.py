@@ -329,3 +329,11 @@ def test_km_median_in_time_tables(results, events):
 def test_attempts_distribution_without_zero_rows(events, results):
     dist = stats.attempts_distribution(events, results, by="T", zeros=False)
     assert dist[["T", "attempts", "junctions"]].values.tolist() == [[1.0, 1, 2], [1.0, 3, 1], [2.0, 2, 1]]
+
+
+def test_outcome_table_is_wide_and_readable(results):
+    wide = stats.outcome_table(stats.outcome_fractions(results, by="T"))
+    assert list(wide.columns) == ["T", "n", "equilibrated", "pinched", "max_time"]
+    assert wide.loc[wide["T"] == 1.0, "pinched"].item() == "3/10 = 0.30 [0.11, 0.60]"
+    one = stats.outcome_table(stats.outcome_fractions(results, by=()))
+    assert one["n"].item() == 20 and one["pinched"].item().startswith("11/20 = 0.55")

@@ -241,6 +241,26 @@ def outcome_fractions(results: pd.DataFrame, by: str | Sequence[str] | None = No
     return table
 
 
+def outcome_table(fractions: pd.DataFrame, outcome: str = "outcome", digits: int = 2) -> pd.DataFrame:
+    """A wide, readable view of :func:`outcome_fractions`: one row per parameter point, a
+    column ``n`` and one column per outcome holding ``"k/n = f [lower, upper]"``."""
+    fixed = [c for c in fractions.columns if c not in {outcome, "count", "n", "fraction", "lower", "upper"}]
+    cell = fractions.apply(lambda r: f"{r['count']}/{r['n']} = {r['fraction']:.{digits}f} "
+                                     f"[{r['lower']:.{digits}f}, {r['upper']:.{digits}f}]", axis=1)
+    wide = fractions.assign(_cell=cell)
+    names = list(dict.fromkeys(fractions[outcome]))
+    if fixed:
+        table = wide.pivot_table(index=fixed, columns=outcome, values="_cell", aggfunc="first", sort=True)
+        n = wide.groupby(fixed, sort=True)["n"].first()
+        table = table.reindex(columns=names)
+        table.insert(0, "n", n)
+        table.columns.name = None
+        return table.reset_index()
+    row = {"n": int(fractions["n"].iloc[0]) if len(fractions) else 0}
+    row.update(dict(zip(wide[outcome], wide["_cell"], strict=True)))
+    return pd.DataFrame([row])
+
+
 # --------------------------------------------------------------- T1 counts
 def count_distribution(results: pd.DataFrame, by: str | Sequence[str] | None = None, count: str = "n_t1"
                        ) -> pd.DataFrame:
@@ -593,20 +613,22 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
                     rng: RNGLike = 0, kind: str = "kind") -> dict[str, pd.DataFrame | Figure]:
     """All the tables and figures of this module for one ensemble.
 
-    Tables: ``outcomes``, ``t1_counts``, ``t1_summary``, ``pinch_time``; with ``events``
-    also ``attempts``, ``first_t1``; with ``timeseries`` too ``aligned`` and
-    ``aligned_summary`` (energy on the first T1). When the event log has a ``kind`` column
-    (the topology pass's ``t1`` / ``kept`` / ``merge``), attempts per junction count every
-    event and the first-T1 times and alignment use the ``t1`` rows only. Figures (``fig_…``): outcome fractions
-    (against ``x`` when given), T1-count histogram, attempts histogram, aligned profiles.
-    With ``out_dir``, tables are written as ``<name>.csv`` and ``<name>.txt`` (aligned
-    text columns) and figures as ``<name>.png``.
+    Tables: ``outcomes`` (and its wide view ``outcomes_wide``), ``t1_counts``,
+    ``t1_summary``, ``pinch_time``; with ``events`` also ``attempts`` and ``first_t1``;
+    with ``timeseries`` too ``aligned`` and ``aligned_summary`` (energy on the first T1).
+    When the event log has a ``kind`` column (the topology pass's ``t1`` / ``kept`` /
+    ``merge``), attempts per junction count every event, and the first-T1 times and the
+    alignment use the ``t1`` rows only. Figures (``fig_…``): outcome fractions (against
+    ``x`` when given), T1-count histogram, attempts histogram, aligned profiles. With
+    ``out_dir``, tables are written as ``<name>.csv`` and ``<name>.txt`` (aligned text
+    columns) and figures as ``<name>.png``.
     """
     key = _columns(key)
     cols = _by(results, by, key)
     gen = _generator(rng)
     out: dict[str, pd.DataFrame | Figure] = {}
     out["outcomes"] = outcome_fractions(results, cols, confidence=confidence, method=method)
+    out["outcomes_wide"] = outcome_table(out["outcomes"])
     out["fig_outcomes"] = plot_outcome_fractions(out["outcomes"], x=x if x in cols else None)
     if "n_t1" in results.columns:
         out["t1_counts"] = count_distribution(results, cols)
@@ -695,7 +717,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for name in ("outcomes", "t1_summary", "first_t1", "pinch_time"):
+    for name in ("outcomes_wide", "t1_summary", "first_t1", "pinch_time"):
         if name in report:
             print(f"== {name}")
             print(report[name].to_string(index=False, float_format=lambda v: f"{v:.4g}"))
@@ -719,7 +741,7 @@ __all__ = [
     "OUTCOME_ORDER", "OUTPUT_COLUMNS", "TABLE_FILES", "align_profiles", "attempts_distribution",
     "binomial_interval", "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary",
     "ensemble_report", "first_event_times", "junction_attempts", "kaplan_meier", "kaplan_meier_median",
-    "load_tables", "main", "outcome_fractions", "parameter_columns", "plot_aligned_profiles",
+    "load_tables", "main", "outcome_fractions", "outcome_table", "parameter_columns", "plot_aligned_profiles",
     "plot_count_distribution", "plot_outcome_fractions", "plot_time_to_event", "profile_summary",
     "time_to_first_t1", "time_to_outcome", "wilson_interval", "write_outputs",
 ]
