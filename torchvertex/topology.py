@@ -395,6 +395,7 @@ class T1Pass:
         self._dropped = 0
         self._validated: tuple | None = None
         self._euler: torch.Tensor | None = None
+        self._codes: torch.Tensor | None = None
 
     # ---------------------------------------------------------------- public
     def policy_codes(self, tissue: Tissue) -> torch.Tensor:
@@ -402,7 +403,10 @@ class T1Pass:
         codes = [POLICIES.index(p) for p in self.policies]
         if len(codes) not in (1, tissue.batch_size):
             raise ConfigError(f"{len(codes)} policies given for a batch of {tissue.batch_size} tissues")
-        return torch.tensor(codes, device=tissue.device).expand(tissue.batch_size)
+        cached = self._codes
+        if cached is None or cached.device != tissue.device or cached.shape[0] != tissue.batch_size:
+            self._codes = torch.tensor(codes, device=tissue.device).expand(tissue.batch_size)
+        return self._codes
 
     def validate(self, tissue: Tissue) -> None:
         """Check the pass against a tissue (policies per tissue, patch for the criterion)."""

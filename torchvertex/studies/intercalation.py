@@ -13,6 +13,10 @@ batch:
 * ``C``: σ ramped linearly from 1 to ``high`` over ``0 ≤ t ≤ ramp_c``;
 * ``D``: the same ramp over ``0 ≤ t ≤ ramp_d``.
 
+(The ramps formally start at ``t = −dt``: at exactly σ = 1 the flat sheet is an
+equilibrium and :func:`~torchvertex.simulate` would stop C and D at once as
+``equilibrated``, since its stopping rule does not know that a parameter is ramping.)
+
 Dynamics: explicit Euler with a fixed step ``dt`` (η = 1). Outputs: the time series of
 ``E(t) − E_uniform`` (``E_uniform`` the energy of the same sheet with σ = 1 everywhere,
 the flat uniform equilibrium), ``|F|(t)`` (norm of the concatenated free-vertex force
@@ -52,7 +56,7 @@ class Config:
     ramp_c: float = 1.0
     ramp_d: float = 10.0
     dt: float = 1e-3
-    t_max: float = 11.5
+    t_max: float = 10.5
     force_tol: float = 1e-6
     record_every: int = 10
     threshold: float | None = None
@@ -81,6 +85,7 @@ class Result:
             edge, NaN if none), ``edge_t1s`` (T1s of that edge), ``n_t1`` (all T1s),
             ``merges``, ``final_excess_energy``, ``status``.
         edge: id of the highlighted edge. e_uniform: ``E_uniform``.
+        final: the final batch (tissue ``b`` is case ``CASES[b]``).
         wall_time: seconds for the whole study.
         figures: paths of the PNG files written (empty without ``out_dir``).
     """
@@ -90,6 +95,7 @@ class Result:
     summary: pd.DataFrame
     edge: int
     e_uniform: float
+    final: Tissue
     wall_time: float
     figures: dict[str, Path] = field(default_factory=dict)
 
@@ -155,7 +161,7 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
         })
     summary = pd.DataFrame(rows)
     wall = time.perf_counter() - start
-    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, wall)
+    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, sim.tissue, wall)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
