@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from scipy import stats as sps
 
 from torchvertex import stats
 from torchvertex.errors import ConfigError
@@ -41,6 +42,14 @@ def short_again(tmp_path_factory):
 @pytest.fixture(scope="module")
 def other_seeds():
     return ap.run(ap.Config(replicas=3, t_max=3.0, seed=100))
+
+
+def _intervals_overlap(a: pd.DataFrame, b: pd.DataFrame, outcomes: list[str]) -> bool:
+    """Whether the Wilson intervals of every outcome's fraction overlap between two ensembles."""
+    fa = stats.outcome_fractions(a, by=(), outcomes=outcomes)
+    fb = stats.outcome_fractions(b, by=(), outcomes=outcomes)
+    lo_a, hi_a, lo_b, hi_b = (f[c].to_numpy() for f in (fa, fb) for c in ("lower", "upper"))
+    return bool(((lo_a <= hi_b) & (lo_b <= hi_a)).all())
 
 
 def _digest(path) -> str:
@@ -164,10 +173,7 @@ def test_other_seeds_differ_but_are_compatible(short_run, other_seeds):
         x, y = a[col].to_numpy(), b[col].to_numpy()
         se = math.sqrt(x.var(ddof=1) / x.size + y.var(ddof=1) / y.size)
         assert abs(x.mean() - y.mean()) <= 4 * se + 1e-9 * abs(x.mean())
-    fa = stats.outcome_fractions(a, by=(), outcomes=["max_time", "collapsed"])
-    fb = stats.outcome_fractions(b, by=(), outcomes=["max_time", "collapsed"])
-    lo_a, hi_a, lo_b, hi_b = (f[c].to_numpy() for f in (fa, fb) for c in ("lower", "upper"))
-    assert ((lo_a <= hi_b) & (lo_b <= hi_a)).all()
+    assert _intervals_overlap(a, b, ["max_time", "collapsed"])
 
 
 # ------------------------------------------------------------ full ensemble
@@ -189,3 +195,12 @@ def test_full_ensemble(tmp_path):
     rise = h.groupby("tissue")["appendage_height"].agg(lambda s: s.iloc[-1] / s.min())
     assert (rise > 2.0).mean() >= 0.5
     assert (results["appendage_height"] > SHORT.z_noise).sum() >= 3
+    # another 12 seeds: a different ensemble, statistically compatible with the first
+    other = ap.run(ap.Config(seed=100))["results"]
+    print(other[["replica", "seed", "outcome", "t_end", "n_t1", "appendage_height"]].to_string())
+    assert other["seed"].tolist() == list(range(100, 112))
+    assert not np.array_equal(other["n_t1"].to_numpy(), results["n_t1"].to_numpy()) or \
+        not np.array_equal(other["t_end"].to_numpy(), results["t_end"].to_numpy())
+    for col in ("n_t1", "t_end", "energy"):
+        assert sps.mannwhitneyu(results[col], other[col]).pvalue > 0.001, col
+    assert _intervals_overlap(results, other, ["collapsed", "max_time"])

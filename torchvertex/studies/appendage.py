@@ -293,7 +293,17 @@ def contacts(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
 # ---------------------------------------------------------------------- run
 def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.DataFrame,
                   e_start: torch.Tensor) -> pd.DataFrame:
-    """One row per replica (columns :data:`RESULT_COLUMNS`), deterministic given the seeds."""
+    """One row per replica (columns :data:`RESULT_COLUMNS`), deterministic given the seeds.
+
+    ``tissue``/``replica`` index in the batch; ``seed``; the parameters ``z_noise`` and
+    ``cable_amp``; ``outcome`` and ``reason`` (status and failure reason names); ``t_end``;
+    ``energy`` and ``energy_start`` (final and initial energy); ``height`` (largest |z| of the
+    sheet) and ``appendage_height`` (of an appendage-cell vertex), both above the plane of
+    the fixed boundary; ``n_t1`` (neighbour exchanges); ``n_attempts`` (logged topology
+    events: T1s and stochastic attempts that kept the neighbours); ``first_t1`` (time of the
+    first T1, NaN when none); ``appendage_floor_edges`` and ``appendage_off_floor`` (live
+    cable edges, appendage cells without floor contact, at the end).
+    """
     end = sim.tissue
     ts = sim.timeseries
     last = ts.groupby("tissue").tail(1).set_index("tissue")
