@@ -244,6 +244,28 @@ def test_junction_outside_the_window_is_resolved_deterministically():
     assert torch.allclose(new.x, ref.x) and torch.equal(new.next, ref.next)
 
 
+def test_t1_storm_is_visible_in_the_log_and_damped_by_the_stochastic_policy():
+    """Edges between two 'hot' cells (σ = 4) flip back and forth under the deterministic
+    rule (DESIGN.md §8); the log shows it as many attempts per junction."""
+    sheet = tv.hex_sheet(9, 10, type_names=("cell", "hot"))
+    types = (torch.rand(2, sheet.n_cells, generator=torch.Generator().manual_seed(0))[1:] < 0.4).long()
+    sheet = sheet.replace(cell_type=types)
+    pattern = tv.uniform_pattern(("cell", "hot"), tension={("hot", "hot"): 4.0})
+    cfg = tv.DynamicsConfig(integrator="euler", dt_max=0.002, max_step=0.01, t_max=0.5, record_every=100)
+    attempts = {}
+    for name, pol, st in (("det", "intercalate", None), ("sto", "stochastic", None),
+                          ("merge", "stochastic", topo.StochasticResolution(merge_after=4))):
+        tp = topo.T1Pass(pol, stochastic=st)
+        res = tv.simulate(sheet, pattern, cfg, topology=tp)
+        topo.check_topology(res.tissue, euler=topo.euler_characteristic(sheet))
+        ev = tp.events()
+        assert (ev.groupby("edge")["attempt"].max() == ev.groupby("edge").size()).all()
+        attempts[name] = (int(ev.groupby("edge").size().max()), ev["kind"].value_counts().to_dict())
+    assert attempts["det"][0] >= 10  # a storm: one junction flipped at least 10 times
+    assert attempts["sto"][0] < attempts["det"][0] and attempts["sto"][1]["kept"] > 0
+    assert attempts["merge"][1]["merge"] > 0 and attempts["merge"][0] <= attempts["sto"][0]
+
+
 # ------------------------------------------------------------ event log
 def test_event_log_is_buffered_on_device_and_flushed():
     sheet, pattern = marked_sheet(6, 6, [central_edge(tv.hex_sheet(6, 6))] * 2), pair_pattern([3.0, 3.0])

@@ -109,6 +109,10 @@ class StochasticResolution:
 
     Every stubborn resolution counts as one attempt of the junction (``edge_t1_count``).
     A junction that is not stubborn is resolved deterministically, as ``"intercalate"``.
+    When both configurations of a junction shrink (a stable 4-fold vertex, e.g. all four
+    cells under high tension) no resolution ends its cycle; with ``merge_after = n`` a
+    stubborn junction that has made ``n`` attempts is merged instead (kept as a 4-fold
+    vertex, as the ``"merge"`` policy does), which ends it.
     """
 
     window_time: float = 0.0
@@ -116,6 +120,7 @@ class StochasticResolution:
     flip_probability: float = 0.5
     max_angle: float = 30.0
     length_spread: float = 1.0
+    merge_after: int | None = None
 
     def __post_init__(self) -> None:
         if self.window_time < 0 or self.window_steps < 0:
@@ -126,6 +131,8 @@ class StochasticResolution:
             raise ConfigError(f"max_angle must lie in [0, 180] degrees, got {self.max_angle}")
         if self.length_spread < 0:
             raise ConfigError(f"length_spread must be >= 0, got {self.length_spread}")
+        if self.merge_after is not None and self.merge_after < 1:
+            raise ConfigError(f"merge_after must be >= 1 or None, got {self.merge_after}")
 
 
 @dataclass(frozen=True)
@@ -574,7 +581,12 @@ def _resolve(
     sides = _sides(tissue, four)
     distinct = (A != Bc) & (A != Cc) & (A != D) & (Bc != Cc) & (Bc != D) & (Cc != D)
     pol = policy.unsqueeze(1).expand(B, M)
+    now = tissue.t.unsqueeze(1)
+    window = torch.clamp_min(stoch.window_steps * tissue.dt, stoch.window_time).unsqueeze(1)
+    recent = (pol == STOCHASTIC) & (now - _g(tissue.edge_t1_time, e) <= window)
     is_merge = pol == MERGE
+    if stoch.merge_after is not None:
+        is_merge = is_merge | (recent & (_g(tissue.edge_t1_count, e) >= stoch.merge_after))
     ok_t1 = three_i & three_j & distinct & (sides[..., 2] < K) & (sides[..., 3] < K)
     ok = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc) & (is_merge | ok_t1)
 
@@ -586,9 +598,7 @@ def _resolve(
     ev = _select(cells, ok, key, C, rounds)
 
     # stochastic resolution of stubborn junctions
-    now = tissue.t.unsqueeze(1)
-    window = torch.clamp_min(stoch.window_steps * tissue.dt, stoch.window_time).unsqueeze(1)
-    stubborn = ev & (pol == STOCHASTIC) & (now - _g(tissue.edge_t1_time, e) <= window)
+    stubborn = ev & recent & ~is_merge
     u = rng.uniform(tissue.seed, tissue.rng_counter, (M, 4), dt_)
     flip = ~stubborn | (u[..., 0] < stoch.flip_probability)
     t1 = ev & ~is_merge & flip
