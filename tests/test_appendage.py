@@ -163,6 +163,14 @@ def test_same_seed_twice_is_bit_identical(short_run, short_again):
     assert torch.equal(a["tissue"].x, b["tissue"].x)
 
 
+def test_replica_in_the_batch_equals_its_single_run(short_run):
+    single = ap.run(ap.Config(replicas=1, t_max=SHORT.t_max, seed=SHORT.seed + 2))
+    in_batch = short_run[0]["results"].iloc[[2]].drop(columns=["tissue", "replica"]).reset_index(drop=True)
+    alone = single["results"].drop(columns=["tissue", "replica"]).reset_index(drop=True)
+    pd.testing.assert_frame_equal(in_batch, alone, check_exact=True)
+    assert torch.equal(short_run[0]["tissue"].x[2], single["tissue"].x[0])
+
+
 def test_other_seeds_differ_but_are_compatible(short_run, other_seeds):
     a, b = short_run[0]["results"], other_seeds["results"]
     assert b["seed"].tolist() == [100, 101, 102]
