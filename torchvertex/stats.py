@@ -553,7 +553,8 @@ def plot_outcome_fractions(table: pd.DataFrame, x: str | None = None, outcome: s
     return fig
 
 
-def plot_count_distribution(table: pd.DataFrame, count: str = "n_t1", ax: Axes | None = None) -> Figure:
+def plot_count_distribution(table: pd.DataFrame, count: str = "n_t1", ax: Axes | None = None,
+                            title: str | None = None) -> Figure:
     """Histogram(s) from :func:`count_distribution` or :func:`attempts_distribution`."""
     fig, ax = _axes(ax)
     fixed = [c for c in table.columns if c not in {count, "tissues", "junctions", "fraction"}]
@@ -562,7 +563,9 @@ def plot_count_distribution(table: pd.DataFrame, count: str = "n_t1", ax: Axes |
     for j, (values, sub) in enumerate(groups):
         ax.bar(sub[count] + (j - (len(groups) - 1) / 2) * width, sub["fraction"], width, label=_label(values, fixed))
     ax.set_xlabel(count)
-    ax.set_ylabel("fraction")
+    ax.set_ylabel("fraction of junctions" if "junctions" in table.columns else "fraction of tissues")
+    if title:
+        ax.set_title(title, fontsize="medium")
     if len(groups) > 1:
         ax.legend(fontsize="small")
     return fig
@@ -600,6 +603,7 @@ def plot_aligned_profiles(aligned: pd.DataFrame, summary: pd.DataFrame | None = 
             ax.fill_between(sub["tau"], sub["lower"], sub["upper"], color=line.get_color(), alpha=0.2)
         ax.legend(fontsize="small")
     ax.axvline(0, color="k", lw=0.8, ls=":")
+    ax.set_title("profiles aligned on the first T1 (median and 10–90 % band)", fontsize="medium")
     ax.set_xlabel("time from event")
     ax.set_ylabel(f"{value} − {value} at event")
     return fig
@@ -633,13 +637,14 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
     if "n_t1" in results.columns:
         out["t1_counts"] = count_distribution(results, cols)
         out["t1_summary"] = count_summary(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
-        out["fig_t1_counts"] = plot_count_distribution(out["t1_counts"])
+        out["fig_t1_counts"] = plot_count_distribution(out["t1_counts"], title="number of T1s per tissue")
     if "t_end" in results.columns:
         out["pinch_time"] = time_to_outcome(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
     if events is not None:
         t1 = events[events[kind].astype(str) == "t1"] if kind in events.columns else events
         out["attempts"] = attempts_distribution(events, results, cols, key, zeros=False)
-        out["fig_attempts"] = plot_count_distribution(out["attempts"], count="attempts")
+        out["fig_attempts"] = plot_count_distribution(out["attempts"], count="attempts",
+                                                      title="topology attempts per junction (edge)")
         if "t_end" in results.columns:
             out["first_t1"] = time_to_first_t1(results, t1, cols, key, confidence=confidence,
                                                n_resamples=n_resamples, rng=gen)
