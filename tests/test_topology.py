@@ -255,9 +255,8 @@ def test_t1_storm_is_visible_in_the_log_and_damped_by_the_stochastic_policy():
     attempts = {}
     for name, pol, st in (("det", "intercalate", None), ("sto", "stochastic", None),
                           ("merge", "stochastic", topo.StochasticResolution(merge_after=4))):
-        tp = topo.T1Pass(pol, stochastic=st)
-        res = tv.simulate(sheet, pattern, cfg, topology=tp)
-        topo.check_topology(res.tissue, euler=topo.euler_characteristic(sheet))
+        tp = topo.T1Pass(pol, stochastic=st, debug=True)  # invariants checked after every step
+        tv.simulate(sheet, pattern, cfg, topology=tp)
         ev = tp.events()
         assert (ev.groupby("edge")["attempt"].max() == ev.groupby("edge").size()).all()
         attempts[name] = (int(ev.groupby("edge").size().max()), ev["kind"].value_counts().to_dict())

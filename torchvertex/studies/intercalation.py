@@ -86,7 +86,8 @@ class Result:
             ``merges``, ``final_excess_energy``, ``status``.
         edge: id of the highlighted edge. e_uniform: ``E_uniform``.
         final: the final batch (tissue ``b`` is case ``CASES[b]``).
-        wall_time: seconds for the whole study.
+        wall_time: seconds for the whole study; cpu_time: CPU seconds of this process (on
+            a shared machine the wall time also counts other people's work).
         figures: paths of the PNG files written (empty without ``out_dir``).
     """
 
@@ -97,6 +98,7 @@ class Result:
     e_uniform: float
     final: Tissue
     wall_time: float
+    cpu_time: float
     figures: dict[str, Path] = field(default_factory=dict)
 
 
@@ -133,7 +135,7 @@ def build(config: Config) -> tuple[Tissue, Pattern, T1Pass, int]:
 
 def run(config: Config = Config(), out_dir: str | Path | None = None, progress: bool = False) -> Result:
     """Run the four cases in one batch; write tables and figures to ``out_dir`` if given."""
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     sheet, pattern, t1_pass, edge = build(config)
     uniform = uniform_pattern(TYPES)
     e_uniform = float(energy(sheet, uniform.resolve(sheet))[0])
@@ -160,8 +162,8 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
             "status": STATUS_NAMES[int(sim.tissue.status[b])],
         })
     summary = pd.DataFrame(rows)
-    wall = time.perf_counter() - start
-    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, sim.tissue, wall)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, sim.tissue, wall, cpu)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -170,7 +172,7 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
             out / "intercalation_events.csv", index=False)
         summary.to_csv(out / "intercalation_summary.csv", index=False)
         result.figures = plot(result, out)
-    print(f"single intercalation: {len(CASES)} cases, {sim.steps} steps, wall time {wall:.1f} s")
+    print(f"single intercalation: {len(CASES)} cases, {sim.steps} steps, wall time {wall:.1f} s (CPU {cpu:.1f} s)")
     return result
 
 
