@@ -14,6 +14,7 @@ from .geometry import Geometry, cell_centroids, edge_lengths, edge_midpoints, ge
 from .params import Params
 from .patterning import MidlineProfile, Pattern, Ramp, uniform_pattern
 from .tissue import STATUS_NAMES, Tissue, hex_sheet
+from .topology import PinchCriterion, StochasticResolution, T1Pass, check_topology, transition
 from .trajectory import Trajectory, TrajectoryWriter, read_tissue, write_tissue
 
 _RENDER = ("plot_tissue_3d", "plot_top_view", "plot_side_section", "plot_batch", "render_movie", "write_run_figures")
@@ -36,5 +37,6 @@ __all__ = [
     "energy_and_forces", "energy_terms", "equilibrium_side", "forces", "geometry", "hex_sheet",
     "hexagon_cell_energy", "max_height", "relax", "simulate", "step", "tissue_geometry", "uniform_pattern",
     "Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue", "export_trajectory", "read_mesh", "write_vtu",
+    "PinchCriterion", "StochasticResolution", "T1Pass", "check_topology", "transition",
     *_RENDER,
 ]
