@@ -86,7 +86,9 @@ class Config:
 
     Out-of-plane seed: the free vertices start with a uniform z-noise in
     ``[−z_noise, z_noise]`` drawn from each replica's own seed (the first draw of its
-    counter-based stream). Replica ``k`` has seed ``seed + k``.
+    counter-based stream). Replica ``k`` has seed ``seed + k``. The default 0.02 is about
+    2.6 % of ℓ0 ≈ 0.767: small enough that the sheet starts flat for all purposes, and it
+    breaks the up–down symmetry so that an out-of-plane instability can grow.
 
     Topology: policy ``"stochastic"`` with the default threshold ``2 σ η Δt``; a junction
     that is short again within ``stubborn_steps`` steps of its last change is resolved with
