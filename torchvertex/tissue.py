@@ -53,9 +53,11 @@ class Tissue:
         edge_alive: ``[B, E]`` bool, false for edges collapsed by a merge.
         edge_noise: ``[B, E]`` uniform variate in [-1, 1] per edge; the tension factor is
             ``1 + amplitude * edge_noise`` (0 = no noise, see :class:`Pattern`).
-        edge_t1_count: ``[B, E]`` int32 number of topology changes on each edge.
-        edge_t1_time: ``[B, E]`` time of each edge's last topology change (-inf: none).
-        n_t1: ``[B]`` int64 number of topology changes so far.
+        edge_t1_count: ``[B, E]`` int32 attempts of each junction (edge id): every T1,
+            merge or stochastic re-extension of the edge (:mod:`torchvertex.topology`).
+        edge_t1_time: ``[B, E]`` time of each edge's last attempt (-inf: none).
+        n_t1: ``[B]`` int64 number of T1 transitions (neighbour exchanges) so far; merges
+            and re-extensions that keep the neighbours are not counted.
         seed: ``[B]`` int64 per-tissue random seed.
         rng_counter: ``[B]`` int64 number of random draws made so far.
         t: ``[B]`` simulated time. dt: ``[B]`` current step size.
