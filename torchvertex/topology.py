@@ -631,11 +631,12 @@ def _resolve(
     next_idx = torch.stack([hp, tp, hn ^ 1, h, tn ^ 1, t], -1)
     next_val_t1 = torch.stack([hn, tn, h, tp ^ 1, t, hp ^ 1], -1)
     next_val_mg = torch.stack([hn, tn, hn ^ 1, h, tn ^ 1, t], -1)
-    keep_mg = torch.tensor([True, True, False, True, False, True], device=dev)
+    slot = torch.arange(6, device=dev)
+    keep_mg = (slot != 2) & (slot != 4)  # a merge writes next[hp], next[tp], next[h], next[t]
     next_val = torch.where(m1, next_val_t1, next_val_mg)
     # merged edges point to themselves (dead): next[h] = h, next[t] = t
-    next_val = torch.where(mm & (torch.arange(6, device=dev) == 3), h.unsqueeze(-1), next_val)
-    next_val = torch.where(mm & (torch.arange(6, device=dev) == 5), t.unsqueeze(-1), next_val)
+    next_val = torch.where(mm & (slot == 3), h.unsqueeze(-1), next_val)
+    next_val = torch.where(mm & (slot == 5), t.unsqueeze(-1), next_val)
     next_ok = m1.expand(B, M, 6) | (mm & keep_mg)
     nxt_new = _scatter(nxt, next_idx, next_val, next_ok)
 
