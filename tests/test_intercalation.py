@@ -42,6 +42,10 @@ def check_study(result: icl.Result, config: icl.Config) -> None:
         assert s.loc[case, "edge_t1s"] == 1 and s.loc[case, "n_t1"] == 1, case
     ev = result.events
     assert set(ev[ev["kind"] == "t1"]["edge"]) == {result.edge}
+    # after its T1 the edge lies between two ordinary cells: the pattern gives it σ = 1 again
+    _, pattern, _, _ = icl.build(config)
+    sigma = pattern.resolve(result.final).sigma[:, result.edge]
+    assert torch.allclose(sigma[[0, 2, 3]], torch.ones(3, dtype=sigma.dtype))
     # A: the energy decreases monotonically (also across the T1), |F| jumps at the T1
     e_a = series(result, "A")["excess_energy"].to_numpy()
     assert np.all(np.diff(e_a) <= 1e-12)

@@ -72,6 +72,9 @@ def test_t1_swaps_the_expected_neighbours_and_is_undone_by_a_second_t1():
     assert t1.x.shape == t.x.shape and t1.origin.shape == t.origin.shape
     assert bool(t1.vertex_alive.all()) and bool(t1.edge_alive.all())
     assert int(t1.n_t1[0]) == 1 and int(t1.edge_t1_count[0, e]) == 1
+    # the new edge's tension noise is redrawn (uniform in [-1, 1]), the others kept
+    assert float(t1.edge_noise[0, e]) != 0.0 and abs(float(t1.edge_noise[0, e])) <= 1.0
+    assert int((t1.edge_noise != t.edge_noise).sum()) == 1
     # orientation: every cell of the flat sheet still has its normal towards +z
     assert bool((tv.tissue_geometry(t1).vector_area[0, :, 2] > 0).all())
     # geometry of the new edge
@@ -352,6 +355,19 @@ def test_pinch_off_is_detected_on_a_bud_with_a_closed_neck():
     x[0, inner_v, 2] = 0.3  # a wide, shallow neck: not pinched
     x[0, ring_v, :2] = t.x[0, ring_v, :2] * 0.7 + 0.3 * centre[:2]
     assert int(topo.T1Pass(pinch=crit)(t.replace(x=x), params).status[0]) == RUNNING
+
+
+def test_simulate_stops_a_pinched_tissue():
+    t, ring_v, inner_v, centre = _patch_sheet()
+    x = t.x.clone()
+    x[0, ring_v, :2] = centre[:2] + 0.05 * (x[0, ring_v, :2] - centre[:2])
+    x[0, inner_v, 2] = 2.0
+    bud = tv.Tissue.stack([t, t.replace(x=x)])
+    tp = topo.T1Pass(pinch=topo.PinchCriterion(every=1), pattern=tv.uniform_pattern(("outside", "patch")))
+    res = tv.simulate(bud, tv.uniform_pattern(("outside", "patch")).expand(2),
+                      tv.DynamicsConfig(t_max=0.05, **EULER), topology=tp)
+    assert res.outcomes == ["equilibrated", "pinched"]
+    assert float(res.tissue.t[1]) == pytest.approx(1e-3)  # stopped after the step that pinched
 
 
 def test_in_plane_collapse_is_reported_as_collapsed_not_pinched():
