@@ -15,7 +15,9 @@ same seed and cable noise, z held at 0).
 
 Outcomes (``Tissue.status``): ``equilibrated`` (a buckled or flat patch at rest),
 ``pinched`` (the ring closed: the bud detached), ``collapsed`` (the patch crushed in the
-plane), ``max_time``, ``failed``.
+plane), ``max_time``, ``failed`` (``reason`` says why, e.g. a cell's area collapsed), and
+``max_steps`` for a tissue still running when ``dynamics.max_steps`` ran out (T1 storms
+can shrink the step so much that ``t_max`` is never reached).
 
 Files in ``out_dir`` (each rewritten atomically as tissues finish, so a killed job keeps
 every finished tissue): ``results.parquet`` (one row per tissue), ``timeseries.parquet``
@@ -77,6 +79,8 @@ class Config:
         topology: T1 policy and threshold (:mod:`torchvertex.topology`).
         device, dtype: where and in which precision to run.
         save_geometry: write ``final_geometry.npz`` and ``final.h5``.
+        compact_every: steps per round; stopped tissues leave the batch between rounds
+            (0: one round, the batch keeps its size).
     """
 
     T: tuple[float, ...] = (3.0, 4.5, 6.0)
@@ -92,10 +96,13 @@ class Config:
     device: str = "cpu"
     dtype: str = "float64"
     save_geometry: bool = True
+    compact_every: int = 200
 
     def __post_init__(self) -> None:
         if not self.T:
             raise ConfigError("experiment.T must list at least one cable tension")
+        if self.compact_every < 0:
+            raise ConfigError(f"experiment.compact_every must be >= 0, got {self.compact_every}")
         if self.n_seeds < 1:
             raise ConfigError(f"experiment.n_seeds must be >= 1, got {self.n_seeds}")
         if not 0 < self.f:
@@ -142,110 +149,160 @@ def build(config: Config) -> tuple[Tissue, Pattern, pd.DataFrame]:
     n_patch = int((tissue.cell_type[0] == TYPES.index("patch")).sum())
     if n_patch == 0:
         raise ConfigError(f"tissue.patch_radius = {config.tissue.patch_radius} selects no patch cell")
-    pat = Pattern.stack([pattern(config, T) for T in table["T"]])
+    pat = build_pattern(config, table)
     tissue = pat.draw_noise(tissue)
     return tissue, pat, table
 
 
-class _JobWriter:
-    """``on_check`` hook of :func:`simulate`: writes each tissue's row as soon as it stops."""
+def build_pattern(config: Config, table: pd.DataFrame) -> Pattern:
+    """The stacked pattern of the ensemble ``table`` (one row per tissue)."""
+    return Pattern.stack([pattern(config, T) for T in table["T"]])
 
-    def __init__(self, out_dir: Path | None, config: Config, table: pd.DataFrame, pat: Pattern,
-                 topo: Any, n_patch: int) -> None:
+
+def _select_pattern(pat: Pattern, index: np.ndarray) -> Pattern:
+    """The sub-batch ``index`` of a stacked pattern (tables, ramps and profiles)."""
+    idx = torch.as_tensor(index, dtype=torch.long, device=pat.a.device)
+
+    def sub(obj: Any) -> Any:
+        return dataclasses.replace(obj, **{f.name: getattr(obj, f.name)[idx] for f in dataclasses.fields(obj)
+                                           if isinstance(getattr(obj, f.name), torch.Tensor)})
+
+    return dataclasses.replace(sub(pat), ramps=tuple(sub(r) for r in pat.ramps),
+                               profiles=tuple(sub(p) for p in pat.profiles))
+
+
+class _JobWriter:
+    """``on_check`` hook of :func:`simulate`: writes each tissue's row as soon as it stops.
+
+    The batch it sees may be a sub-batch of the job (finished tissues are dropped between
+    rounds, see :func:`run`): :meth:`bind` tells it which tissues (``ids``), with which
+    pattern and topology pass, and the steps already done.
+    """
+
+    def __init__(self, out_dir: Path | None, config: Config, table: pd.DataFrame, n_patch: int,
+                 progress: bool = False) -> None:
         self.out = out_dir
-        self.config, self.pattern, self.topo = config, pat, topo
-        meta = table.assign(c=config.c, f=config.f, noise=config.noise, nx=config.tissue.nx, ny=config.tissue.ny,
-                            patch_radius=config.tissue.patch_radius, n_patch=n_patch)
-        self.meta = meta
+        self.config = config
+        self.meta = table.assign(c=config.c, f=config.f, noise=config.noise, nx=config.tissue.nx,
+                                 ny=config.tissue.ny, patch_radius=config.tissue.patch_radius, n_patch=n_patch)
         self.written = np.zeros(len(table), dtype=bool)
+        self.final: list[Tissue | None] = [None] * len(table)
+        self.rows: list[pd.DataFrame] = []
         self.samples: list[pd.DataFrame] = []
+        self.records: list[pd.DataFrame] = []
+        self.past_events: list[pd.DataFrame] = []
         self.start = time.perf_counter()
         self.geometry: dict[str, np.ndarray] | None = None
+        self.bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=len(table), desc="tissues", unit="tissue", leave=False)
         if out_dir is not None:
             self.results = TableFile(out_dir / "results.parquet", RESULT_COLUMNS)
             self.timeseries = TableFile(out_dir / "timeseries.parquet", TIMESERIES_COLUMNS)
             self.events = TableFile(out_dir / "events.parquet")
             for t in (self.results, self.timeseries, self.events):
                 t.touch()
-        else:
-            self.results = self.timeseries = self.events = None
-        self.rows: list[pd.DataFrame] = []
 
-    def _state(self, tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
-        """Energy ``[B]`` and force norm ``[B]`` of the batch now."""
-        params = self.pattern.resolve(tissue)
-        e, f, _ = velocity(tissue, params, self.config.dynamics)
-        return e, torch.linalg.vector_norm(f.flatten(1), dim=1)
+    def bind(self, ids: np.ndarray, pat: Pattern, topo: Any, step_offset: int) -> None:
+        """Start a round on the tissues ``ids`` of the job."""
+        self.ids, self.pattern, self.topo, self.offset = ids, pat, topo, step_offset
+
+    def _state(self, tissue: Tissue) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Energy, force norm and height ``[B]`` of the (sub-)batch now."""
+        e, f, _ = velocity(tissue, self.pattern.resolve(tissue), self.config.dynamics)
+        fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
+        return e.cpu().numpy(), fnorm.cpu().numpy(), max_height(tissue).cpu().numpy()
 
     def __call__(self, tissue: Tissue, step: int) -> None:
-        e, fnorm = self._state(tissue)
-        h = max_height(tissue).cpu().numpy()
-        sample = pd.DataFrame({"tissue": np.arange(tissue.batch_size), "step": step, "t": tissue.t.cpu().numpy(),
-                               "energy": e.cpu().numpy(), "force_norm": fnorm.cpu().numpy(),
-                               "height": h, "n_t1": tissue.n_t1.cpu().numpy()})
-        self.samples.append(sample[~self.written])
-        new = (tissue.status != RUNNING).cpu().numpy() & ~self.written
+        e, fnorm, h = self._state(tissue)
+        step += self.offset
+        open_ = ~self.written[self.ids]
+        sample = pd.DataFrame({"tissue": self.ids, "step": step, "t": tissue.t.cpu().numpy(), "energy": e,
+                               "force_norm": fnorm, "height": h, "n_t1": tissue.n_t1.cpu().numpy()})
+        self.samples.append(sample[open_])
+        new = (tissue.status != RUNNING).cpu().numpy() & open_
         if new.any():
-            self._write(tissue, np.flatnonzero(new), step, e.cpu().numpy(), h)
+            self._write(tissue, np.flatnonzero(new), step, e, h)
+        if self.bar is not None:
+            self.bar.n = int(self.written.sum())
+            self.bar.set_postfix(t=f"{float(tissue.t.max()):.3g}", t1=int(tissue.n_t1.sum()), batch=len(self.ids))
+            self.bar.refresh()
 
-    def _write(self, tissue: Tissue, idx: np.ndarray, step: int, e: np.ndarray, h: np.ndarray) -> None:
-        """Record the tissues ``idx`` as finished and rewrite the job's files."""
-        rows = self.meta.iloc[idx].copy()
-        rows["outcome"] = [STATUS_NAMES[int(s)] for s in tissue.status.cpu().numpy()[idx]]
-        rows["reason"] = [REASON_NAMES[int(r)] for r in tissue.reason.cpu().numpy()[idx]]
-        rows["t_end"] = tissue.t.cpu().numpy()[idx]
+    def _write(self, tissue: Tissue, local: np.ndarray, step: int, e: np.ndarray, h: np.ndarray) -> None:
+        """Record the tissues at rows ``local`` of the sub-batch as finished and rewrite the files."""
+        ids = self.ids[local]
+        rows = self.meta.iloc[ids].copy()
+        status = tissue.status.cpu().numpy()[local]
+        rows["outcome"] = [STATUS_NAMES[int(s)] if s != RUNNING else "max_steps" for s in status]
+        rows["reason"] = [REASON_NAMES[int(r)] for r in tissue.reason.cpu().numpy()[local]]
+        rows["t_end"] = tissue.t.cpu().numpy()[local]
         rows["step_end"] = step
-        rows["energy"] = e[idx]
-        rows["height"] = h[idx]
-        rows["n_t1"] = tissue.n_t1.cpu().numpy()[idx]
+        rows["energy"] = e[local]
+        rows["height"] = h[local]
+        rows["n_t1"] = tissue.n_t1.cpu().numpy()[local]
         rows["wall_time"] = time.perf_counter() - self.start
         rows = rows[RESULT_COLUMNS]
         self.rows.append(rows)
-        self.written[idx] = True
+        self.written[ids] = True
         if self.out is None:
             return
         self.results.append(rows)
         samples = pd.concat(self.samples, ignore_index=True)
-        self.timeseries.append(samples[samples["tissue"].isin(idx)][TIMESERIES_COLUMNS])
-        self.events.append(self._events(idx))
+        self.timeseries.append(samples[samples["tissue"].isin(ids)][TIMESERIES_COLUMNS])
+        events = self._round_events()
+        self.events.append(events[events["tissue"].isin(ids)])
         if self.config.save_geometry:
-            self._save_geometry(tissue, idx)
+            self._save_geometry(tissue, local)
 
-    def _events(self, idx: np.ndarray) -> pd.DataFrame:
-        log = self.topo.events()
-        if len(log) == 0 or "tissue" not in log:
-            return log
-        return log[log["tissue"].isin(idx)]
+    def _round_events(self) -> pd.DataFrame:
+        """This round's event log with the job's tissue ids."""
+        events = self.topo.events()
+        return events.assign(tissue=self.ids[events["tissue"].to_numpy()])
 
-    def _save_geometry(self, tissue: Tissue, idx: np.ndarray) -> None:
+    def _save_geometry(self, tissue: Tissue, local: np.ndarray) -> None:
+        ids = self.ids[local]
         if self.geometry is None:
-            B, V, K = tissue.batch_size, tissue.n_vertices, tissue.max_sides
+            B, V, C, K = len(self.written), tissue.n_vertices, tissue.n_cells, tissue.max_sides
             self.geometry = {
-                "x": np.full((B, V, 3), np.nan), "loops": np.zeros((B, tissue.n_cells, K), dtype=np.int64),
-                "loop_mask": np.zeros((B, tissue.n_cells, K), dtype=bool),
-                "cell_type": tissue.cell_type.cpu().numpy(), "vertex_alive": np.zeros((B, V), dtype=bool),
-                "finished": np.zeros(B, dtype=bool), "type_names": np.array(tissue.type_names),
+                "x": np.full((B, V, 3), np.nan), "loops": np.zeros((B, C, K), dtype=np.int64),
+                "loop_mask": np.zeros((B, C, K), dtype=bool), "cell_type": np.zeros((B, C), dtype=np.int64),
+                "vertex_alive": np.zeros((B, V), dtype=bool), "finished": np.zeros(B, dtype=bool),
+                "type_names": np.array(tissue.type_names),
             }
         g = self.geometry
-        g["x"][idx] = tissue.x[idx].detach().cpu().numpy()
-        g["loops"][idx] = tissue.loops[idx].cpu().numpy()
-        g["loop_mask"][idx] = tissue.loop_mask[idx].cpu().numpy()
-        g["vertex_alive"][idx] = tissue.vertex_alive[idx].cpu().numpy()
-        g["cell_type"][idx] = tissue.cell_type[idx].cpu().numpy()
-        g["finished"][idx] = True
+        g["x"][ids] = tissue.x[local].detach().cpu().numpy()
+        g["loops"][ids] = tissue.loops[local].cpu().numpy()
+        g["loop_mask"][ids] = tissue.loop_mask[local].cpu().numpy()
+        g["vertex_alive"][ids] = tissue.vertex_alive[local].cpu().numpy()
+        g["cell_type"][ids] = tissue.cell_type[local].cpu().numpy()
+        g["finished"][ids] = True
         write_npz(g, self.out / "final_geometry.npz")
 
-    def finish(self, result: SimResult) -> dict[str, pd.DataFrame]:
+    def end_round(self, result: SimResult) -> None:
+        """Keep the round's full time series, event log and final states."""
+        ts = result.timeseries
+        if len(ts):
+            self.records.append(ts.assign(tissue=self.ids[ts["tissue"].to_numpy()], step=ts["step"] + self.offset))
+        self.past_events.append(self._round_events())
+        for k, i in enumerate(self.ids):
+            self.final[i] = result.tissue.select([k])
+
+    def finish(self, tissue: Tissue, step: int) -> dict[str, pd.DataFrame]:
         """Write the tissues still running (``max_steps`` reached), the full time series and
         the event log; return the job's tables."""
-        left = np.flatnonzero(~self.written)
+        left = np.flatnonzero(~self.written[self.ids])
         if left.size:
-            e, _ = self._state(result.tissue)
-            self._write(result.tissue, left, result.steps, e.cpu().numpy(), max_height(result.tissue).cpu().numpy())
+            e, _, h = self._state(tissue)
+            self._write(tissue, left, step, e, h)
+        if self.bar is not None:
+            self.bar.close()
         results = pd.concat(self.rows, ignore_index=True).sort_values("tissue").reset_index(drop=True)
-        ts = result.timeseries.drop(columns=["dt"], errors="ignore")
-        ts = ts[TIMESERIES_COLUMNS] if len(ts) else pd.DataFrame(columns=TIMESERIES_COLUMNS)
-        events = self.topo.events()
+        ts = pd.concat(self.records, ignore_index=True) if self.records else pd.DataFrame(columns=TIMESERIES_COLUMNS)
+        ts = ts[TIMESERIES_COLUMNS].sort_values(["tissue", "step"]).reset_index(drop=True)
+        events = pd.concat(self.past_events, ignore_index=True)
+        events = events.sort_values(["tissue", "time", "edge"], kind="stable").reset_index(drop=True)
         if self.out is not None:
             self.results.replace(results)
             self.timeseries.replace(ts)
@@ -264,28 +321,58 @@ def _plain(value: Any) -> Any:
 def run(config: Config = Config(), out_dir: Path | str | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the ensemble of ``config``; write its files into ``out_dir`` (when given).
 
-    Returns ``{"results", "timeseries", "events"}`` DataFrames, the final ``tissue`` and
-    ``steps``, ``wall_time`` and ``steps_per_second`` of the batch.
+    The batch runs in rounds of ``compact_every`` steps; after a round the tissues that
+    stopped are dropped from the batch, so the last, slowest tissues do not drag the whole
+    batch along (a stopped tissue still costs a full evaluation per step inside
+    :func:`simulate`). Tissue states, clocks, T1 counters and random streams carry over;
+    the step controller and the topology pass restart each round.
+
+    Returns ``{"results", "timeseries", "events"}`` DataFrames, the final ``tissue`` (the
+    whole batch, in ensemble order) and the job's figures, also written to
+    ``job_summary.json``: ``tissues``, ``steps`` (of the longest-running tissue),
+    ``tissue_steps`` (summed over tissues), ``wall_time``, ``steps_per_second``,
+    ``tissue_steps_per_second`` and ``threads``.
     """
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "budding_config.json").write_text(json.dumps(_plain(config), indent=2))
+    start = time.perf_counter()
     tissue, pat, table = build(config)
-    topo = config.topology.build(config.dynamics.mobility, pat, patch="patch")
     n_patch = int((tissue.cell_type[0] == TYPES.index("patch")).sum())
-    writer = _JobWriter(out, config, table, pat, topo, n_patch)
-    result = simulate(tissue, pat, config.dynamics, topology=topo, on_check=writer, progress=progress)
-    tables = writer.finish(result)
+    writer = _JobWriter(out, config, table, n_patch, progress=progress)
+    dyn = config.dynamics
+    full_pattern, ids = pat, np.arange(tissue.batch_size)
+    steps = tissue_steps = 0
+    while True:
+        topo = config.topology.build(dyn.mobility, pat, patch="patch")
+        writer.bind(ids, pat, topo, steps)
+        budget = dyn.max_steps - steps
+        round_cfg = dataclasses.replace(dyn, max_steps=min(budget, config.compact_every or budget))
+        result = simulate(tissue, pat, round_cfg, topology=topo, on_check=writer)
+        writer.end_round(result)
+        steps += result.steps
+        tissue_steps += result.steps * len(ids)
+        tissue = result.tissue
+        running = (tissue.status == RUNNING).cpu().numpy()
+        if not running.any() or steps >= dyn.max_steps:
+            break
+        if not running.all():
+            keep = np.flatnonzero(running)
+            tissue, pat, ids = tissue.select(keep), _select_pattern(pat, keep), ids[keep]
+    tables = writer.finish(tissue, steps)
+    final = Tissue.stack(writer.final)
     if out is not None and config.save_geometry:
-        try:
-            from ..trajectory import write_tissue
-        except ImportError:
-            write_tissue = None
-        if write_tissue is not None:
-            write_tissue(out / "final.h5", result.tissue, pat, run="final", step=result.steps)
-    return {**tables, "tissue": result.tissue, "steps": result.steps, "wall_time": result.wall_time,
-            "steps_per_second": result.steps / max(result.wall_time, 1e-12)}
+        from ..trajectory import write_tissue
+
+        write_tissue(out / "final.h5", final, full_pattern, run="final", step=steps)
+    wall = time.perf_counter() - start
+    summary = {"tissues": final.batch_size, "steps": steps, "tissue_steps": tissue_steps, "wall_time": wall,
+               "steps_per_second": steps / max(wall, 1e-12), "tissue_steps_per_second": tissue_steps / max(wall, 1e-12),
+               "threads": torch.get_num_threads()}
+    if out is not None:
+        (out / "job_summary.json").write_text(json.dumps(summary, indent=2))
+    return {**tables, "tissue": final, **summary}
 
 
-__all__ = ["Config", "TYPES", "build", "ensemble", "pattern", "run"]
+__all__ = ["Config", "TYPES", "build", "build_pattern", "ensemble", "pattern", "run"]
