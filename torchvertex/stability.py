@@ -18,9 +18,14 @@ Pipeline, all batched over the ``B`` tissues of a :class:`~torchvertex.Tissue`:
    all of them seeded recovers all their columns exactly (compressed Hessian, Curtis,
    Powell & Reid 1974). That is ~40-100 HVPs for a hexagonal sheet of any size instead
    of one per degree of freedom.
-3. :func:`leading_eigenvalue` takes ``μ_min`` from a dense batched ``eigh`` (small
-   problems) or from batched Lanczos with full re-orthogonalisation on HVPs
-   (:func:`lanczos_lowest`, large problems), and the unstable mode's shape on request.
+3. :func:`leading_eigenvalue` takes ``μ_min`` from a dense batched ``eigvalsh``/``eigh``
+   (up to ``dense_max_dof`` DOFs) or from batched Lanczos with full
+   re-orthogonalisation on HVPs (:func:`lanczos_lowest`, larger problems), and the
+   unstable mode's shape on request. The low end of a sheet's spectrum is clustered
+   (long-wavelength soft modes), so Lanczos needs a Krylov space of a few hundred
+   vectors (≈ 400 HVPs for the 540 out-of-plane DOFs of a 16 × 19 sheet, against 18
+   coloured HVPs for the dense Hessian at c = 0, 49 with bending): dense wins wherever
+   the ``[B, n, n]`` matrices fit in memory.
 
 Out-of-plane block. At a flat state (all vertices in one plane ``z = z0``) the energy is
 even under the reflection ``z − z0 → −(z − z0)`` (areas, lengths and ``n_α · n_β`` are
@@ -82,7 +87,7 @@ class StabilityConfig:
     block: str = "auto"
     dense_max_dof: int = 3000
     dense_max_elements: int = 30_000_000
-    lanczos_max_iter: int = 400
+    lanczos_max_iter: int = 1000
     lanczos_tol: float = 1e-8
     flat_tol: float = 1e-10
     mobility: float = 1.0
@@ -130,7 +135,8 @@ def select_params(params: Params, index: torch.Tensor, batch_size: int) -> Param
     """Rows ``index`` of every per-tissue parameter tensor (leading dim ``batch_size``)."""
 
     def sel(v: float | torch.Tensor) -> float | torch.Tensor:
-        if isinstance(v, torch.Tensor) and v.dim() >= 1 and v.shape[0] == batch_size:
+        # per-tissue values are [B, n] (or [B, 1]); [n] tensors are shared by all tissues
+        if isinstance(v, torch.Tensor) and v.dim() >= 2 and v.shape[0] == batch_size:
             return v[index]
         return v
 
@@ -312,9 +318,12 @@ def _block_dofs(tissue: Tissue, block: str) -> tuple[torch.Tensor, torch.Tensor]
 
 
 def is_flat(tissue: Tissue, tol: float = 1e-10) -> torch.Tensor:
-    """``[B]`` bool, every vertex of the tissue lies in one plane ``z = const`` (to ``tol``)."""
+    """``[B]`` bool, every live vertex of the tissue lies in one plane ``z = const`` (to ``tol``)."""
     z = tissue.x[..., 2]
-    return (z.amax(1) - z.amin(1)) <= tol
+    alive = tissue.vertex_alive
+    top = torch.where(alive, z, torch.full_like(z, -math.inf)).amax(1)
+    bottom = torch.where(alive, z, torch.full_like(z, math.inf)).amin(1)
+    return (top - bottom) <= tol
 
 
 def resolve_block(tissue: Tissue, block: str, flat_tol: float = 1e-10) -> str:
@@ -461,10 +470,14 @@ def leading_eigenvalue(tissue: Tissue, source: ParamSource, method: str = "auto"
         chunk = max(1, config.dense_max_elements // max(1, n * n))
         mus, vecs = [], []
         for s in range(0, B, chunk):  # memory-bounded chunks of the batch
-            evals, evecs = torch.linalg.eigh(H[s:s + chunk])
+            if return_mode:
+                evals, evecs = torch.linalg.eigh(H[s:s + chunk])
+                vecs.append(evecs[:, :, 0])
+            else:  # eigenvalues only: several times cheaper than eigh
+                evals = torch.linalg.eigvalsh(H[s:s + chunk])
             mus.append(evals[:, 0])
-            vecs.append(evecs[:, :, 0])
-        mu, vec = torch.cat(mus), torch.cat(vecs)
+        mu = torch.cat(mus)
+        vec = torch.cat(vecs) if return_mode else None
         converged = torch.ones(B, dtype=torch.bool, device=tissue.device)
     else:
         def matvec(v: torch.Tensor) -> torch.Tensor:

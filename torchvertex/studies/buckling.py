@@ -31,7 +31,10 @@ Critical values per case: ``crit_lambda`` where λ_m crosses 0 (linear interpola
 the grid) and ``crit_h`` from the onset of ``h > h_tol``: the first grid point (from the
 stable side) above the tolerance, refined by ``n_bisect`` bisections of the bracket (all
 cases bisected together in one batch); the midpoint of the final bracket is reported.
-They *agree* when they differ by at most the grid spacing of the bracket.
+They *agree* when they differ by at most the grid spacing of the bracket. Either is
+``nan`` when the grid holds no transition (λ_m or h never crosses from the stable side),
+and ``crit_h`` also when the first grid point is already buckled. Everything runs in
+float64 (the force tolerances are below float32 resolution).
 
 Outputs (``out_dir``): ``{name}_tissues.{parquet,csv}`` (one row per tissue),
 ``{name}_critical.{parquet,csv}`` (one row per case), ``{name}_height.png``,
@@ -84,7 +87,11 @@ class _Common:
     fire_dt_max: float = 0.2
     eig_method: str = "auto"
     render: bool = True
-    dtype: str = "float64"
+
+    def _coerce(self, *names: str) -> None:
+        # Hydra/OmegaConf hand sequences over as lists; store them as tuples (hashable, frozen)
+        for name in ("stretches", "bendings", *names):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
 
     def _check(self, values: tuple[float, ...], name: str) -> None:
         if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
@@ -97,8 +104,6 @@ class _Common:
             raise ConfigError(f"need 0 < z_noise < h_tol, got z_noise={self.z_noise}, h_tol={self.h_tol}")
         if self.n_bisect < 0 or self.max_steps < 1 or self.relax_chunk < 1:
             raise ConfigError("n_bisect must be >= 0, max_steps and relax_chunk >= 1")
-        if self.dtype not in ("float64", "float32"):
-            raise ConfigError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
 
 
 @dataclass(frozen=True)
@@ -117,13 +122,13 @@ class CableConfig(_Common):
         max_steps: FIRE step cap per relaxation. relax_chunk: steps between compactions.
         fire_dt_max: largest FIRE step (``FireConfig.dt_max``; 0.2 is stable for these sheets).
         eig_method: ``auto``, ``dense`` or ``lanczos`` (:class:`~torchvertex.stability.StabilityConfig`).
-        render: draw a 3D picture of one buckled patch (the largest value, first case).
-        dtype: ``float64`` or ``float32``.
+        render: draw a 3D picture of one buckled patch (the tissue of largest h).
     """
 
     T_values: tuple[float, ...] = field(default_factory=lambda: _grid(1.0, 3.5, 24))
 
     def __post_init__(self) -> None:
+        self._coerce("T_values")
         self._check(self.T_values, "T_values")
 
 
@@ -141,6 +146,7 @@ class StiffnessConfig(_Common):
     cable_tension: float = 1.0
 
     def __post_init__(self) -> None:
+        self._coerce("f_values")
         self._check(self.f_values, "f_values")
         if min(self.f_values) <= 0:
             raise ConfigError(f"f_values must be positive, got {self.f_values}")
@@ -202,9 +208,8 @@ def patch_height(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
 
 
 def _sheets(cfg: _Common, cases: list[tuple[float, float]], n_per_case: int, seed0: int) -> Tissue:
-    dtype = getattr(torch, cfg.dtype)
     sheets = [hex_sheet(cfg.nx, cfg.ny, patch_radius=cfg.patch_radius, stretch=s, batch_size=n_per_case,
-                        seed=[seed0 + i * n_per_case + k for k in range(n_per_case)], dtype=dtype)
+                        seed=[seed0 + i * n_per_case + k for k in range(n_per_case)])
               for i, (s, _) in enumerate(cases)]
     return Tissue.stack(sheets)
 
@@ -386,36 +391,27 @@ def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Pa
 
 
 def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> Path:
-    """Draw tissue ``b`` in 3D (patch cells orange, outside cells grey) to a PNG.
+    """Draw tissue ``b`` in 3D (cells coloured by type) to a PNG with :mod:`torchvertex.render`.
 
-    A minimal Axes3D / Poly3DCollection picture; z is exaggerated ×2 for visibility.
+    The energy is even in z, so a patch that buckled downwards is mirrored to point up
+    (the title says so); axes have equal scale.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    x = tissue.x[b].detach().cpu().numpy().copy()
-    x[:, 2] *= 2.0
-    polys = tissue.polygons(b)
-    types = tissue.cell_type[b].cpu().numpy()
-    fig = plt.figure(figsize=(6.5, 5), dpi=110)
-    ax = fig.add_subplot(projection="3d")
-    faces = [x[p] for p in polys]
-    colours = ["tab:orange" if t == 1 else "lightgrey" for t in types]
-    ax.add_collection3d(Poly3DCollection(faces, facecolors=colours, edgecolors="k", linewidths=0.3, alpha=0.95))
-    lo, hi = x.min(0), x.max(0)
-    span = (hi - lo).max() / 2
-    mid = (hi + lo) / 2
-    ax.set_xlim(mid[0] - span, mid[0] + span)
-    ax.set_ylim(mid[1] - span, mid[1] + span)
-    ax.set_zlim(mid[2] - span / 3, mid[2] + span / 3)
-    ax.set_box_aspect((1, 1, 1 / 3))
-    ax.view_init(elev=28, azim=-60)
-    ax.set_title(title + " (z ×2)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
+    from ..render import plot_tissue_3d
+
+    one = tissue.select([b])
+    z = one.x[..., 2]
+    mirrored = bool((z.sum() < 0).item()) and bool((z.amin() < -z.amax()).item())
+    if mirrored:
+        x = one.x.clone()
+        x[..., 2] = -x[..., 2]
+        one = one.replace(x=x)
+    ax = plot_tissue_3d(one, 0, color_by="type", edge_color="black", elev=22.0, azim=-60.0,
+                        title=title + (" (mirrored in z)" if mirrored else ""))
+    fig = ax.figure
+    fig.set_size_inches(7, 5.5)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
 
