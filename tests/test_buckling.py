@@ -86,7 +86,7 @@ def test_no_bistability_just_below_the_transition(cable):
     k = int(np.flatnonzero((df.case == df.case.iloc[0]).to_numpy() & (df["T"] > crit + 0.2).to_numpy())[0])
     start = res.buckled.select([k])
     assert float(patch_height(start)[0]) > 0.3
-    T_below = crit - 0.15
+    T_below = crit - 0.05
     fire = FireConfig(force_tol=cfg.force_tol, max_steps=20_000, dt_max=cfg.fire_dt_max)
     back = relax_batch(start.replace(status=torch.full_like(start.status, RUNNING)),
                        Pattern.stack([cable_pattern(T_below, 0.0)]), fire)
