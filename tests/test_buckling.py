@@ -65,6 +65,16 @@ def test_cable_ordering_with_bending_and_stretch(cable):
         assert v[(1.04, 0.0)] > v[(1.0, 0.0)] and v[(1.04, 0.03)] > v[(1.0, 0.03)]  # stretch
 
 
+def test_cable_regression_values(cable):
+    """Stored critical T of the small sheet. Regenerate with
+    ``python -c "import numpy as np; from torchvertex.studies.buckling import CableConfig, run_cable;
+    print(run_cable(CableConfig(T_values=tuple(np.round(np.linspace(1.5, 3.5, 9), 6)), nx=10, ny=11,
+    patch_radius=1.6, n_bisect=2, max_steps=6000)).critical)"``."""
+    _, res, _ = cable
+    assert res.critical.crit_lambda.to_numpy() == pytest.approx([2.257128, 2.512739, 2.956792, 3.224511], abs=2e-3)
+    assert res.critical.crit_h.to_numpy() == pytest.approx([2.28125, 2.53125, 2.96875, 3.21875], abs=1e-6)
+
+
 def test_cable_outputs_written(cable):
     _, res, out = cable
     names = {p.name for p in res.files}
