@@ -87,6 +87,11 @@ class Pattern:
     noise: torch.Tensor
     ramps: tuple[Ramp, ...] = ()
     profiles: tuple[MidlineProfile, ...] = ()
+    has_bending: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.has_bending is None:  # decided once here, so resolve() needs no host sync
+            object.__setattr__(self, "has_bending", bool((self.c != 0).any()))
 
     @property
     def batch_size(self) -> int:
@@ -216,7 +221,7 @@ class Pattern:
                 fields[f.name] = torch.cat([getattr(o, f.name) for o in objs]) if isinstance(v, torch.Tensor) else v
             return cls(**fields)
 
-        out = cat(patterns, Pattern)
+        out = dataclasses.replace(cat(patterns, Pattern), has_bending=any(p.has_bending for p in patterns))
         ramps = tuple(cat([p.ramps[i] for p in patterns], Ramp) for i in range(len(ref.ramps)))
         profiles = tuple(cat([p.profiles[i] for p in patterns], MidlineProfile) for i in range(len(ref.profiles)))
         return dataclasses.replace(out, ramps=ramps, profiles=profiles)
@@ -291,7 +296,7 @@ class Pattern:
                 sigma = torch.where(hit, prof.value(mid), sigma)
         amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
         sigma = sigma * (1 + amp * tissue.edge_noise)
-        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary
+        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
         return Params(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
 
 
