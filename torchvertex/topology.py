@@ -2,7 +2,9 @@
 
 One :class:`T1Pass` object is the ``topology`` callable of :func:`torchvertex.simulate`.
 After every step it handles all tissues of the batch at once, without a Python loop over
-tissues or events and without a host sync:
+tissues or events and without a host sync (the event log goes to a device buffer that is
+flushed every ``flush_every`` calls; on CPU, where it costs nothing, one tensor-to-bool
+test skips steps with no short edge, see ``skip_idle``):
 
 1. **Detection.** An edge is *short* when its length is below the threshold: a fixed
    length, or by default ``l_T1 = 2 |σ_ij| η Δt`` with the resolved per-edge tension of
@@ -29,7 +31,8 @@ tissues or events and without a host sync:
      ``new_length_factor`` (2.2) times the old length.
    * Merge: ``next[hp] = hn``, ``next[tp] = tn``, every half-edge leaving ``j`` now leaves
      ``i``, ``i`` moves to the midpoint, ``j`` and the edge are marked dead
-     (``vertex_alive``, ``edge_alive``; their slots are kept, nothing is renumbered). The
+     (``vertex_alive``, ``edge_alive``; their slots are kept, nothing is renumbered: the
+     dead half-edges start at ``i``, are their own ``next`` and keep their stale faces). The
      four (or more, a rosette) cells meet at one vertex; since the edge is shorter than the
      threshold, the energy changes by ``O(σ l_T1)`` only.
 5. **Bookkeeping.** ``edge_t1_count`` counts attempts per junction (edge id, which is
