@@ -99,6 +99,13 @@ def test_layout_and_cable_profile():
     assert float(tissue.x[..., 2].abs().max()) <= cfg.z_noise
 
 
+def test_topology_settings_reach_the_pass():
+    hook = ap.topology_pass(ap.Config(merge_after=7, flip_probability=0.25, max_events=4, crush_fraction=0.05))
+    assert hook.t1.policies == ("stochastic",) and hook.t1.max_events == 4
+    assert hook.t1.stochastic.merge_after == 7 and hook.t1.stochastic.flip_probability == 0.25
+    assert hook.fraction == 0.05
+
+
 # ----------------------------------------------------------------- ensemble
 def test_every_replica_intercalates(short_run):
     res, _ = short_run

@@ -94,7 +94,11 @@ class Config:
     that is short again within ``stubborn_steps`` steps of its last change is resolved with
     a flip probability ``flip_probability``, a random rotation of the new edge by up to
     ``max_angle`` degrees and a random length up to ``(1 + length_spread)`` × 2.2 × the old
-    length (:class:`~torchvertex.topology.StochasticResolution`). ``max_events`` caps the
+    length (:class:`~torchvertex.topology.StochasticResolution`); with ``merge_after = n``
+    a stubborn junction that has made ``n`` attempts is merged into a 4-fold vertex
+    instead (off by default: with ``merge_after = 10`` the floor cell is still crushed in
+    11 of 12 replicas, and one replica's Euler step fell to ``dt_min`` near t = 23.6 and
+    stalled there). ``max_events`` caps the
     candidate T1s per tissue and step (further short edges wait a step).
 
     Crushing: the cable converges on the midline and squeezes the floor cell there (after
@@ -136,6 +140,7 @@ class Config:
     flip_probability: float = 0.5
     max_angle: float = 30.0
     length_spread: float = 1.0
+    merge_after: int | None = None
     max_events: int = 16
     crush_fraction: float = 0.02
     crush_every: int = 5
@@ -226,7 +231,8 @@ def t1_pass(config: Config) -> T1Pass:
     """The stochastic T1 pass of the study."""
     return T1Pass("stochastic", stochastic=StochasticResolution(
         window_steps=config.stubborn_steps, flip_probability=config.flip_probability,
-        max_angle=config.max_angle, length_spread=config.length_spread), max_events=config.max_events)
+        max_angle=config.max_angle, length_spread=config.length_spread, merge_after=config.merge_after),
+        max_events=config.max_events)
 
 
 class CrushedCellStop:
