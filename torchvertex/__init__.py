@@ -13,6 +13,7 @@ from .export import export_trajectory, read_mesh, write_vtu
 from .geometry import Geometry, cell_centroids, edge_lengths, edge_midpoints, geometry, max_height, tissue_geometry
 from .params import Params
 from .patterning import MidlineProfile, Pattern, Ramp, uniform_pattern
+from .stability import hessian, leading_eigenvalue, linear_stability
 from .tissue import STATUS_NAMES, Tissue, hex_sheet
 from .topology import PinchCriterion, StochasticResolution, T1Pass, check_topology, transition
 from .trajectory import Trajectory, TrajectoryWriter, read_tissue, write_tissue
@@ -28,6 +29,7 @@ def __getattr__(name: str) -> object:
         return getattr(render, name)
     raise AttributeError(f"module 'torchvertex' has no attribute {name!r}")
 
+
 __version__ = "0.1.0"
 
 __all__ = [
@@ -38,5 +40,6 @@ __all__ = [
     "hexagon_cell_energy", "max_height", "relax", "simulate", "step", "tissue_geometry", "uniform_pattern",
     "Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue", "export_trajectory", "read_mesh", "write_vtu",
     "PinchCriterion", "StochasticResolution", "T1Pass", "check_topology", "transition",
+    "hessian", "leading_eigenvalue", "linear_stability",
     *_RENDER,
 ]

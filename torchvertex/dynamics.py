@@ -24,7 +24,8 @@ between accepted steps.
 
 Stopping, per tissue: ``EQUILIBRATED`` when the largest free vertex force is below
 ``force_tol``; ``MAX_TIME`` at ``t >= t_max``; ``FAILED`` on a non-finite state, a cell
-area below ``min_area`` or a step below ``dt_min`` that still fails (heun).
+area below ``min_area``, or a step that would have to be smaller than ``dt_min`` (euler:
+the displacement or stability limit falls below it; heun: a rejected step at ``dt_min``).
 """
 
 from __future__ import annotations
@@ -149,7 +150,13 @@ def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: External
     cap = torch.full_like(tissue.dt, cfg.dt_max) if stiffness is None else \
         (cfg.stability / stiffness.clamp_min(1e-300)).clamp_max(cfg.dt_max)
     if cfg.integrator == "euler":
-        dt = torch.minimum(cfg.max_step / _vmax(v0).clamp_min(1e-300), cap).clamp(cfg.dt_min, cfg.dt_max)
+        wanted = torch.minimum(cfg.max_step / _vmax(v0).clamp_min(1e-300), cap)
+        dt = wanted.clamp(cfg.dt_min, cfg.dt_max)
+        if cfg.dt_min < cfg.dt_max:  # adaptive: a step forced below dt_min would be unsafe
+            stuck = run & (wanted < cfg.dt_min)
+            tissue = tissue.replace(status=torch.where(stuck, FAILED, tissue.status),
+                                    reason=torch.where(stuck, REASON_DT, tissue.reason))
+            run = run & ~stuck
         x1 = tissue.x + dt.view(-1, 1, 1) * v0
         accept = run
         dt_next = dt
@@ -232,7 +239,7 @@ def simulate(
     t_start = time.perf_counter()
     if cfg.dt0 is not None:
         tissue = tissue.replace(dt=torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt))
-    records: list[tuple[int, torch.Tensor]] = []
+    records: list[torch.Tensor] = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -243,6 +250,7 @@ def simulate(
     tissue = check_status(tissue, e, f, cfg)
     n = 0
     stiffness = None
+    stop_step = torch.zeros_like(tissue.status)
     for n in range(1, cfg.max_steps + 1):
         before = tissue.status == RUNNING
         x_old, v_old = tissue.x, v
@@ -254,8 +262,9 @@ def simulate(
         lam = stiffness_estimate(x_old, v_old, tissue.x, v)
         stiffness = lam if stiffness is None else torch.where(accept, lam, stiffness)
         tissue = check_status(tissue, e, f, cfg)
+        stop_step = torch.where(before, n, stop_step)
         if n % cfg.record_every == 0:
-            records.append((n, _record(tissue, e, f, before)))
+            records.append(_record(tissue, e, f, before, stop_step))
         if n % cfg.check_every == 0:
             if on_check is not None:
                 on_check(tissue, n)
@@ -266,7 +275,7 @@ def simulate(
                 bar.refresh()
             if n_done == tissue.batch_size:
                 break
-    records.append((n, _record(tissue, e, f, torch.ones_like(tissue.status, dtype=torch.bool))))
+    records.append(_record(tissue, e, f, torch.ones_like(tissue.status, dtype=torch.bool), stop_step))
     if bar is not None:
         bar.close()
     if on_check is not None:
@@ -275,24 +284,24 @@ def simulate(
                      wall_time=time.perf_counter() - t_start)
 
 
-def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
+def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
+            ) -> torch.Tensor:
+    """``[B, 8]`` one time-series row per tissue (the last column flags rows to keep)."""
     fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
-    cols = [tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1.to(e.dtype), active.to(e.dtype)]
+    cols = [step, tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1, active]
     return torch.stack([c.detach().to(torch.float64) for c in cols], 1)
 
 
-def _timeseries(records: list[tuple[int, torch.Tensor]]) -> pd.DataFrame:
-    cols = ["t", "dt", "energy", "force_norm", "height", "n_t1"]
+def _timeseries(records: list[torch.Tensor]) -> pd.DataFrame:
+    cols = ["step", "t", "dt", "energy", "force_norm", "height", "n_t1"]
     if not records:
-        return pd.DataFrame(columns=["tissue", "step", *cols])
-    steps = torch.tensor([s for s, _ in records], dtype=torch.float64)
-    data = torch.stack([r for _, r in records]).cpu()  # [R, B, 7]
+        return pd.DataFrame(columns=["tissue", *cols])
+    data = torch.stack(records).cpu()  # [R, B, 8]
     n_rec, batch, _ = data.shape
-    df = pd.DataFrame(data[..., :6].reshape(-1, 6).numpy(), columns=cols)
-    df.insert(0, "step", steps.repeat_interleave(batch).numpy().astype(int))
+    df = pd.DataFrame(data[..., :7].reshape(-1, 7).numpy(), columns=cols)
     df.insert(0, "tissue", torch.arange(batch).repeat(n_rec).numpy())
-    df = df[data[..., 6].reshape(-1).numpy() > 0]
-    df = df.drop_duplicates(subset=["tissue", "t"], keep="first")
+    df = df[data[..., 7].reshape(-1).numpy() > 0]
+    df = df.astype({"step": int, "n_t1": int}).drop_duplicates(subset=["tissue", "step"], keep="first")
     return df.sort_values(["tissue", "step"]).reset_index(drop=True)
 
 

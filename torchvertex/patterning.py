@@ -235,7 +235,8 @@ class Pattern:
         return Pattern.stack([self] * batch_size)
 
     def with_centre_from(self, tissue: Tissue, cell_type: str) -> Pattern:
-        """Set every profile's centre to the centroid (xy) of the cells of ``cell_type``."""
+        """Set every profile's centre to the centroid (xy) of the cells of ``cell_type``
+        (a batch-1 pattern is first expanded to the tissue's batch)."""
         if cell_type not in self.type_names:
             raise ConfigError(f"unknown cell type {cell_type!r}; known types: {self.type_names}")
         k = self.type_names.index(cell_type)
@@ -243,7 +244,9 @@ class Pattern:
         if not (sel.sum(1) > 0).all():
             raise ConfigError(f"some tissue has no cell of type {cell_type!r} to centre the profile on")
         cen = (cell_centroids(tissue)[..., :2] * sel.unsqueeze(-1)).sum(1) / sel.sum(1, keepdim=True)
-        return dataclasses.replace(self, profiles=tuple(dataclasses.replace(p, centre=cen) for p in self.profiles))
+        pattern = self.expand(tissue.batch_size)
+        profiles = tuple(dataclasses.replace(p, centre=cen) for p in pattern.profiles)
+        return dataclasses.replace(pattern, profiles=profiles)
 
     # ------------------------------------------------------------- evaluation
     def edge_types(self, tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
