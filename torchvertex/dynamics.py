@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import pandas as pd
 import torch
 
-from .energy import energy_and_forces
+from .energy import energy_forces_min_area
 from .errors import ConfigError
 from .geometry import max_height, tissue_geometry
 from .params import Params
@@ -107,12 +107,19 @@ def _external(ext: ExternalForce, tissue: Tissue) -> torch.Tensor | float:
     return ext(tissue) if callable(ext) else ext
 
 
+def evaluate(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,
+             x: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Energy ``[B]``, masked force and velocity ``η (f + f_ext)`` ``[B, V, 3]`` at ``x``,
+    and the smallest cell area ``[B]`` (a by-product of the same evaluation)."""
+    e, f, min_area = energy_forces_min_area(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size)
+    f = (f + _external(ext, tissue)) * tissue.free
+    return e, f, cfg.mobility * f, min_area
+
+
 def velocity(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,
              x: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Energy ``[B]``, masked force ``[B, V, 3]`` and velocity ``η (f + f_ext)`` at ``x``."""
-    e, f = energy_and_forces(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size)
-    f = (f + _external(ext, tissue)) * tissue.free
-    return e, f, cfg.mobility * f
+    return evaluate(tissue, params, cfg, ext, x)[:3]
 
 
 def _vmax(v: torch.Tensor) -> torch.Tensor:
@@ -144,8 +151,11 @@ def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: External
             for the stability cap ``dt <= cfg.stability / stiffness``.
     Returns the new tissue, ``accept[B]`` and the parameters the step used.
     """
-    params = resolve_params(source, tissue)
-    e0, f0, v0 = velocity(tissue, params, cfg, ext) if state is None else state[1:]
+    if state is None:
+        params = resolve_params(source, tissue)
+        e0, f0, v0 = velocity(tissue, params, cfg, ext)
+    else:
+        params, e0, f0, v0 = state
     run = tissue.status == RUNNING
     cap = torch.full_like(tissue.dt, cfg.dt_max) if stiffness is None else \
         (cfg.stability / stiffness.clamp_min(1e-300)).clamp_max(cfg.dt_max)
@@ -179,19 +189,30 @@ def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: External
     return new, accept, params
 
 
-def check_status(tissue: Tissue, energy: torch.Tensor, force: torch.Tensor, cfg: DynamicsConfig) -> Tissue:
-    """Mark running tissues that equilibrated, ran out of time or failed (all tensor ops)."""
+def check_status(tissue: Tissue, energy: torch.Tensor, force: torch.Tensor, cfg: DynamicsConfig,
+                 min_area: torch.Tensor | None = None, quiet_after: torch.Tensor | None = None) -> Tissue:
+    """Mark running tissues that equilibrated, ran out of time or failed (all tensor ops).
+
+    Args:
+        min_area: ``[B]`` smallest cell area (computed here when not given).
+        quiet_after: ``[B]`` time after which the parameters stop changing (ramps); a
+            tissue is not declared equilibrated before it.
+    """
     run = tissue.status == RUNNING
     fmax = _vmax(force)
-    area = tissue_geometry(tissue).area
+    if min_area is None:
+        min_area = tissue_geometry(tissue).area.amin(1)
     finite = torch.isfinite(tissue.x).flatten(1).all(1) & torch.isfinite(energy) & torch.isfinite(fmax)
-    collapsed = area.amin(1) < cfg.min_area
+    collapsed = min_area < cfg.min_area
     status, reason = tissue.status, tissue.reason
     fail_nan, fail_area = run & ~finite, run & finite & collapsed
     status = torch.where(fail_nan | fail_area, FAILED, status)
     reason = torch.where(fail_nan, REASON_NAN, torch.where(fail_area, REASON_AREA, reason))
     run = status == RUNNING
-    status = torch.where(run & (fmax < cfg.force_tol), EQUILIBRATED, status)
+    still = fmax < cfg.force_tol
+    if quiet_after is not None:
+        still = still & (tissue.t >= quiet_after)
+    status = torch.where(run & still, EQUILIBRATED, status)
     status = torch.where((status == RUNNING) & (tissue.t >= cfg.t_max * (1 - 1e-12)), MAX_TIME, status)
     return tissue.replace(status=status, reason=reason)
 
@@ -246,8 +267,9 @@ def simulate(
 
         bar = tqdm(total=tissue.batch_size, desc="tissues", unit="tissue", leave=False)
     params = resolve_params(source, tissue)
-    e, f, v = velocity(tissue, params, cfg, ext)
-    tissue = check_status(tissue, e, f, cfg)
+    quiet = getattr(source, "quiet_after", None)
+    e, f, v, amin = evaluate(tissue, params, cfg, ext)
+    tissue = check_status(tissue, e, f, cfg, amin, quiet)
     n = 0
     stiffness = None
     stop_step = torch.zeros_like(tissue.status)
@@ -258,10 +280,10 @@ def simulate(
         if topology is not None:
             tissue = topology(tissue, params)
         params = resolve_params(source, tissue)
-        e, f, v = velocity(tissue, params, cfg, ext)
+        e, f, v, amin = evaluate(tissue, params, cfg, ext)
         lam = stiffness_estimate(x_old, v_old, tissue.x, v)
         stiffness = lam if stiffness is None else torch.where(accept, lam, stiffness)
-        tissue = check_status(tissue, e, f, cfg)
+        tissue = check_status(tissue, e, f, cfg, amin, quiet)
         stop_step = torch.where(before, n, stop_step)
         if n % cfg.record_every == 0:
             records.append(_record(tissue, e, f, before, stop_step))

@@ -89,24 +89,29 @@ def _kernel_args(tissue: Tissue, params: Params) -> tuple:
             _batched(params.a, B, C), _batched(params.b, B, C), _batched(params.A0, B, C), c, faces, interior)
 
 
-def _kernel(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value, b: Value,
-            A0: Value, c: torch.Tensor | None, faces: torch.Tensor | None, interior: torch.Tensor | None
-            ) -> torch.Tensor:
-    """Total energy ``[B]`` from plain tensors (the function that autograd and compile see)."""
+def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value,
+                      b: Value, A0: Value, c: torch.Tensor | None, faces: torch.Tensor | None,
+                      interior: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
+    as a by-product for the failure checks, the smallest cell area ``[B]``."""
     g = geometry(x, loops, mask)
     cell = area_elasticity_energy(g.area, a, A0) + perimeter_elasticity_energy(g.perimeter, b)
     total = (cell + line_tension_energy(g.edge_length, wsig)).sum(-1)
     if c is not None:
         total = total + _pair_bending(g.normal, faces, interior, c).sum(-1)
-    return total
+    return total, g.area.detach().amin(-1)
 
 
-def _kernel_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor]:
+def _kernel(x: torch.Tensor, *args: object) -> torch.Tensor:
+    return _kernel_with_area(x, *args)[0]
+
+
+def _kernel_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     x = x.detach().requires_grad_(True)
     with torch.enable_grad():
-        e = _kernel(x, *args)
+        e, min_area = _kernel_with_area(x, *args)
         (grad,) = torch.autograd.grad(e.sum(), x)
-    return e.detach(), -grad
+    return e.detach(), -grad, min_area
 
 
 _COMPILED: dict[str, object] = {}
@@ -146,6 +151,15 @@ def energy_and_forces(
             intermediates in cache at large batch (one autograd call per chunk).
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
+    e, f, _ = energy_forces_min_area(tissue, params, x, compile, chunk_size)
+    return e, f
+
+
+def energy_forces_min_area(
+    tissue: Tissue, params: Params, x: torch.Tensor | None = None, compile: bool = False,
+    chunk_size: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`energy_and_forces` plus the smallest cell area ``[B]`` of each tissue."""
     params = params.resolve(tissue)
     x = tissue.x if x is None else x
     args = _kernel_args(tissue, params)
@@ -157,7 +171,7 @@ def energy_and_forces(
     for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
         sl = slice(lo, lo + chunk_size)
         parts.append(fn(x[sl], *(a[sl] if isinstance(a, torch.Tensor) else a for a in args)))
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    return tuple(torch.cat([p[k] for p in parts]) for k in range(3))
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:

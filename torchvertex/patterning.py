@@ -97,6 +97,14 @@ class Pattern:
     def batch_size(self) -> int:
         return self.a.shape[0]
 
+    @property
+    def quiet_after(self) -> torch.Tensor | None:
+        """``[B]`` time after which no ramp changes the parameters (None without ramps);
+        :func:`~torchvertex.simulate` declares no equilibrium before it."""
+        if not self.ramps:
+            return None
+        return torch.stack([r.t1 for r in self.ramps]).amax(0)
+
     # ---------------------------------------------------------- construction
     @staticmethod
     def build(
