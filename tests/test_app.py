@@ -174,3 +174,12 @@ def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
     assert rows["outcome"].iloc[0] == "equilibrated"
     assert (tmp_path / "timeseries.parquet").is_file() and (tmp_path / "final_geometry.npz").is_file()
     assert not (tmp_path / "final.h5").exists()
+
+
+@pytest.mark.parametrize("launcher, threads", [("slurm", 4), ("local", 1), ("joblib", 1), ("basic", 16)])
+def test_launcher_configs_compose_and_set_the_threads(launcher, threads):
+    # slurm.yaml asks for 4 cores per job, local.yaml for 1; joblib's n_jobs=-1 runs one job per core
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True)
+    assert job_threads(0, cfg.hydra.launcher, cpu_count=16) == threads

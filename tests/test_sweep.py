@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pytest
 
 from torchvertex.results import write_parquet
 from torchvertex.sweep import aggregate, collect, logistic_posterior, main, tcrit_table
@@ -92,6 +91,7 @@ def _multirun(tmp_path: Path, launcher: list[str]) -> pd.DataFrame:
     assert len(results) == 2 * 2 * 2 * 2  # (c, f) x T x seeds, one row per tissue
     assert results.groupby(["c", "f", "T", "seed"]).size().eq(1).all()
     assert len(tcrit) == 4 and len(pd.read_csv(tmp_path / "tcrit.csv")) == 4
+    assert len(agg["jobs"]) == 4 and (agg["jobs"]["tissues"] == 4).all()
     assert (results[results["T"] == 8.0]["outcome"] == "pinched").any()
     assert not (results[results["T"] == 1.0]["outcome"] == "pinched").any()
     resolved = tcrit[tcrit["censored"] == ""]
@@ -104,7 +104,6 @@ def test_tiny_sweep_through_joblib(tmp_path):
     _multirun(tmp_path, ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"])
 
 
-@pytest.mark.slow
 def test_tiny_sweep_through_submitit_local(tmp_path):
     results = _multirun(tmp_path, ["hydra/launcher=local"])
     assert (tmp_path / ".submitit").is_dir()

@@ -22,7 +22,8 @@ only, when a ``dim`` column says which):
 
 It writes ``tcrit.csv`` (one row per outer point), ``phase_diagram.png`` (``T_crit`` against
 ``c``, one line per ``f``, error bars from the interval) and, when 2D twins were run,
-``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin).
+``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin) and
+``jobs.csv`` (each job's ``job_summary.json``: tissues, steps, wall time, steps/s).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ SWEEP_RESULTS = "sweep_results.parquet"
 TCRIT = "tcrit.csv"
 PHASE_DIAGRAM = "phase_diagram.png"
 ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
+JOBS = "jobs.csv"
 DEFAULT_BY = ("c", "f")
 
 
@@ -70,6 +72,20 @@ def collect(sweep_dir: Path | str) -> pd.DataFrame:
     if not frames:
         return pd.DataFrame(columns=["job"])
     return pd.concat([f for f in frames if len(f)] or frames[:1], ignore_index=True)
+
+
+def job_summaries(sweep_dir: Path | str) -> pd.DataFrame:
+    """Every job's ``job_summary.json`` (tissues, steps, wall time, steps/s), one row per job."""
+    import json
+
+    root = Path(sweep_dir)
+    rows = []
+    for path in sorted(root.rglob("job_summary.json")):
+        try:
+            rows.append({"job": str(path.parent.relative_to(root)), **json.loads(path.read_text())})
+        except (OSError, ValueError) as exc:
+            log.warning("skipping unreadable %s: %s", path, exc)
+    return pd.DataFrame(rows)
 
 
 def logistic_posterior(T: Sequence[float], pinched: Sequence[bool], n_grid: int = 401,
@@ -194,7 +210,8 @@ def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line
 def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool = True) -> dict[str, Any]:
     """Gather a sweep and write its tables and figure into ``sweep_dir``.
 
-    Returns ``{"results": DataFrame, "tcrit": DataFrame | None, "energy": DataFrame, "paths": [...]}``.
+    Returns ``{"results", "tcrit" (None without T and outcome columns), "energy", "jobs"}``
+    DataFrames and the ``paths`` written.
     """
     root = Path(sweep_dir)
     results = collect(root)
@@ -209,12 +226,16 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
         paths.append(root / TCRIT)
         if plot:
             paths.append(plot_phase_diagram(tcrit, root / PHASE_DIAGRAM))
+    jobs = job_summaries(root)
+    if len(jobs):
+        jobs.to_csv(root / JOBS, index=False)
+        paths.append(root / JOBS)
     energy = energy_comparison(results) if len(results) else pd.DataFrame()
     if len(energy):
         energy.to_csv(root / ENERGY_COMPARISON, index=False)
         paths.append(root / ENERGY_COMPARISON)
     log.info("aggregated %d rows from %s", len(results), root)
-    return {"results": results, "tcrit": tcrit, "energy": energy, "paths": paths}
+    return {"results": results, "tcrit": tcrit, "energy": energy, "jobs": jobs, "paths": paths}
 
 
 try:
@@ -248,6 +269,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     out = aggregate(args.sweep_dir, args.by, plot=not args.no_plot)
     print(f"{len(out['results'])} tissues from {out['results']['job'].nunique() if len(out['results']) else 0} jobs")
+    jobs = out["jobs"]
+    if len(jobs):
+        print(f"wall time per job: mean {jobs['wall_time'].mean():.1f} s, max {jobs['wall_time'].max():.1f} s, "
+              f"sum {jobs['wall_time'].sum():.1f} s; {jobs['tissues'].mean():.0f} tissues per job; "
+              f"{jobs['steps_per_second'].mean():.1f} steps/s, "
+              f"{jobs['tissue_steps_per_second'].mean():.0f} tissue-steps/s per job")
     if out["tcrit"] is not None:
         with pd.option_context("display.width", 160, "display.max_columns", 20):
             print(out["tcrit"].to_string(index=False))
@@ -255,7 +282,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"wrote {p}")
 
 
-__all__ = ["AggregateCallback", "aggregate", "collect", "energy_comparison", "logistic_posterior",
+__all__ = ["AggregateCallback", "aggregate", "collect", "energy_comparison", "job_summaries", "logistic_posterior",
            "plot_phase_diagram", "tcrit_table"]
 
 
