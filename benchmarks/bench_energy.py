@@ -49,19 +49,24 @@ def state_bytes(t: tv.Tissue) -> float:
 
 
 def peak_eval_bytes(batch: int, dtype: str, chunk: int | None) -> float:
-    """Peak resident memory of one evaluation per tissue, measured in a fresh process."""
+    """Peak resident memory of one evaluation per tissue above the state, in a fresh process
+    (Linux: VmHWM after resetting it through /proc/self/clear_refs)."""
     code = f"""
-import resource, torch, torchvertex as tv
+import torch, torchvertex as tv
 torch.set_num_threads(1)
 t = tv.hex_sheet(16, 19, batch_size={batch}, z_noise=0.02, dtype=torch.{dtype})
 p = tv.Params(c=0.03)
 tv.energy_and_forces(t.select([0]), p)
-import gc; gc.collect()
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-with open('/proc/self/statm') as fh: cur = int(fh.read().split()[1]) * 4
+
+def rss(field):
+    with open('/proc/self/status') as fh:
+        return next(int(l.split()[1]) for l in fh if l.startswith(field))
+
+with open('/proc/self/clear_refs', 'w') as fh:  # reset the peak (VmHWM) to the current RSS
+    fh.write('5')
+base = rss('VmRSS:')
 tv.energy_and_forces(t, p, chunk_size={chunk})
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(max(peak - max(base, cur), 0) * 1024 / {batch})
+print((rss('VmHWM:') - base) * 1024 / {batch})
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
