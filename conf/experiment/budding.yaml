@@ -6,8 +6,8 @@ defaults:
   - budding_schema
   - _self_
 
-T: [2.0, 8.0]
-n_seeds: 2
+T: [1.0, 2.0, 4.5, 8.0]
+n_seeds: 3
 c: 0.0
 f: 0.5
 tissue:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -186,6 +185,7 @@ class _JobWriter:
         self.meta = table.assign(c=config.c, f=config.f, noise=config.noise, nx=config.tissue.nx,
                                  ny=config.tissue.ny, patch_radius=config.tissue.patch_radius, n_patch=n_patch)
         self.written = np.zeros(len(table), dtype=bool)
+        self.n_t1 = np.zeros(len(table), dtype=np.int64)
         self.final: list[Tissue | None] = [None] * len(table)
         self.rows: list[pd.DataFrame] = []
         self.samples: list[pd.DataFrame] = []
@@ -222,12 +222,13 @@ class _JobWriter:
         sample = pd.DataFrame({"tissue": self.ids, "step": step, "t": tissue.t.cpu().numpy(), "energy": e,
                                "force_norm": fnorm, "height": h, "n_t1": tissue.n_t1.cpu().numpy()})
         self.samples.append(sample[open_])
+        self.n_t1[self.ids] = sample["n_t1"].to_numpy()
         new = (tissue.status != RUNNING).cpu().numpy() & open_
         if new.any():
             self._write(tissue, np.flatnonzero(new), step, e, h)
         if self.bar is not None:
             self.bar.n = int(self.written.sum())
-            self.bar.set_postfix(t=f"{float(tissue.t.max()):.3g}", t1=int(tissue.n_t1.sum()), batch=len(self.ids))
+            self.bar.set_postfix(t=f"{float(tissue.t.max()):.3g}", t1=int(self.n_t1.sum()), batch=len(self.ids))
             self.bar.refresh()
 
     def _write(self, tissue: Tissue, local: np.ndarray, step: int, e: np.ndarray, h: np.ndarray) -> None:
@@ -310,14 +311,6 @@ class _JobWriter:
         return {"results": results, "timeseries": ts, "events": events}
 
 
-def _plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value):
-        return {k: _plain(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    return value
-
-
 def run(config: Config = Config(), out_dir: Path | str | None = None, progress: bool = False) -> dict[str, Any]:
     """Run the ensemble of ``config``; write its files into ``out_dir`` (when given).
 
@@ -336,7 +329,7 @@ def run(config: Config = Config(), out_dir: Path | str | None = None, progress: 
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "budding_config.json").write_text(json.dumps(_plain(config), indent=2))
+        (out / "budding_config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     start = time.perf_counter()
     tissue, pat, table = build(config)
     n_patch = int((tissue.cell_type[0] == TYPES.index("patch")).sum())
