@@ -2,7 +2,7 @@
 
 Prints, for a 304-cell sheet (16 x 19 hexagons, 678 vertices, loops padded to 10 slots),
 energy+force evaluations per second and vertex-evaluations per second at several batch
-sizes, eager and ``torch.compile``-d (chunked at large batch), next to a Python loop over
+sizes, eager and ``torch.compile``-d (both in chunks of 64 tissues above batch 64), next to a Python loop over
 single tissues; then the state size and the peak memory of one evaluation per tissue.
 
     python benchmarks/bench_energy.py                  # CPU, float64 and float32
@@ -78,7 +78,7 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--chunk", type=int, default=64, help="chunk size for batches above it (compiled)")
+    ap.add_argument("--chunk", type=int, default=64, help="evaluate batches above this size in chunks of it")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")
     args = ap.parse_args()
@@ -93,11 +93,11 @@ def main() -> None:
         for B in args.batches:
             t, p = sheet(B, dtype, args.device)
             row = {"dtype": dname, "batch": B}
-            eager = timed(lambda t=t, p=p: tv.energy_and_forces(t, p))
+            chunk = args.chunk if B > args.chunk else None
+            eager = timed(lambda t=t, p=p, c=chunk: tv.energy_and_forces(t, p, chunk_size=c))
             row["eager_ms"] = eager * 1e3
             row["eager_vps"] = B * nv / eager
             if not args.no_compile:
-                chunk = args.chunk if B > args.chunk else None
                 comp = timed(lambda t=t, p=p, c=chunk: tv.energy_and_forces(t, p, compile=True, chunk_size=c))
                 row["compiled_ms"] = comp * 1e3
                 row["compiled_vps"] = B * nv / comp
