@@ -348,24 +348,49 @@ class FireConfig:
 def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), ext: ExternalForce = None) -> Tissue:
     """Minimise the energy of every tissue with batched FIRE (constant parameters).
 
-    Each tissue has its own FIRE step, mixing factor and counter; a tissue stops, with
-    status ``EQUILIBRATED``, when its largest free vertex force is below ``cfg.force_tol``.
-    Tissues that are not running are left as they are. Returns the relaxed batch.
+    Each tissue has its own FIRE step, mixing factor and counter (Bitzek et al. 2006), and
+    no vertex moves more than ``cfg.max_step`` per step. A tissue stops, with status
+    ``EQUILIBRATED``, when its largest free vertex force is below ``cfg.force_tol``.
+    Every ``cfg.check_every`` steps the batch is compacted to the tissues still running,
+    so converged ones cost nothing (near a buckling transition a few tissues need ten
+    times more steps than the rest); the FIRE state is kept across compactions.
+
+    Tissues that are not running on entry are left as they are (reset their ``status``
+    to relax them again); the others end ``EQUILIBRATED`` or, after ``cfg.max_steps``,
+    still ``RUNNING``. Returns the relaxed batch.
     """
     dyn = DynamicsConfig()
     params = resolve_params(source, tissue)
     B = tissue.batch_size
-    shape = (B, 1, 1)
-    x = tissue.x.clone()
+    x_out, status = tissue.x.clone(), tissue.status.clone()
+    idx = torch.nonzero(status == RUNNING).flatten()
+    if not idx.numel():
+        return tissue
+    sub, p = tissue.select(idx), params.select(idx, B)
+    ext_sub = ext[idx] if isinstance(ext, torch.Tensor) else ext
+    x = sub.x.clone()
     vel = torch.zeros_like(x)
-    dt = torch.full((B,), cfg.dt0, dtype=x.dtype, device=x.device)
+    n = idx.numel()
+    dt = torch.full((n,), cfg.dt0, dtype=x.dtype, device=x.device)
     alpha = torch.full_like(dt, cfg.alpha0)
-    n_pos = torch.zeros(B, dtype=torch.int64, device=x.device)
-    active = tissue.status == RUNNING
-    for n in range(1, cfg.max_steps + 1):
-        _, f, _ = velocity(tissue, params, dyn, ext, x)
-        fmax = _vmax(f)
-        active = active & (fmax >= cfg.force_tol) & torch.isfinite(fmax)
+    n_pos = torch.zeros(n, dtype=torch.int64, device=x.device)
+    shape = (-1, 1, 1)
+    for step_no in range(1, cfg.max_steps + 1):
+        _, f, _ = velocity(sub.replace(x=x), p, dyn, ext_sub)
+        if step_no % cfg.check_every == 0 or step_no == cfg.max_steps:
+            fmax = _vmax(f)
+            done = (fmax < cfg.force_tol) | ~torch.isfinite(fmax)
+            if bool(done.any()):
+                x_out[idx] = x
+                status[idx[done & torch.isfinite(fmax)]] = EQUILIBRATED
+                keep = ~done
+                idx = idx[keep]
+                if not idx.numel():
+                    break
+                sub, p = sub.select(torch.nonzero(keep).flatten()), p.select(keep, keep.numel())
+                ext_sub = ext_sub[keep] if isinstance(ext_sub, torch.Tensor) else ext_sub
+                x, vel, f = x[keep], vel[keep], f[keep]
+                dt, alpha, n_pos = dt[keep], alpha[keep], n_pos[keep]
         power = (f * vel).flatten(1).sum(1)
         vnorm = torch.linalg.vector_norm(vel.flatten(1), dim=1)
         fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1).clamp_min(1e-300)
@@ -375,13 +400,10 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
         grow = up & (n_pos > cfg.n_min)
         dt = torch.where(grow, (dt * cfg.f_inc).clamp_max(cfg.dt_max), torch.where(up, dt, dt * cfg.f_dec))
         alpha = torch.where(grow, alpha * cfg.f_alpha, torch.where(up, alpha, cfg.alpha0))
-        vel = torch.where(up.view(shape), vel, 0.0)
-        vel = vel + dt.view(shape) * f
+        vel = torch.where(up.view(shape), vel, 0.0) + dt.view(shape) * f
         dx = dt.view(shape) * vel
         scale = (cfg.max_step / _vmax(dx).clamp_min(1e-300)).clamp_max(1.0)
-        x = torch.where(active.view(shape), x + scale.view(shape) * dx, x)
-        if n % cfg.check_every == 0 and not bool(active.any()):
-            break
-    _, f, _ = velocity(tissue, params, dyn, ext, x)
-    done = (tissue.status == RUNNING) & (_vmax(f) < cfg.force_tol)
-    return tissue.replace(x=x, status=torch.where(done, EQUILIBRATED, tissue.status))
+        x = x + scale.view(shape) * dx
+    if idx.numel():
+        x_out[idx] = x
+    return tissue.replace(x=x_out, status=status)

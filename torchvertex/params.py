@@ -63,6 +63,17 @@ class Params:
         """Parameters for ``tissue`` at its current state (plain Params are constant)."""
         return self
 
+    def select(self, index: torch.Tensor, batch_size: int) -> Params:
+        """Rows ``index`` of every per-tissue tensor (those ``[B, n]`` with ``B == batch_size``);
+        numbers and ``[n]`` tensors are shared by all tissues and kept."""
+
+        def sel(v: Value) -> Value:
+            if isinstance(v, torch.Tensor) and v.dim() >= 2 and v.shape[0] == batch_size:
+                return v[index]
+            return v
+
+        return Params(a=sel(self.a), b=sel(self.b), sigma=sel(self.sigma), A0=sel(self.A0), c=sel(self.c))
+
 
 def tension_weights(tissue: Tissue) -> torch.Tensor:
     """``[B, C, K]`` weight of each loop half-edge in the tension sum.

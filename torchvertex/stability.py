@@ -41,6 +41,7 @@ Hessian may have a soft in-plane mode closer to zero, which does not cause buckl
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -51,11 +52,11 @@ import torch
 
 from . import rng
 from .boundary import confine_to_plane
-from .dynamics import FireConfig, ParamSource, resolve_params
-from .energy import energy, energy_and_forces
+from .dynamics import FireConfig, ParamSource, relax, resolve_params
+from .energy import energy
 from .errors import ConfigError
 from .params import Params
-from .tissue import EQUILIBRATED, RUNNING, Tissue
+from .tissue import RUNNING, Tissue
 
 BLOCKS = ("auto", "z", "full")
 METHODS = ("auto", "dense", "lanczos")
@@ -132,79 +133,17 @@ class StabilityResult:
 
 # ----------------------------------------------------------------- relaxation
 def select_params(params: Params, index: torch.Tensor, batch_size: int) -> Params:
-    """Rows ``index`` of every per-tissue parameter tensor (leading dim ``batch_size``)."""
-
-    def sel(v: float | torch.Tensor) -> float | torch.Tensor:
-        # per-tissue values are [B, n] (or [B, 1]); [n] tensors are shared by all tissues
-        if isinstance(v, torch.Tensor) and v.dim() >= 2 and v.shape[0] == batch_size:
-            return v[index]
-        return v
-
-    return Params(a=sel(params.a), b=sel(params.b), sigma=sel(params.sigma), A0=sel(params.A0), c=sel(params.c))
+    """Rows ``index`` of every per-tissue parameter tensor (:meth:`Params.select`)."""
+    return params.select(index, batch_size)
 
 
 def relax_batch(tissue: Tissue, source: ParamSource, fire: FireConfig = FireConfig(), chunk: int = 50) -> Tissue:
-    """Batched FIRE minimisation that drops converged tissues as it goes.
-
-    The same algorithm and settings as :func:`~torchvertex.relax` (Bitzek et al. 2006:
-    per-tissue step, mixing factor and counter; stop a tissue when its largest free
-    vertex force is below ``fire.force_tol``), with one difference: every ``chunk`` steps
-    the state (positions, velocities, FIRE variables) is compacted to the tissues still
-    running, so converged tissues cost nothing. ``relax`` evaluates the whole batch at
-    every step; near a buckling transition a few tissues need ten times more steps than
-    the rest (critical slowing down), which made ``relax`` the bottleneck of a scan. The
-    FIRE state is kept across compactions (restarting FIRE would throw away the inertia
-    that speeds up the slow growth of a marginal mode). Parameters must be constant.
+    """Batched FIRE (:func:`~torchvertex.relax`) compacting to the running tissues every ``chunk`` steps.
 
     Tissues that are not running on entry are left alone; the others end
     ``EQUILIBRATED`` or, after ``fire.max_steps``, still ``RUNNING``.
     """
-    params = resolve_params(source, tissue)
-    B = tissue.batch_size
-    x_out, status = tissue.x.clone(), tissue.status.clone()
-    idx = torch.nonzero(status == RUNNING).flatten()
-    if not idx.numel():
-        return tissue
-    sub, p = tissue.select(idx), select_params(params, idx, B)
-    x, mask = sub.x.clone(), sub.free.to(sub.dtype)
-    vel = torch.zeros_like(x)
-    n = idx.numel()
-    dt = torch.full((n,), fire.dt0, dtype=x.dtype, device=x.device)
-    alpha = torch.full_like(dt, fire.alpha0)
-    n_pos = torch.zeros(n, dtype=torch.int64, device=x.device)
-    shape = (-1, 1, 1)
-    for step in range(1, fire.max_steps + 1):
-        _, f = energy_and_forces(sub, p, x)
-        f = f * mask
-        if step % chunk == 0 or step == fire.max_steps:
-            fmax = torch.linalg.vector_norm(f, dim=-1).amax(1)
-            done = (fmax < fire.force_tol) | ~torch.isfinite(fmax)
-            if bool(done.any()):
-                x_out[idx] = x
-                status[idx[done & torch.isfinite(fmax)]] = EQUILIBRATED
-                keep = ~done
-                idx = idx[keep]
-                if not idx.numel():
-                    break
-                sub, p = sub.select(torch.nonzero(keep).flatten()), select_params(p, keep, keep.numel())
-                x, vel, f, mask = x[keep], vel[keep], f[keep], mask[keep]
-                dt, alpha, n_pos = dt[keep], alpha[keep], n_pos[keep]
-        power = (f * vel).flatten(1).sum(1)
-        vnorm = torch.linalg.vector_norm(vel.flatten(1), dim=1)
-        fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1).clamp_min(1e-300)
-        vel = (1 - alpha).view(shape) * vel + (alpha * vnorm / fnorm).view(shape) * f
-        up = power > 0
-        n_pos = torch.where(up, n_pos + 1, 0)
-        grow = up & (n_pos > fire.n_min)
-        dt = torch.where(grow, (dt * fire.f_inc).clamp_max(fire.dt_max), torch.where(up, dt, dt * fire.f_dec))
-        alpha = torch.where(grow, alpha * fire.f_alpha, torch.where(up, alpha, fire.alpha0))
-        vel = torch.where(up.view(shape), vel, 0.0) + dt.view(shape) * f
-        dx = dt.view(shape) * vel
-        scale = (fire.max_step / torch.linalg.vector_norm(dx, dim=-1).amax(1).clamp_min(1e-300)).clamp_max(1.0)
-        x = x + scale.view(shape) * dx
-    if idx.numel():
-        x_out[idx] = x
-    return tissue.replace(x=x_out, status=status)
+    return relax(tissue, source, dataclasses.replace(fire, check_every=chunk))
 
 
 def flat_equilibrium(tissue: Tissue, source: ParamSource, fire: FireConfig = StabilityConfig.fire,
