@@ -144,7 +144,7 @@ def test_appendage_moves_out_of_plane(short_run):
     start = ap.build(SHORT)[0]
     app = (res["tissue"].cell_type == ap.APPENDAGE).unsqueeze(-1) & res["tissue"].loop_mask
     loops = res["tissue"].loops
-    dz = (res["tissue"].x[..., 2] - start.x[..., 2]).gather(1, loops.flatten(1)).view_as(loops)
+    dz = (res["tissue"].x[..., 2] - start.x[..., 2]).gather(1, loops.long().flatten(1)).view_as(loops)
     assert ((dz.abs() * app).flatten(1).amax(1) > 0).all()
 
 

@@ -48,7 +48,7 @@ class Geometry:
 def gather_loops(x: torch.Tensor, loops: torch.Tensor) -> torch.Tensor:
     """Gather vertex positions ``[B, V, 3]`` onto padded loops ``[B, C, K]`` -> ``[B, C, K, 3]``."""
     b, c, k = loops.shape
-    idx = loops.reshape(b, c * k, 1).expand(b, c * k, 3)
+    idx = loops.long().reshape(b, c * k, 1).expand(b, c * k, 3)
     return x.gather(1, idx).view(b, c, k, 3)
 
 

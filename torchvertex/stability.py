@@ -181,7 +181,7 @@ def vertex_coupling(tissue: Tissue, params: Params) -> sp.csr_matrix:
     mats = []
     c = params.c
     bend_any = bool((c != 0).any()) if isinstance(c, torch.Tensor) else float(c) != 0.0
-    keys = torch.cat([tissue.loops.flatten(1), tissue.loop_mask.flatten(1).long(), tissue.face.long()], 1)
+    keys = torch.cat([tissue.loops.long().flatten(1), tissue.loop_mask.flatten(1).long(), tissue.face.long()], 1)
     _, first = np.unique(keys.cpu().numpy(), axis=0, return_index=True)
     for b in first.tolist():  # one pass per distinct topology (setup only, not a hot loop)
         loops = tissue.loops[b].cpu().numpy()

@@ -45,7 +45,8 @@ class Tissue:
         next: ``[B, H]`` int32 next half-edge around the same face.
         face: ``[B, H]`` int32 cell on the left of each half-edge, ``-1`` outside.
         face_start: ``[B, C]`` int32 one half-edge of each cell.
-        loops: ``[B, C, K]`` int64 padded vertex loops (derived from the half-edges).
+        loops: ``[B, C, K]`` int32 padded vertex loops (derived from the half-edges; int32
+            like the other index slots, to keep the state small — ``.long()`` to index).
         loop_he: ``[B, C, K]`` int32 half-edge of each loop slot, ``-1`` in padding.
         free: ``[B, V, 3]`` bool, the degrees of freedom that may move.
         cell_type: ``[B, C]`` int64 index into ``type_names``.
@@ -293,7 +294,7 @@ def build_loops(
         face_start: ``[B, C]`` one half-edge per cell.
         max_sides: capacity ``K``.
     Returns:
-        loops ``[B, C, K]`` int64 (padded with the first vertex), loop_he ``[B, C, K]``
+        loops ``[B, C, K]`` int32 (padded with the first vertex), loop_he ``[B, C, K]``
         int32 (``-1`` in padding) and overflow ``[B]`` bool (a cell has more than K sides).
     """
     origin_l, next_l = origin.long(), next.long()
@@ -308,7 +309,7 @@ def build_loops(
         h = next_l.gather(1, h)
         done = done | (h == start)
     overflow = (~done).any(1)
-    return torch.stack(loops, -1), torch.stack(hes, -1).to(torch.int32), overflow
+    return torch.stack(loops, -1).to(torch.int32), torch.stack(hes, -1).to(torch.int32), overflow
 
 
 # --------------------------------------------------------- mesh validation

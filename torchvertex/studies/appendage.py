@@ -277,7 +277,7 @@ def appendage_height(tissue: Tissue) -> torch.Tensor:
     """``[B]`` largest |z| of an appendage-cell vertex above the plane of the fixed boundary."""
     fixed = (~tissue.free[..., 2]).to(tissue.dtype)
     z_ref = (tissue.x[..., 2] * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-    z = tissue.x[..., 2].gather(1, tissue.loops.flatten(1)).view_as(tissue.loops) - z_ref.view(-1, 1, 1)
+    z = tissue.x[..., 2].gather(1, tissue.loops.long().flatten(1)).view_as(tissue.loops) - z_ref.view(-1, 1, 1)
     on = (tissue.cell_type == APPENDAGE).unsqueeze(-1) & tissue.loop_mask
     return (z.abs() * on).flatten(1).amax(1)
 

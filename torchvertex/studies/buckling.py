@@ -196,7 +196,7 @@ def patch_vertices(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
     """``[B, V]`` bool, vertices of cells of type ``cell_type``."""
     sel = (tissue.cell_type == cell_type).unsqueeze(-1) & tissue.loop_mask
     out = torch.zeros(tissue.batch_size, tissue.n_vertices, dtype=torch.long, device=tissue.device)
-    return out.scatter_add_(1, tissue.loops.flatten(1), sel.flatten(1).long()) > 0
+    return out.scatter_add_(1, tissue.loops.long().flatten(1), sel.flatten(1).long()) > 0
 
 
 def patch_height(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
