@@ -132,11 +132,6 @@ class StabilityResult:
 
 
 # ----------------------------------------------------------------- relaxation
-def select_params(params: Params, index: torch.Tensor, batch_size: int) -> Params:
-    """Rows ``index`` of every per-tissue parameter tensor (:meth:`Params.select`)."""
-    return params.select(index, batch_size)
-
-
 def relax_batch(tissue: Tissue, source: ParamSource, fire: FireConfig = FireConfig(), chunk: int = 50) -> Tissue:
     """Batched FIRE (:func:`~torchvertex.relax`) compacting to the running tissues every ``chunk`` steps.
 
@@ -476,5 +471,5 @@ def crossing(values: torch.Tensor | np.ndarray, lam: torch.Tensor | np.ndarray, 
 
 __all__ = ["HessianOperator", "StabilityConfig", "StabilityResult", "add_z_noise", "crossing",
            "distance2_colouring", "flat_equilibrium", "hessian", "is_flat", "lanczos_lowest",
-           "leading_eigenvalue", "linear_stability", "relax_batch", "resolve_block", "select_params",
+           "leading_eigenvalue", "linear_stability", "relax_batch", "resolve_block",
            "vertex_coupling"]
