@@ -112,3 +112,39 @@ def test_external_force_pulls_vertices():
     r = tv.simulate(t, tv.Params(), tv.DynamicsConfig(t_max=2.0), ext=ext)
     assert float(r.tissue.x[0, right, 0].min()) > float(t.x[0, right, 0].min()) + 1e-3
     assert torch.equal(r.tissue.x[0, right, 1], t.x[0, right, 1])
+
+
+def test_crushed_cell_can_be_a_collapse_outcome():
+    t = noisy(4, 4, seed=1, amp=0.05)
+    x = t.x.clone()
+    loop = t.loops[0, 5, :6]
+    centre = x[0, loop].mean(0)
+    x[0, loop] = centre + 1e-3 * (x[0, loop] - centre)
+    t = t.replace(x=x)
+    r = tv.simulate(t, tv.Params(), tv.DynamicsConfig(t_max=1.0, area_outcome="collapsed"))
+    assert r.outcomes == ["collapsed"] and int(r.tissue.reason[0]) == REASON_AREA
+    try:
+        tv.DynamicsConfig(area_outcome="crushed")
+    except tv.ConfigError as err:
+        assert "area_outcome" in str(err)
+    else:
+        raise AssertionError("a bad area_outcome was accepted")
+
+
+def test_topology_jumps_do_not_count_as_stiffness():
+    """A velocity jump made by a topology change must not shrink the next steps (T1 storms)."""
+    t = noisy(5, 5, seed=4, amp=0.05)
+    k = int(torch.nonzero(t.free[0, :, 0])[0])
+
+    def flip(tissue, params):  # a "topology change" every step: the force on vertex k flips
+        return tissue.replace(n_t1=tissue.n_t1 + 1)
+
+    def ext(tissue):
+        f = torch.zeros_like(tissue.x)
+        f[:, k, 0] = 2.0 * (tissue.n_t1 % 2).to(tissue.dtype) - 1.0
+        return f
+
+    cfg = tv.DynamicsConfig(t_max=0.5, dt_max=0.01, max_step=0.01, record_every=1)
+    r = tv.simulate(t, tv.Params(), cfg, ext=ext, topology=flip)
+    dts = r.timeseries["dt"].to_numpy()[5:]
+    assert dts.min() > 1e-3, dts.min()

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from torchvertex.results import write_parquet
-from torchvertex.sweep import aggregate, collect, logistic_posterior, main, tcrit_table
+from torchvertex.sweep import CLOSURE, aggregate, collect, logistic_posterior, main, tcrit_table
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -54,6 +54,18 @@ def test_tcrit_table_brackets_and_censoring():
     assert tc.loc[0.3, "censored"] == "below" and np.isnan(tc.loc[0.3, "T_lo"]) and tc.loc[0.3, "T_hi"] == 2.0
 
 
+def test_ring_closure_counts_collapses_as_events():
+    df = _synthetic(3.5)
+    high = df["T"] >= 5.0
+    df.loc[high, "outcome"] = "collapsed"  # the cable crushes the patch before it pinches
+    pinch = tcrit_table(df).iloc[0]
+    close = tcrit_table(df, events=CLOSURE).iloc[0]
+    assert pinch["n_event"] == (df["outcome"] == "pinched").sum() and close["n_event"] == (~df["outcome"].isin(
+        ["equilibrated"])).sum()
+    assert close["event"] == "pinched|collapsed" and (close["T_lo"], close["T_hi"]) == (3.0, 4.0)
+    assert 3.0 < close["T_crit"] < 4.0
+
+
 def test_aggregation_of_a_partial_sweep(tmp_path, capsys):
     for job, (c, f) in enumerate([(0.0, 1.0), (0.0, 0.5), (0.1, 1.0)]):
         (tmp_path / str(job)).mkdir()
@@ -64,7 +76,8 @@ def test_aggregation_of_a_partial_sweep(tmp_path, capsys):
     out = aggregate(tmp_path)
     assert len(out["results"]) == 60 and out["results"]["job"].nunique() == 3
     assert len(out["tcrit"]) == 3
-    for name in ("sweep_results.parquet", "tcrit.csv", "phase_diagram.png"):
+    assert len(out["closure"]) == 3
+    for name in ("sweep_results.parquet", "tcrit.csv", "tcrit_closure.csv", "phase_diagram.png"):
         assert (tmp_path / name).is_file()
     assert len(collect(tmp_path)) == 60  # the sweep's own table is not gathered again
     main([str(tmp_path), "--no-plot"])

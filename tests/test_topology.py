@@ -290,6 +290,38 @@ def test_default_threshold_is_two_sigma_eta_dt():
                           torch.full_like(sigma, 0.05))
 
 
+def test_min_threshold_floors_the_default_threshold():
+    t = tv.hex_sheet(4, 4).replace(dt=torch.tensor([1e-5], dtype=torch.float64))
+    tp = topo.T1Pass(min_threshold=0.05)
+    assert torch.allclose(tp.thresholds(t, tv.Params()), torch.full((1, t.n_edges), 0.05, dtype=torch.float64))
+    with pytest.raises(topo.ThresholdError, match="min_threshold"):
+        topo.T1Pass(min_threshold=-1.0)
+
+
+def _shorten(t: tv.Tissue, e: int, length: float) -> tv.Tissue:
+    """Move the two vertices of edge ``e`` towards its midpoint until it is ``length`` long."""
+    i, j = t.edge_vertices[0, e].long().tolist()
+    x = t.x.clone()
+    mid, d = 0.5 * (x[0, i] + x[0, j]), x[0, j] - x[0, i]
+    d = d / d.norm()
+    x[0, i], x[0, j] = mid - 0.5 * length * d, mid + 0.5 * length * d
+    return t.replace(x=x)
+
+
+def test_an_unresolvable_short_edge_does_not_block_the_others():
+    t = tv.hex_sheet(5, 5)
+    boundary = int(torch.nonzero((t.edge_faces[0] < 0).any(-1))[0])
+    e = central_edge(t)
+    assert boundary < e
+    t = _shorten(_shorten(t, boundary, 0.01), e, 0.01)
+    assert not bool(topo.eligible_edges(t)[0, boundary]) and bool(topo.eligible_edges(t)[0, e])
+    out = topo.T1Pass("intercalate", threshold=0.05, max_events=1)(t, tv.Params())
+    A, B, C, D = four_cells(t, e)
+    assert frozenset((A, B)) not in adjacency(out) and frozenset((C, D)) in adjacency(out)
+    assert int(out.n_t1[0]) == 1
+    topo.check_topology(out)
+
+
 # ------------------------------------------------------------- bad input
 @pytest.mark.parametrize("threshold", [0.0, -0.1, float("nan")])
 def test_bad_threshold_is_a_clear_error(threshold):

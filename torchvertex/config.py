@@ -182,7 +182,7 @@ class SheetConfig:
     patch_radius: float = 3.1
     z_noise: float = 0.1
     stretch: float = 1.0
-    max_sides: int = 12
+    max_sides: int = 10
 
     def __post_init__(self) -> None:
         if self.nx < 2 or self.ny < 2:
@@ -230,25 +230,26 @@ class TopologyConfig:
             junctions, which breaks T1 storms on the cable).
         threshold: a fixed T1 length, or ``None`` for ``threshold_factor · |σ| · η · Δt``.
         threshold_factor: the 2 of ``2 σ η Δt``.
+        min_threshold: a floor under ``2 σ η Δt`` (0: none); it stops T1 storms from
+            driving the step and the edge lengths down together.
         new_length_factor: new edge length over the old one.
         window_steps, flip_probability, max_angle, length_spread: the stochastic
             resolution (:class:`torchvertex.topology.StochasticResolution`).
-        max_events: T1 candidate slots per tissue and step. The default 1 resolves one T1
-            per tissue and step: with more, two T1s that share a cell can be selected in
-            the same pass and corrupt the mesh (cells overflow ``max_sides``), see the
-            topology issue.
+        max_events: T1 candidate slots per tissue and step (events that share a cell wait
+            a step).
         pinch: pinch-off / collapse detection.
     """
 
     policy: str = "stochastic"
     threshold: float | None = None
     threshold_factor: float = 2.0
+    min_threshold: float = 0.0
     new_length_factor: float = 2.2
     window_steps: float = 20.0
     flip_probability: float = 0.5
     max_angle: float = 30.0
     length_spread: float = 1.0
-    max_events: int = 1
+    max_events: int = 8
     pinch: PinchConfig = field(default_factory=PinchConfig)
 
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
@@ -261,7 +262,8 @@ class TopologyConfig:
         stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
                                           max_angle=self.max_angle, length_spread=self.length_spread)
         return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
-                      threshold_factor=self.threshold_factor, new_length_factor=self.new_length_factor,
+                      threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
+                      new_length_factor=self.new_length_factor,
                       stochastic=stochastic, pattern=pattern, pinch=pinch, max_events=self.max_events)
 
 

@@ -11,8 +11,9 @@ Integrators (``DynamicsConfig.integrator``):
   ``max_step`` per step. ``λ = |v_1 − v_0| / |x_1 − x_0|`` is the secant stiffness along
   the last step: explicit Euler (and Heun) are stable for ``dt < 2/λ_max``, and the cap
   keeps the step off that limit, where a stiff mode would otherwise oscillate forever
-  without converging. With ``dt_min == dt_max`` it is fixed-step Euler (no cap). Every
-  step is accepted.
+  without converging. A step after which the topology changed leaves the estimate as it
+  was (the velocity jumps at a T1, which is no stiffness). With ``dt_min == dt_max`` it is
+  fixed-step Euler (no cap). Every step is accepted.
 * ``"heun"`` — embedded Heun–Euler pair (orders 2 and 1). The error estimate is the largest
   vertex displacement difference ``max_i |x_heun − x_euler|``; a step is accepted when it is
   below ``atol``, and the controller sets ``dt_next = dt · clip(0.9 (atol/err)^{1/2}, 0.2, 5)``
@@ -24,8 +25,9 @@ between accepted steps.
 
 Stopping, per tissue: ``EQUILIBRATED`` when the largest free vertex force is below
 ``force_tol``; ``MAX_TIME`` at ``t >= t_max``; ``FAILED`` on a non-finite state, a cell
-area below ``min_area``, or a step that would have to be smaller than ``dt_min`` (euler:
-the displacement or stability limit falls below it; heun: a rejected step at ``dt_min``).
+area below ``min_area`` (or ``COLLAPSED``, see ``DynamicsConfig.area_outcome``), or a step
+that would have to be smaller than ``dt_min`` (euler: the displacement or stability limit
+falls below it; heun: a rejected step at ``dt_min``).
 """
 
 from __future__ import annotations
@@ -42,13 +44,26 @@ from .energy import energy_forces_min_area
 from .errors import ConfigError
 from .geometry import max_height, tissue_geometry
 from .params import Params
-from .tissue import EQUILIBRATED, FAILED, MAX_TIME, REASON_AREA, REASON_DT, REASON_NAN, RUNNING, STATUS_NAMES, Tissue
+from .tissue import (
+    COLLAPSED,
+    EQUILIBRATED,
+    FAILED,
+    MAX_TIME,
+    REASON_AREA,
+    REASON_DT,
+    REASON_NAN,
+    RUNNING,
+    STATUS_NAMES,
+    Tissue,
+)
 
 ParamSource = Callable[[Tissue], Params] | Params
 ExternalForce = torch.Tensor | Callable[[Tissue], torch.Tensor] | None
 TopologyPass = Callable[[Tissue, Params], Tissue]
 
 INTEGRATORS = ("euler", "heun")
+#: What a cell area below ``min_area`` makes of a tissue (``DynamicsConfig.area_outcome``).
+AREA_OUTCOMES = ("failed", "collapsed")
 
 
 @dataclass(frozen=True)
@@ -58,6 +73,10 @@ class DynamicsConfig:
     ``dt0`` is the first step of the heun integrator; ``None`` keeps each tissue's own
     ``dt`` (constructors start at 1e-3), so a run resumed from a saved state continues
     exactly. ``compile``/``chunk_size`` are passed to :func:`~torchvertex.energy_and_forces`.
+    ``area_outcome`` is the status of a tissue in which a cell's area fell below
+    ``min_area``: ``"failed"``, or ``"collapsed"`` where a crushed cell is a result of the
+    study (a patch crushed by its cable, DESIGN.md §8); the reason is "cell area collapsed"
+    either way.
     """
 
     integrator: str = "euler"
@@ -71,6 +90,7 @@ class DynamicsConfig:
     t_max: float = 100.0
     force_tol: float = 1e-5
     min_area: float = 1e-3
+    area_outcome: str = "failed"
     max_steps: int = 1_000_000
     record_every: int = 20
     check_every: int = 100
@@ -80,6 +100,8 @@ class DynamicsConfig:
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
+        if self.area_outcome not in AREA_OUTCOMES:
+            raise ConfigError(f"unknown dynamics.area_outcome {self.area_outcome!r}; choose one of {AREA_OUTCOMES}")
         if self.dt0 is not None and not self.dt0 > 0:
             raise ConfigError(f"dynamics.dt0 must be positive or None, got {self.dt0}")
         for name in ("mobility", "dt_min", "dt_max", "max_step", "stability", "atol", "t_max", "force_tol"):
@@ -206,7 +228,8 @@ def check_status(tissue: Tissue, energy: torch.Tensor, force: torch.Tensor, cfg:
     collapsed = min_area < cfg.min_area
     status, reason = tissue.status, tissue.reason
     fail_nan, fail_area = run & ~finite, run & finite & collapsed
-    status = torch.where(fail_nan | fail_area, FAILED, status)
+    crushed = FAILED if cfg.area_outcome == "failed" else COLLAPSED
+    status = torch.where(fail_nan, FAILED, torch.where(fail_area, crushed, status))
     reason = torch.where(fail_nan, REASON_NAN, torch.where(fail_area, REASON_AREA, reason))
     run = status == RUNNING
     still = fmax < cfg.force_tol
@@ -277,12 +300,15 @@ def simulate(
         before = tissue.status == RUNNING
         x_old, v_old = tissue.x, v
         tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v), stiffness=stiffness)
+        smooth = accept
         if topology is not None:
+            n_t1 = tissue.n_t1
             tissue = topology(tissue, params)
+            smooth = accept & (tissue.n_t1 == n_t1)
         params = resolve_params(source, tissue)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
         lam = stiffness_estimate(x_old, v_old, tissue.x, v)
-        stiffness = lam if stiffness is None else torch.where(accept, lam, stiffness)
+        stiffness = lam if stiffness is None else torch.where(smooth, lam, stiffness)
         tissue = check_status(tissue, e, f, cfg, amin, quiet)
         stop_step = torch.where(before, n, stop_step)
         if n % cfg.record_every == 0:

@@ -20,8 +20,12 @@ only, when a ``dim`` column says which):
   pin ``T_crit`` down. Points where nothing (or everything) pinched are censored: ``T_crit``
   is NaN and ``censored`` says ``above`` (or ``below``) the range.
 
+The same estimate with "the ring closed" (``pinched`` or ``collapsed``: the cable either
+pinched the bud off or crushed a patch cell first) as the event gives ``T_close``, the onset
+of ring closure, in ``tcrit_closure.csv``; pinch-off and collapse compete above it.
+
 It writes ``tcrit.csv`` (one row per outer point), ``phase_diagram.png`` (``T_crit`` against
-``c``, one line per ``f``, error bars from the interval) and, when 2D twins were run,
+``c``, one line per ``f``, error bars from the interval; a second panel with ``T_close``) and, when 2D twins were run,
 ``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin) and
 ``jobs.csv`` (each job's ``job_summary.json``: tissues, steps, wall time, steps/s).
 """
@@ -43,6 +47,9 @@ log = logging.getLogger(__name__)
 RESULTS = "results.parquet"
 SWEEP_RESULTS = "sweep_results.parquet"
 TCRIT = "tcrit.csv"
+TCLOSE = "tcrit_closure.csv"
+#: Outcomes that count as "the ring closed" for ``T_close``.
+CLOSURE = ("pinched", "collapsed")
 PHASE_DIAGRAM = "phase_diagram.png"
 ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
 JOBS = "jobs.csv"
@@ -125,13 +132,16 @@ def logistic_posterior(T: Sequence[float], pinched: Sequence[bool], n_grid: int 
             "T_crit_hi": quantile(t50, cdf, 0.975), "width": quantile(width, wcdf, 0.5)}
 
 
-def tcrit_table(results: pd.DataFrame, by: Sequence[str] = DEFAULT_BY, tension: str = "T") -> pd.DataFrame:
+def tcrit_table(results: pd.DataFrame, by: Sequence[str] = DEFAULT_BY, tension: str = "T",
+                events: Sequence[str] = ("pinched",)) -> pd.DataFrame:
     """``T_crit`` per outer point of ``results`` (one row per tissue, with ``outcome``).
 
-    Only 3D tissues count when a ``dim`` column is present. Columns: the ``by`` keys,
-    ``n_tissues``, ``n_T``, ``n_seeds``, ``n_pinched``, ``n_collapsed``, ``T_min``, ``T_max``,
-    ``T_lo``, ``T_hi`` (the bracket), ``T_crit``, ``T_crit_lo``, ``T_crit_hi``, ``width``,
-    ``censored`` ("", "above" or "below").
+    ``events`` are the outcomes that count as the event whose onset is estimated (pinch-off
+    by default; :data:`CLOSURE` for ring closure). Only 3D tissues count when a ``dim``
+    column is present. Columns: the ``by`` keys, ``event`` (the outcomes joined by ``|``),
+    ``n_tissues``, ``n_T``, ``n_seeds``, ``n_pinched``, ``n_collapsed``, ``n_event``,
+    ``T_min``, ``T_max``, ``T_lo``, ``T_hi`` (the bracket), ``T_crit``, ``T_crit_lo``,
+    ``T_crit_hi``, ``width``, ``censored`` ("", "above" or "below").
     """
     if tension not in results or "outcome" not in results:
         raise KeyError(f"results need columns {tension!r} and 'outcome' to compute T_crit")
@@ -142,13 +152,14 @@ def tcrit_table(results: pd.DataFrame, by: Sequence[str] = DEFAULT_BY, tension: 
     for key, g in groups:
         key = key if isinstance(key, tuple) else (key,)
         T = g[tension].to_numpy(float)
-        pinched = (g["outcome"] == "pinched").to_numpy()
+        pinched = g["outcome"].isin(list(events)).to_numpy()
         row: dict[str, Any] = dict(zip(keys, key, strict=True))
         levels = np.unique(T)
-        row.update(n_tissues=len(g), n_T=len(levels),
+        row.update(event="|".join(events), n_tissues=len(g), n_T=len(levels),
                    n_seeds=int(g.groupby(tension).size().max()) if len(g) else 0,
-                   n_pinched=int(pinched.sum()), n_collapsed=int((g["outcome"] == "collapsed").sum()),
-                   T_min=float(levels.min()), T_max=float(levels.max()))
+                   n_pinched=int((g["outcome"] == "pinched").sum()),
+                   n_collapsed=int((g["outcome"] == "collapsed").sum()),
+                   n_event=int(pinched.sum()), T_min=float(levels.min()), T_max=float(levels.max()))
         hit = T[pinched]
         t_hi = float(hit.min()) if hit.size else math.nan
         below = levels[levels < t_hi] if hit.size else levels
@@ -175,15 +186,30 @@ def energy_comparison(results: pd.DataFrame, tension: str = "T") -> pd.DataFrame
     return out
 
 
-def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line: str = "f") -> Path:
-    """Save ``T_crit`` against ``x`` with one line per ``line`` value and the 95 % intervals."""
+def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line: str = "f",
+                       closure: pd.DataFrame | None = None) -> Path:
+    """Save ``T_crit`` against ``x`` with one line per ``line`` value and the 95 % intervals;
+    with ``closure`` (a :func:`tcrit_table` of :data:`CLOSURE`) a second panel shows it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    fig, ax = plt.subplots(figsize=(5.5, 4), constrained_layout=True)
+    panels = [(tcrit, "budding: onset of pinch-off", "no pinch-off up to")]
+    if closure is not None and len(closure):
+        panels.append((closure, "onset of ring closure (pinched or collapsed)", "no closure up to"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), constrained_layout=True,
+                             squeeze=False, sharey=True)
+    for ax, (table, title, none) in zip(axes[0], panels, strict=True):
+        _phase_panel(ax, table, x, line, title, none)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def _phase_panel(ax: Any, tcrit: pd.DataFrame, x: str, line: str, title: str, none: str) -> None:
+    """One panel of :func:`plot_phase_diagram`."""
     lines = sorted(tcrit[line].unique(), reverse=True) if line in tcrit else [None]
     for value in lines:
         g = tcrit if value is None else tcrit[tcrit[line] == value]
@@ -196,22 +222,19 @@ def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line
         above = g["censored"].to_numpy() == "above"
         if above.any():
             ax.scatter(xs[above], g["T_max"].to_numpy(float)[above], marker="^", color=bar[0].get_color(),
-                       label=f"{label}: no pinch-off up to" if label else "no pinch-off up to")
+                       label=f"{label}: {none}" if label else none)
     ax.set_xlabel(f"bending {x}" if x == "c" else x)
     ax.set_ylabel("critical cable tension $T_{crit}$")
-    ax.set_title("budding: onset of pinch-off (95 % interval)")
+    ax.set_title(f"{title} (95 % interval)", fontsize=10)
     if any(lines):
         ax.legend(fontsize=8)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
 
 
 def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool = True) -> dict[str, Any]:
     """Gather a sweep and write its tables and figure into ``sweep_dir``.
 
-    Returns ``{"results", "tcrit" (None without T and outcome columns), "energy", "jobs"}``
-    DataFrames and the ``paths`` written.
+    Returns ``{"results", "tcrit", "closure"`` (both None without T and outcome columns),
+    ``"energy", "jobs"}`` DataFrames and the ``paths`` written.
     """
     root = Path(sweep_dir)
     results = collect(root)
@@ -219,13 +242,15 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
     from .results import write_parquet
 
     paths.append(write_parquet(results, root / SWEEP_RESULTS))
-    tcrit = None
+    tcrit = closure = None
     if {"T", "outcome"} <= set(results.columns) and len(results):
         tcrit = tcrit_table(results, by)
         tcrit.to_csv(root / TCRIT, index=False)
-        paths.append(root / TCRIT)
+        closure = tcrit_table(results, by, events=CLOSURE)
+        closure.to_csv(root / TCLOSE, index=False)
+        paths += [root / TCRIT, root / TCLOSE]
         if plot:
-            paths.append(plot_phase_diagram(tcrit, root / PHASE_DIAGRAM))
+            paths.append(plot_phase_diagram(tcrit, root / PHASE_DIAGRAM, closure=closure))
     jobs = job_summaries(root)
     if len(jobs):
         jobs.to_csv(root / JOBS, index=False)
@@ -235,7 +260,7 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
         energy.to_csv(root / ENERGY_COMPARISON, index=False)
         paths.append(root / ENERGY_COMPARISON)
     log.info("aggregated %d rows from %s", len(results), root)
-    return {"results": results, "tcrit": tcrit, "energy": energy, "jobs": jobs, "paths": paths}
+    return {"results": results, "tcrit": tcrit, "closure": closure, "energy": energy, "jobs": jobs, "paths": paths}
 
 
 try:
@@ -275,15 +300,16 @@ def main(argv: Sequence[str] | None = None) -> None:
               f"sum {jobs['wall_time'].sum():.1f} s; {jobs['tissues'].mean():.0f} tissues per job; "
               f"{jobs['steps_per_second'].mean():.1f} steps/s, "
               f"{jobs['tissue_steps_per_second'].mean():.0f} tissue-steps/s per job")
-    if out["tcrit"] is not None:
-        with pd.option_context("display.width", 160, "display.max_columns", 20):
-            print(out["tcrit"].to_string(index=False))
+    for name in ("tcrit", "closure"):
+        if out[name] is not None:
+            with pd.option_context("display.width", 180, "display.max_columns", 24):
+                print(out[name].to_string(index=False))
     for p in out["paths"]:
         print(f"wrote {p}")
 
 
-__all__ = ["AggregateCallback", "aggregate", "collect", "energy_comparison", "job_summaries", "logistic_posterior",
-           "plot_phase_diagram", "tcrit_table"]
+__all__ = ["CLOSURE", "AggregateCallback", "aggregate", "collect", "energy_comparison", "job_summaries",
+           "logistic_posterior", "plot_phase_diagram", "tcrit_table"]
 
 
 if __name__ == "__main__":

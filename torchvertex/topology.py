@@ -8,12 +8,15 @@ test skips steps with no short edge, see ``skip_idle``):
 
 1. **Detection.** An edge is *short* when its length is below the threshold: a fixed
    length, or by default ``l_T1 = 2 |σ_ij| η Δt`` with the resolved per-edge tension of
-   the step just taken, the mobility ``η`` and each tissue's current step ``Δt``.
-2. **Candidates.** The first ``max_events`` short edges (by edge id) of each tissue are
-   compacted into ``[B, M]`` slots and checked: for a T1 both vertices are free (not fully
-   fixed), interior and 3-fold, the two cells A, B that share the edge have ≥ 4 sides and
-   the two cells C, D at its ends have fewer than ``max_sides``; for a merge both vertices
-   are free and interior (any valence up to ``max_valence``) and A, B have ≥ 4 sides.
+   the step just taken, the mobility ``η`` and each tissue's current step ``Δt``
+   (optionally never below ``min_threshold``).
+2. **Candidates.** Short edges that can take part at all (:func:`eligible_edges`: both
+   cells ≥ 4 sides, both vertices free and interior) compete; the first ``max_events`` of
+   them (by edge id) in each tissue are compacted into ``[B, M]`` slots and checked: for
+   a T1 both vertices are free (not fully fixed), interior and 3-fold, the two cells A, B
+   that share the edge have ≥ 4 sides and the two cells C, D at its ends have fewer than
+   ``max_sides``; for a merge both vertices are free and interior (any valence up to
+   ``max_valence``) and A, B have ≥ 4 sides.
 3. **Non-conflicting set.** Every candidate claims the cells around its two vertices;
    shortest first, a candidate wins when it holds the claim of all its cells; winners block
    their cells and ``rounds`` such rounds run. No two events of a step share a cell, so the
@@ -327,6 +330,10 @@ class T1Pass:
             ``threshold_factor · |σ_ij| · mobility · Δt`` per edge and tissue.
         mobility: ``η`` of the dynamics (for the default threshold).
         threshold_factor: the 2 of ``2 σ η Δt``.
+        min_threshold: a floor under the default threshold (0: none). ``2 σ η Δt`` shrinks
+            with the step, and so do the new edges (2.2 × an edge shorter than it); the
+            stiffness of an edge under tension grows like ``σ / length``, which shrinks the
+            step further: a floor breaks that loop (a T1 storm at ever smaller lengths).
         new_length_factor: length of the new edge over the old one (2.2).
         stochastic: settings of the ``"stochastic"`` policy (default
             :class:`StochasticResolution()`).
@@ -355,6 +362,7 @@ class T1Pass:
         *,
         mobility: float = 1.0,
         threshold_factor: float = 2.0,
+        min_threshold: float = 0.0,
         new_length_factor: float = 2.2,
         stochastic: StochasticResolution | None = None,
         pattern: Pattern | None = None,
@@ -376,6 +384,8 @@ class T1Pass:
                                           and threshold > 0):
             raise ThresholdError(f"T1 threshold must be a positive length, got {threshold!r}; "
                                  "use None for the default 2·σ·η·Δt")
+        if not (isinstance(min_threshold, int | float) and math.isfinite(min_threshold) and min_threshold >= 0):
+            raise ThresholdError(f"min_threshold must be a length >= 0, got {min_threshold!r}")
         if max_events < 1 or rounds < 1 or max_valence < 3 or log_capacity < 1 or flush_every < 1:
             raise ConfigError("max_events, rounds, log_capacity and flush_every must be >= 1, max_valence >= 3")
         if pinch is not None and pattern is not None and pinch.patch not in pattern.type_names:
@@ -384,6 +394,7 @@ class T1Pass:
         self.threshold = threshold
         self.mobility = float(mobility)
         self.threshold_factor = float(threshold_factor)
+        self.min_threshold = float(min_threshold)
         self.new_length_factor = float(new_length_factor)
         self.stochastic = stochastic if stochastic is not None else StochasticResolution()
         self.pinch = pinch
@@ -430,7 +441,7 @@ class T1Pass:
         if self.threshold is not None:
             return torch.full((B, E), float(self.threshold), dtype=tissue.dtype, device=tissue.device)
         sigma = torch.as_tensor(params.sigma, dtype=tissue.dtype, device=tissue.device).abs().expand(B, E)
-        return self.threshold_factor * self.mobility * sigma * tissue.dt.unsqueeze(1)
+        return (self.threshold_factor * self.mobility * sigma * tissue.dt.unsqueeze(1)).clamp_min(self.min_threshold)
 
     def __call__(self, tissue: Tissue, params: Params) -> Tissue:
         """Detect and resolve the topology changes of every tissue; returns the new batch."""
@@ -441,7 +452,7 @@ class T1Pass:
             if self.debug:
                 self._euler = euler_characteristic(tissue)
         length = edge_lengths(tissue)
-        short = (length < self.thresholds(tissue, params)) & tissue.edge_alive
+        short = (length < self.thresholds(tissue, params)) & eligible_edges(tissue)
         short = short & (tissue.status == RUNNING).unsqueeze(1)
         skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
         if not (skip and not bool(short.any())):
@@ -508,6 +519,25 @@ class T1Pass:
 
 
 # --------------------------------------------------------------- the kernel
+def eligible_edges(tissue: Tissue) -> torch.Tensor:
+    """``[B, E]`` bool, live edges that may take part in a T1 or a merge at all.
+
+    Both cells of the edge have at least 4 sides and both vertices are free and interior.
+    Short edges are filtered by this before they compete for the ``max_events`` candidate
+    slots, so a short edge that can never be resolved (a side of a triangle, an edge at
+    the fixed boundary) does not hold a slot for ever and block the others.
+    """
+    B = tissue.batch_size
+    faces = tissue.edge_faces.long()
+    sides = tissue.sides
+    both = (faces >= 0).all(-1)
+    n = sides.gather(1, faces.clamp_min(0).flatten(1)).view(faces.shape)
+    vert = tissue.edge_vertices.long()
+    ok_v = tissue.free.any(-1) & ~tissue.boundary_vertex
+    ends = ok_v.gather(1, vert.flatten(1)).view(B, -1, 2).all(-1)
+    return tissue.edge_alive & both & (n >= 4).all(-1) & ends
+
+
 def _candidates(short: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Compact the first ``m`` true entries of ``short`` ``[B, E]`` into ``[B, m]`` edge ids."""
     B, E = short.shape

@@ -14,10 +14,18 @@ domain). The free vertices start with a small uniform z-noise (3D) or flat (2D t
 same seed and cable noise, z held at 0).
 
 Outcomes (``Tissue.status``): ``equilibrated`` (a buckled or flat patch at rest),
-``pinched`` (the ring closed: the bud detached), ``collapsed`` (the patch crushed in the
-plane), ``max_time``, ``failed`` (``reason`` says why, e.g. a cell's area collapsed), and
+``pinched`` (the ring closed: the bud detached), ``collapsed`` (the cable crushed the
+patch: its mean area fell in the plane, or, ``reason`` "cell area collapsed", one patch
+cell's area fell below ``dynamics.min_area``; almost always a triangle that cable T1s made
+out of a ring cell, flat or in a bud: the ``height`` column tells which. The model has no
+T2 extrusion to remove it), ``max_time``, ``failed`` (``reason`` says why), and
 ``max_steps`` for a tissue still running when ``dynamics.max_steps`` ran out (T1 storms
 can shrink the step so much that ``t_max`` is never reached).
+
+Step and T1 threshold: ``dt ≤ 0.01`` (the default T1 threshold ``2 σ η Δt`` grows with
+the step, and at ``T ≳ 6`` with ``Δt = 0.02`` it fires cable T1s before the patch can
+buckle) and a threshold floor ``topology.min_threshold = 0.05``: without it a T1 storm
+drives the step, the threshold and the new edges down together until the step underflows.
 
 Files in ``out_dir`` (each rewritten atomically as tissues finish, so a killed job keeps
 every finished tissue): ``results.parquet`` (one row per tissue), ``timeseries.parquet``
@@ -57,8 +65,12 @@ TIMESERIES_COLUMNS = ["tissue", "step", "t", "energy", "force_norm", "height", "
 
 
 def _default_dynamics() -> DynamicsConfig:
-    return DynamicsConfig(integrator="euler", dt_max=0.02, max_step=0.02, t_max=100.0, force_tol=1e-3,
-                          min_area=1e-4, record_every=50, check_every=100)
+    return DynamicsConfig(integrator="euler", dt_max=0.01, max_step=0.02, t_max=100.0, force_tol=1e-3,
+                          min_area=1e-4, area_outcome="collapsed", record_every=50, check_every=100)
+
+
+def _default_topology() -> TopologyConfig:
+    return TopologyConfig(min_threshold=0.05)
 
 
 @dataclass(frozen=True)
@@ -91,7 +103,7 @@ class Config:
     compare_2d: bool = True
     tissue: SheetConfig = field(default_factory=SheetConfig)
     dynamics: DynamicsConfig = field(default_factory=_default_dynamics)
-    topology: TopologyConfig = field(default_factory=TopologyConfig)
+    topology: TopologyConfig = field(default_factory=_default_topology)
     device: str = "cpu"
     dtype: str = "float64"
     save_geometry: bool = True
