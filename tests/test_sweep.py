@@ -77,7 +77,7 @@ def test_aggregation_of_a_partial_sweep(tmp_path, capsys):
     assert len(out["results"]) == 60 and out["results"]["job"].nunique() == 3
     assert len(out["tcrit"]) == 3
     assert len(out["closure"]) == 3
-    for name in ("sweep_results.parquet", "tcrit.csv", "tcrit_closure.csv", "phase_diagram.png"):
+    for name in ("sweep_results.parquet", "tcrit.csv", "tcrit_closure.csv", "phase_diagram.png", "outcomes.png"):
         assert (tmp_path / name).is_file()
     assert len(collect(tmp_path)) == 60  # the sweep's own table is not gathered again
     main([str(tmp_path), "--no-plot"])

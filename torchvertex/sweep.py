@@ -25,7 +25,8 @@ pinched the bud off or crushed a patch cell first) as the event gives ``T_close`
 of ring closure, in ``tcrit_closure.csv``; pinch-off and collapse compete above it.
 
 It writes ``tcrit.csv`` (one row per outer point), ``phase_diagram.png`` (``T_crit`` against
-``c``, one line per ``f``, error bars from the interval; a second panel with ``T_close``) and, when 2D twins were run,
+``c``, one line per ``f``, error bars from the interval; a second panel with ``T_close``),
+``outcomes.png`` (per ``(c, f)`` the fraction of each outcome against T) and, when 2D twins were run,
 ``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin) and
 ``jobs.csv`` (each job's ``job_summary.json``: tissues, steps, wall time, steps/s).
 """
@@ -51,6 +52,10 @@ TCLOSE = "tcrit_closure.csv"
 #: Outcomes that count as "the ring closed" for ``T_close``.
 CLOSURE = ("pinched", "collapsed")
 PHASE_DIAGRAM = "phase_diagram.png"
+OUTCOMES = "outcomes.png"
+#: Colours of the outcomes in :func:`plot_outcomes`.
+OUTCOME_COLOURS = {"equilibrated": "#4c72b0", "max_time": "#8fb0d8", "max_steps": "#c8d6e8", "pinched": "#55a868",
+                   "collapsed": "#c44e52", "failed": "#333333"}
 ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
 JOBS = "jobs.csv"
 DEFAULT_BY = ("c", "f")
@@ -230,6 +235,49 @@ def _phase_panel(ax: Any, tcrit: pd.DataFrame, x: str, line: str, title: str, no
         ax.legend(fontsize=8)
 
 
+def plot_outcomes(results: pd.DataFrame, path: Path | str, x: str = "c", y: str = "f", tension: str = "T") -> Path:
+    """Save a grid of panels (rows ``y``, columns ``x``), each the fraction of 3D tissues
+    per outcome against ``tension`` (stacked bars over the seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    df = results[results["dim"] == 3] if "dim" in results else results
+    xs = sorted(df[x].unique()) if x in df else [None]
+    ys = sorted(df[y].unique(), reverse=True) if y in df else [None]
+    levels = np.unique(df[tension].to_numpy(float))
+    names = [o for o in OUTCOME_COLOURS if (df["outcome"] == o).any()]
+    names += sorted(set(df["outcome"]) - set(names))
+    fig, axes = plt.subplots(len(ys), len(xs), figsize=(2.2 * len(xs) + 1, 1.6 * len(ys) + 0.8), sharex=True,
+                             sharey=True, squeeze=False, constrained_layout=True)
+    pos = np.arange(len(levels))
+    for r, yv in enumerate(ys):
+        for col, xv in enumerate(xs):
+            ax = axes[r, col]
+            g = df[((df[x] == xv) if xv is not None else True) & ((df[y] == yv) if yv is not None else True)]
+            counts = pd.crosstab(g[tension], g["outcome"]).reindex(index=levels, columns=names, fill_value=0)
+            frac = counts.div(counts.sum(axis=1).replace(0, 1), axis=0)
+            bottom = np.zeros(len(levels))
+            for name in names:
+                ax.bar(pos, frac[name].to_numpy(), bottom=bottom, width=0.9, label=name,
+                       color=OUTCOME_COLOURS.get(name, "#999999"))
+                bottom += frac[name].to_numpy()
+            if r == 0 and xv is not None:
+                ax.set_title(f"{x} = {xv:g}", fontsize=9)
+            if col == 0:
+                ax.set_ylabel(f"{y} = {yv:g}" if yv is not None else "fraction", fontsize=9)
+            ax.set_xticks(pos, [f"{v:g}" for v in levels], fontsize=7)
+            ax.set_yticks([0, 0.5, 1])
+    fig.supxlabel(f"cable tension {tension}", fontsize=9)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside upper center", ncol=len(names), fontsize=8)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool = True) -> dict[str, Any]:
     """Gather a sweep and write its tables and figure into ``sweep_dir``.
 
@@ -251,6 +299,7 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
         paths += [root / TCRIT, root / TCLOSE]
         if plot:
             paths.append(plot_phase_diagram(tcrit, root / PHASE_DIAGRAM, closure=closure))
+            paths.append(plot_outcomes(results, root / OUTCOMES))
     jobs = job_summaries(root)
     if len(jobs):
         jobs.to_csv(root / JOBS, index=False)
@@ -309,7 +358,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 __all__ = ["CLOSURE", "AggregateCallback", "aggregate", "collect", "energy_comparison", "job_summaries",
-           "logistic_posterior", "plot_phase_diagram", "tcrit_table"]
+           "logistic_posterior", "plot_outcomes", "plot_phase_diagram", "tcrit_table"]
 
 
 if __name__ == "__main__":
