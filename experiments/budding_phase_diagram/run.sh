@@ -18,6 +18,6 @@ CI=true python -m torchvertex -m hydra/launcher=joblib hydra.launcher.n_jobs="$N
   experiment.f=1,0.5,0.2,0.1 experiment.c=0,0.05,0.1,0.15,0.2 \
   hydra.sweep.dir="$OUT"
 python -m torchvertex.sweep "$OUT"
-cp "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/sweep_results.parquet \
+cp "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$OUT"/sweep_results.parquet \
   "$OUT"/jobs.csv "$HERE"/
 echo "total wall time: $(( $(date +%s) - start )) s"
