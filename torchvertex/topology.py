@@ -528,14 +528,10 @@ def eligible_edges(tissue: Tissue) -> torch.Tensor:
     the fixed boundary) does not hold a slot for ever and block the others.
     """
     B = tissue.batch_size
-    faces = tissue.edge_faces.long()
-    sides = tissue.sides
-    both = (faces >= 0).all(-1)
-    n = sides.gather(1, faces.clamp_min(0).flatten(1)).view(faces.shape)
-    vert = tissue.edge_vertices.long()
+    face, origin = tissue.face.long(), tissue.origin.long()
     ok_v = tissue.free.any(-1) & ~tissue.boundary_vertex
-    ends = ok_v.gather(1, vert.flatten(1)).view(B, -1, 2).all(-1)
-    return tissue.edge_alive & both & (n >= 4).all(-1) & ends
+    ok_h = (face >= 0) & (tissue.sides.gather(1, face.clamp_min(0)) >= 4) & ok_v.gather(1, origin)
+    return tissue.edge_alive & ok_h.view(B, -1, 2).all(-1)
 
 
 def _candidates(short: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
