@@ -157,20 +157,20 @@ def tcrit_table(results: pd.DataFrame, by: Sequence[str] = DEFAULT_BY, tension: 
     for key, g in groups:
         key = key if isinstance(key, tuple) else (key,)
         T = g[tension].to_numpy(float)
-        pinched = g["outcome"].isin(list(events)).to_numpy()
+        hit_mask = g["outcome"].isin(list(events)).to_numpy()
         row: dict[str, Any] = dict(zip(keys, key, strict=True))
         levels = np.unique(T)
         row.update(event="|".join(events), n_tissues=len(g), n_T=len(levels),
                    n_seeds=int(g.groupby(tension).size().max()) if len(g) else 0,
                    n_pinched=int((g["outcome"] == "pinched").sum()),
                    n_collapsed=int((g["outcome"] == "collapsed").sum()),
-                   n_event=int(pinched.sum()), T_min=float(levels.min()), T_max=float(levels.max()))
-        hit = T[pinched]
+                   n_event=int(hit_mask.sum()), T_min=float(levels.min()), T_max=float(levels.max()))
+        hit = T[hit_mask]
         t_hi = float(hit.min()) if hit.size else math.nan
         below = levels[levels < t_hi] if hit.size else levels
         row.update(T_lo=float(below.max()) if below.size else math.nan, T_hi=t_hi)
-        fit = logistic_posterior(T, pinched)
-        censored = "above" if not pinched.any() else "below" if pinched.all() else ""
+        fit = logistic_posterior(T, hit_mask)
+        censored = "above" if not hit_mask.any() else "below" if hit_mask.all() else ""
         if censored:
             fit = {k: math.nan for k in fit}
         row.update(fit, censored=censored)
