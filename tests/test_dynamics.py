@@ -136,8 +136,10 @@ def test_topology_jumps_do_not_count_as_stiffness():
     t = noisy(5, 5, seed=4, amp=0.05)
     k = int(torch.nonzero(t.free[0, :, 0])[0])
 
-    def flip(tissue, params):  # a "topology change" every step: the force on vertex k flips
-        return tissue.replace(n_t1=tissue.n_t1 + 1)
+    def flip(tissue, params):  # a "topology change" every step: vertex k moves a hair, its force flips
+        x = tissue.x.clone()
+        x[:, k, 2] += 1e-12
+        return tissue.replace(x=x, n_t1=tissue.n_t1 + 1)
 
     def ext(tissue):
         f = torch.zeros_like(tissue.x)

@@ -11,9 +11,9 @@ Integrators (``DynamicsConfig.integrator``):
   ``max_step`` per step. ``λ = |v_1 − v_0| / |x_1 − x_0|`` is the secant stiffness along
   the last step: explicit Euler (and Heun) are stable for ``dt < 2/λ_max``, and the cap
   keeps the step off that limit, where a stiff mode would otherwise oscillate forever
-  without converging. A step after which the topology changed leaves the estimate as it
-  was (the velocity jumps at a T1, which is no stiffness). With ``dt_min == dt_max`` it is
-  fixed-step Euler (no cap). Every step is accepted.
+  without converging. A step after which the topology pass moved or rewired anything leaves
+  the estimate as it was (the velocity jumps at a T1, which is no stiffness). With
+  ``dt_min == dt_max`` it is fixed-step Euler (no cap). Every step is accepted.
 * ``"heun"`` — embedded Heun–Euler pair (orders 2 and 1). The error estimate is the largest
   vertex displacement difference ``max_i |x_heun − x_euler|``; a step is accepted when it is
   below ``atol``, and the controller sets ``dt_next = dt · clip(0.9 (atol/err)^{1/2}, 0.2, 5)``
@@ -302,9 +302,9 @@ def simulate(
         tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v), stiffness=stiffness)
         smooth = accept
         if topology is not None:
-            n_t1 = tissue.n_t1
+            stepped = tissue
             tissue = topology(tissue, params)
-            smooth = accept & (tissue.n_t1 == n_t1)
+            smooth = accept & ~_topology_changed(stepped, tissue)
         params = resolve_params(source, tissue)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
         lam = stiffness_estimate(x_old, v_old, tissue.x, v)
@@ -330,6 +330,14 @@ def simulate(
         on_check(tissue, n)
     return SimResult(tissue=tissue, timeseries=_timeseries(records), steps=n,
                      wall_time=time.perf_counter() - t_start)
+
+
+def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:
+    """``[B]`` whether a topology pass moved a vertex or rewired a half-edge of each tissue
+    (a T1, a rejected stochastic attempt, a merge)."""
+    if after.x is before.x and after.next is before.next:
+        return torch.zeros_like(after.status, dtype=torch.bool)
+    return (after.x != before.x).flatten(1).any(1) | (after.next != before.next).any(1)
 
 
 def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
