@@ -8,6 +8,8 @@ Each term is a small pure function returning per-cell (``[B, C]``) or per-edge
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .geometry import Geometry, geometry
@@ -57,9 +59,10 @@ def energy_terms(
     params = params.resolve(tissue)
     x = tissue.x if x is None else x
     g = geometry(x, tissue.loops, tissue.loop_mask) if geom is None else geom
+    alive = tissue.cell_alive
     terms = {
-        "area": area_elasticity_energy(g.area, params.a, params.A0).sum(-1),
-        "perimeter": perimeter_elasticity_energy(g.perimeter, params.b).sum(-1),
+        "area": (area_elasticity_energy(g.area, params.a, params.A0) * alive).sum(-1),
+        "perimeter": (perimeter_elasticity_energy(g.perimeter, params.b) * alive).sum(-1),
         "tension": line_tension_energy(g.edge_length, loop_tension(tissue, params.sigma)).sum(-1),
     }
     if _has_bending(params.c):
@@ -95,11 +98,13 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor, 
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
     as a by-product for the failure checks, the smallest cell area ``[B]``."""
     g = geometry(x, loops, mask)
-    cell = area_elasticity_energy(g.area, a, A0) + perimeter_elasticity_energy(g.perimeter, b)
+    alive = mask[..., 0]  # a dead (extruded) cell has no real loop slot and no energy
+    cell = (area_elasticity_energy(g.area, a, A0) + perimeter_elasticity_energy(g.perimeter, b)) * alive
     total = (cell + line_tension_energy(g.edge_length, wsig)).sum(-1)
     if c is not None:
         total = total + _pair_bending(g.normal, faces, interior, c).sum(-1)
-    return total, g.area.detach().amin(-1)
+    area = torch.where(alive, g.area.detach(), torch.full_like(g.area.detach(), math.inf))
+    return total, area.amin(-1)
 
 
 def _kernel(x: torch.Tensor, *args: object) -> torch.Tensor:

@@ -42,7 +42,7 @@ class Geometry:
     def centroids(self, mask: torch.Tensor) -> torch.Tensor:
         """``[B, C, 3]`` vertex-average centre of each cell (``mask`` the loop mask)."""
         m = mask.unsqueeze(-1).to(self.loop_x.dtype)
-        return self.first + (self.loop_x * m).sum(2) / m.sum(2)
+        return self.first + (self.loop_x * m).sum(2) / m.sum(2).clamp_min(1)
 
 
 def gather_loops(x: torch.Tensor, loops: torch.Tensor) -> torch.Tensor:

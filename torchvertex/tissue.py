@@ -44,7 +44,8 @@ class Tissue:
         origin: ``[B, H]`` int32 vertex each half-edge starts at.
         next: ``[B, H]`` int32 next half-edge around the same face.
         face: ``[B, H]`` int32 cell on the left of each half-edge, ``-1`` outside.
-        face_start: ``[B, C]`` int32 one half-edge of each cell.
+        face_start: ``[B, C]`` int32 one half-edge of each cell; ``-1`` for a cell removed
+            by a T2 extrusion (a dead slot: no loop, no energy, see :attr:`cell_alive`).
         loops: ``[B, C, K]`` int32 padded vertex loops (derived from the half-edges; int32
             like the other index slots, to keep the state small — ``.long()`` to index).
         loop_he: ``[B, C, K]`` int32 half-edge of each loop slot, ``-1`` in padding.
@@ -124,6 +125,11 @@ class Tissue:
     def loop_mask(self) -> torch.Tensor:
         """``[B, C, K]`` bool, true on real (non-padding) loop slots."""
         return self.loop_he >= 0
+
+    @property
+    def cell_alive(self) -> torch.Tensor:
+        """``[B, C]`` bool, false for cells removed by a T2 extrusion."""
+        return self.face_start >= 0
 
     @property
     def edge_faces(self) -> torch.Tensor:
@@ -296,12 +302,14 @@ def build_loops(
     Returns:
         loops ``[B, C, K]`` int32 (padded with the first vertex), loop_he ``[B, C, K]``
         int32 (``-1`` in padding) and overflow ``[B]`` bool (a cell has more than K sides).
+        A dead cell (``face_start == -1``, removed by a T2) has no real slot.
     """
     origin_l, next_l = origin.long(), next.long()
-    start = face_start.long()
+    dead = face_start < 0
+    start = face_start.long().clamp_min(0)
     h = start
     first = origin_l.gather(1, h)
-    done = torch.zeros_like(h, dtype=torch.bool)
+    done = dead.clone()
     loops, hes = [], []
     for _ in range(max_sides):  # loop over polygon slots, not over cells or tissues
         loops.append(torch.where(done, first, origin_l.gather(1, h)))
