@@ -26,8 +26,12 @@ from . import rng
 from .errors import MeshError
 
 #: Per-tissue status codes (``Tissue.status``).
-RUNNING, EQUILIBRATED, MAX_TIME, FAILED, PINCHED, COLLAPSED = 0, 1, 2, 3, 4, 5
-STATUS_NAMES = ("running", "equilibrated", "max_time", "failed", "pinched", "collapsed")
+#: The one outcome vocabulary of every study: ``closed_flat`` a cable ring that closed
+#: without a bud, ``max_steps`` a tissue still running when the step budget ran out,
+#: ``stalled`` a tissue that stopped making progress (its own step budget).
+RUNNING, EQUILIBRATED, MAX_TIME, FAILED, PINCHED, COLLAPSED, CLOSED_FLAT, MAX_STEPS, STALLED = range(9)
+STATUS_NAMES = ("running", "equilibrated", "max_time", "failed", "pinched", "collapsed", "closed_flat", "max_steps",
+                "stalled")
 #: Failure reasons (``Tissue.reason``), meaningful when ``status == FAILED``.
 REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "cell exceeds max_sides")
 NO_REASON, REASON_NAN, REASON_AREA, REASON_DT, REASON_OVERFLOW = 0, 1, 2, 3, 4
@@ -60,6 +64,7 @@ class Tissue:
         edge_t1_time: ``[B, E]`` time of each edge's last attempt (-inf: none).
         n_t1: ``[B]`` int64 number of T1 transitions (neighbour exchanges) so far; merges
             and re-extensions that keep the neighbours are not counted.
+        n_t2: ``[B]`` int64 number of T2 extrusions (cells removed) so far.
         seed: ``[B]`` int64 per-tissue random seed.
         rng_counter: ``[B]`` int64 number of random draws made so far.
         t: ``[B]`` simulated time. dt: ``[B]`` current step size.
@@ -83,6 +88,7 @@ class Tissue:
     edge_t1_count: torch.Tensor
     edge_t1_time: torch.Tensor
     n_t1: torch.Tensor
+    n_t2: torch.Tensor
     seed: torch.Tensor
     rng_counter: torch.Tensor
     t: torch.Tensor
@@ -264,7 +270,7 @@ class Tissue:
             edge_noise=torch.zeros(batch_size, n_e, dtype=dtype, device=device),
             edge_t1_count=torch.zeros(batch_size, n_e, dtype=torch.int32, device=device),
             edge_t1_time=torch.full((batch_size, n_e), -float("inf"), dtype=dtype, device=device),
-            n_t1=zeros.clone(),
+            n_t1=zeros.clone(), n_t2=zeros.clone(),
             seed=torch.as_tensor(seeds, device=device), rng_counter=zeros.clone(),
             t=torch.zeros(batch_size, dtype=dtype, device=device),
             dt=torch.full((batch_size,), 1e-3, dtype=dtype, device=device),

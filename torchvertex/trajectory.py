@@ -11,7 +11,7 @@ File layout (one HDF5 file may hold several runs, one top-level group each)::
     /<run>/frames/<field>       [F, B, ...] one dataset per tensor field of Tissue
                                 (x, origin, next, face, face_start, loops, loop_he, free,
                                 cell_type, vertex_alive, edge_alive, edge_noise,
-                                edge_t1_count, edge_t1_time, n_t1, seed, rng_counter,
+                                edge_t1_count, edge_t1_time, n_t1, n_t2, seed, rng_counter,
                                 t, dt, status, reason), in the tensor's own dtype
     /<run>/frames/tension       [F, B, E] edge tension σ the parameters gave at the frame
                                 (only when the writer knows the parameter source)
