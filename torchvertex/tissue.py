@@ -33,7 +33,7 @@ RUNNING, EQUILIBRATED, MAX_TIME, FAILED, PINCHED, COLLAPSED, CLOSED_FLAT, MAX_ST
 STATUS_NAMES = ("running", "equilibrated", "max_time", "failed", "pinched", "collapsed", "closed_flat", "max_steps",
                 "stalled")
 #: Failure reasons (``Tissue.reason``), meaningful when ``status == FAILED``.
-REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "cell exceeds max_sides")
+REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "loop overflow")
 NO_REASON, REASON_NAN, REASON_AREA, REASON_DT, REASON_OVERFLOW = 0, 1, 2, 3, 4
 
 DEFAULT_MAX_SIDES = 10

@@ -62,18 +62,34 @@ import torch
 
 from . import rng
 from .errors import ConfigError, MeshError
-from .geometry import edge_lengths, geometry, tissue_geometry
+from .extrusion import crushed_triangles, extrude
+from .geometry import edge_lengths
+from .halfedge import (
+    compact,
+    gather_at,
+    normalize,
+    prev_half_edge,
+    rotate,
+    scatter_at,
+    select_disjoint,
+    sides_of,
+    sub_geometry,
+    walk_vertex,
+)
+from .outcomes import NoPatchError, PinchCriterion
 from .params import Params
 from .patterning import Pattern
-from .tissue import COLLAPSED, FAILED, PINCHED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
+from .tissue import FAILED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
 
 POLICIES = ("intercalate", "merge", "stochastic")
 INTERCALATE, MERGE, STOCHASTIC = 0, 1, 2
-#: Event kinds of the log: a T1, a stochastic attempt that kept the neighbours, a merge.
-KINDS = ("t1", "kept", "merge")
-KIND_T1, KIND_KEPT, KIND_MERGE = 0, 1, 2
+#: Event kinds of the log: a T1, a stochastic attempt that kept the neighbours, a merge,
+#: a T2 extrusion.
+KINDS = ("t1", "kept", "merge", "t2")
+KIND_T1, KIND_KEPT, KIND_MERGE, KIND_T2 = 0, 1, 2, 3
 
-_LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt")
+_LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
+                "cell", "cell_type", "nb_a", "nb_b", "nb_c")
 
 
 class ThresholdError(ConfigError):
@@ -82,10 +98,6 @@ class ThresholdError(ConfigError):
 
 class UnknownPolicyError(ConfigError):
     """A topology policy name is not one of :data:`POLICIES`."""
-
-
-class NoPatchError(ConfigError):
-    """A pinch-off criterion was given for a tissue that has no patch cells."""
 
 
 class TopologyError(MeshError):
@@ -141,172 +153,6 @@ class StochasticResolution:
             raise ConfigError(f"merge_after must be >= 1 or None, got {self.merge_after}")
 
 
-@dataclass(frozen=True)
-class PinchCriterion:
-    """When a patch bounded by a ring of edges pinches off, or collapses in the plane.
-
-    The *ring* is the set of live interior edges between a cell of type ``patch`` and a
-    cell of another type; ``L_ring`` its total length; ``A_patch`` the total (3D) area of
-    the patch cells.
-
-    * **pinched**: ``L_ring ≤ neck_fraction · 2 √(π A_patch)``. ``2 √(π A)`` is the
-      perimeter of a flat disc of area ``A``; by the isoperimetric inequality a flat patch
-      always has ``L_ring ≥ 2 √(π A_patch)``, so the criterion only fires once the patch has
-      left the plane and its neck (the ring) has closed to a small fraction of the patch's
-      size: the patch would detach from the sheet.
-    * **collapsed** (in-plane, DESIGN.md §8): the mean patch cell area is below
-      ``collapse_fraction`` times the mean preferred area ``A0`` of the patch cells while
-      the patch is flat (every patch vertex within ``flat_height`` of the mean height of the
-      fixed vertices). ``collapse_fraction = 0`` disables it.
-
-    Either stops the tissue with status ``PINCHED`` / ``COLLAPSED``. The test runs every
-    ``every`` calls of the pass (it needs the cell areas).
-    """
-
-    patch: str = "patch"
-    neck_fraction: float = 0.1
-    collapse_fraction: float = 0.1
-    flat_height: float = 0.05
-    every: int = 10
-
-    def __post_init__(self) -> None:
-        if not 0 < self.neck_fraction < 1:
-            raise ConfigError(f"neck_fraction must lie in (0, 1), got {self.neck_fraction}")
-        if not 0 <= self.collapse_fraction < 1:
-            raise ConfigError(f"collapse_fraction must lie in [0, 1), got {self.collapse_fraction}")
-        if self.flat_height < 0:
-            raise ConfigError(f"flat_height must be >= 0, got {self.flat_height}")
-        if self.every < 1:
-            raise ConfigError(f"every must be >= 1, got {self.every}")
-
-    def validate(self, tissue: Tissue) -> None:
-        """Raise :class:`NoPatchError` unless every tissue has a cell of type ``patch``."""
-        if self.patch not in tissue.type_names:
-            raise NoPatchError(f"pinch criterion needs cells of type {self.patch!r}, but the tissue's types are "
-                               f"{tissue.type_names}; build the sheet with a patch (hex_sheet(patch_radius=...)) "
-                               "or drop the criterion")
-        k = tissue.type_names.index(self.patch)
-        has = (tissue.cell_type == k).any(1)
-        if not bool(has.all()):
-            bad = torch.nonzero(~has).flatten().tolist()
-            raise NoPatchError(f"tissues {bad} have no cell of type {self.patch!r} for the pinch criterion; "
-                               "give them a patch (e.g. a larger patch_radius) or drop the criterion")
-
-    def measure(self, tissue: Tissue, A0: float | torch.Tensor) -> dict[str, torch.Tensor]:
-        """Ring length, patch area, mean patch area / A0 and patch height, each ``[B]``."""
-        k = tissue.type_names.index(self.patch)
-        g = tissue_geometry(tissue)
-        patch = tissue.cell_type == k
-        pf = patch.to(tissue.dtype)
-        area = (g.area * pf).sum(1)
-        n_patch = pf.sum(1).clamp_min(1)
-        A0 = torch.as_tensor(A0, dtype=tissue.dtype, device=tissue.device).expand_as(g.area)
-        rel_area = area / (A0 * pf).sum(1).clamp_min(torch.finfo(tissue.dtype).tiny)
-        faces = tissue.edge_faces.long()
-        is_patch = patch.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces) & (faces >= 0)
-        ring = (is_patch[..., 0] ^ is_patch[..., 1]) & (faces >= 0).all(-1) & tissue.edge_alive
-        ring_length = (edge_lengths(tissue) * ring).sum(1)
-        fixed = (~tissue.free[..., 2]).to(tissue.dtype)
-        z_ref = (tissue.x[..., 2] * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-        z = (g.first.unsqueeze(2) + g.loop_x)[..., 2]
-        height = ((z - z_ref.view(-1, 1, 1)).abs() * pf.unsqueeze(-1)).flatten(1).amax(1)
-        return {"ring_length": ring_length, "ring_edges": ring.sum(1), "patch_area": area,
-                "relative_area": rel_area, "height": height, "n_patch": n_patch}
-
-    def apply(self, tissue: Tissue, A0: float | torch.Tensor) -> Tissue:
-        """Mark running tissues that pinched off or collapsed (tensor ops only)."""
-        m = self.measure(tissue, A0)
-        run = tissue.status == RUNNING
-        disc = 2.0 * torch.sqrt(math.pi * m["patch_area"])
-        pinched = run & (m["ring_edges"] > 0) & (m["ring_length"] <= self.neck_fraction * disc)
-        collapsed = run & ~pinched & (m["relative_area"] < self.collapse_fraction) & (m["height"] <= self.flat_height)
-        status = torch.where(pinched, PINCHED, torch.where(collapsed, COLLAPSED, tissue.status))
-        return tissue.replace(status=status)
-
-
-# -------------------------------------------------------------- small helpers
-def _g(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Gather ``a[b, idx[b, ...]]`` for ``a`` ``[B, N]`` and any ``idx`` ``[B, ...]`` (``-1`` -> 0)."""
-    shape = idx.shape
-    return a.gather(1, idx.clamp_min(0).reshape(shape[0], -1)).view(shape)
-
-
-def _scatter(a: torch.Tensor, idx: torch.Tensor, val: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """A copy of ``a`` ``[B, N, *tail]`` with ``a[b, idx] = val`` where ``valid``.
-
-    ``idx`` and ``valid`` have one shape ``[B, ...]``, ``val`` is ``[B, ..., *tail]``.
-    Invalid entries go to a dump slot ``N`` that is dropped afterwards, so they never race
-    with a valid write to the same slot.
-    """
-    B, N = a.shape[:2]
-    tail = a.shape[2:]
-    ext = torch.cat([a, a[:, :1]], 1)
-    where = torch.where(valid, idx, N).reshape(B, -1)
-    p = where.shape[1]
-    if tail:
-        where = where.view(B, p, *([1] * len(tail))).expand(B, p, *tail)
-    ext.scatter_(1, where, val.reshape(B, p, *tail).to(a.dtype))
-    return ext[:, :N].contiguous()
-
-
-def _normalize(v: torch.Tensor) -> torch.Tensor:
-    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-300)
-
-
-def _rotate(d: torch.Tensor, axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues rotation of vectors ``d`` ``[..., 3]`` about unit ``axis`` by ``angle`` (rad)."""
-    c, s = torch.cos(angle).unsqueeze(-1), torch.sin(angle).unsqueeze(-1)
-    return d * c + torch.linalg.cross(axis, d) * s + axis * (axis * d).sum(-1, keepdim=True) * (1 - c)
-
-
-def _walk_vertex(nxt: torch.Tensor, face: torch.Tensor, h: torch.Tensor, steps: int
-                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Rotate around the origin of half-edges ``h`` ``[B, M]``: ``h, next[h^1], ...``.
-
-    Returns the outgoing half-edges ``[B, M, steps]`` (``-1`` after the loop closed), their
-    faces (``-1`` there too), whether the loop closed within ``steps`` and whether every
-    face around the vertex is a cell (the vertex is interior).
-    """
-    out, faces = [], []
-    x = h
-    closed = torch.zeros_like(h, dtype=torch.bool)
-    interior = torch.ones_like(h, dtype=torch.bool)
-    for _ in range(steps):
-        out.append(torch.where(closed, -1, x))
-        f = _g(face, x)
-        faces.append(torch.where(closed, -1, f))
-        interior = interior & (closed | (f >= 0))
-        x = _g(nxt, x ^ 1)
-        closed = closed | (x == h)
-    return torch.stack(out, -1), torch.stack(faces, -1), closed, interior
-
-
-def _prev(nxt: torch.Tensor, h: torch.Tensor, steps: int) -> torch.Tensor:
-    """The half-edge before ``h`` around its face, found within ``steps`` hops."""
-    x, p = h, h
-    for _ in range(steps):
-        nx = _g(nxt, x)
-        p = torch.where(nx == h, x, p)
-        x = nx
-    return p
-
-
-def _sides(tissue: Tissue, cells: torch.Tensor) -> torch.Tensor:
-    """Number of sides of ``cells`` ``[B, ...]`` (from the padded loops)."""
-    B, K = tissue.batch_size, tissue.max_sides
-    idx = cells.clamp_min(0).reshape(B, -1, 1).expand(-1, -1, K)
-    return (tissue.loop_he.gather(1, idx) >= 0).sum(-1).view(cells.shape)
-
-
-def _sub_geometry(tissue: Tissue, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Centroids and vector areas ``[B, ..., 3]`` of ``cells`` ``[B, ...]`` only."""
-    B, K = tissue.batch_size, tissue.max_sides
-    idx = cells.clamp_min(0).reshape(B, -1, 1).expand(-1, -1, K)
-    loops, mask = tissue.loops.gather(1, idx), tissue.loop_he.gather(1, idx) >= 0
-    g = geometry(tissue.x, loops, mask)
-    return g.centroids(mask).view(*cells.shape, 3), g.vector_area.view(*cells.shape, 3)
-
-
 # ------------------------------------------------------------------- the pass
 def _policy_codes(policy: str | Sequence[str]) -> tuple[str, ...]:
     names = (policy,) if isinstance(policy, str) else tuple(policy)
@@ -340,6 +186,9 @@ class T1Pass:
         pattern: the run's pattern; only used to check, at construction, that the pinch
             criterion's patch type exists.
         pinch: a :class:`PinchCriterion`, or None for no pinch-off / collapse detection.
+        t2_area: extrude crushed triangles (:mod:`torchvertex.extrusion`): a three-sided
+            cell whose area is below ``t2_area · A0`` or whose three edges are all below
+            their T1 threshold; ``None`` (default) makes no T2s.
         max_events: candidate slots per tissue and step (more short edges wait a step).
         rounds: rounds of the conflict resolution.
         max_valence: largest vertex valence followed around a vertex (rosettes).
@@ -367,6 +216,7 @@ class T1Pass:
         stochastic: StochasticResolution | None = None,
         pattern: Pattern | None = None,
         pinch: PinchCriterion | None = None,
+        t2_area: float | None = None,
         max_events: int = 16,
         rounds: int = 3,
         max_valence: int = 8,
@@ -386,6 +236,9 @@ class T1Pass:
                                  "use None for the default 2·σ·η·Δt")
         if not (isinstance(min_threshold, int | float) and math.isfinite(min_threshold) and min_threshold >= 0):
             raise ThresholdError(f"min_threshold must be a length >= 0, got {min_threshold!r}")
+        if t2_area is not None and not (isinstance(t2_area, int | float) and math.isfinite(t2_area)
+                                        and 0 < t2_area < 1):
+            raise ConfigError(f"t2_area must lie in (0, 1) (a fraction of A0) or be None, got {t2_area!r}")
         if max_events < 1 or rounds < 1 or max_valence < 3 or log_capacity < 1 or flush_every < 1:
             raise ConfigError("max_events, rounds, log_capacity and flush_every must be >= 1, max_valence >= 3")
         if pinch is not None and pattern is not None and pinch.patch not in pattern.type_names:
@@ -398,6 +251,7 @@ class T1Pass:
         self.new_length_factor = float(new_length_factor)
         self.stochastic = stochastic if stochastic is not None else StochasticResolution()
         self.pinch = pinch
+        self.t2_area = None if t2_area is None else float(t2_area)
         self.max_events = max_events
         self.rounds = rounds
         self.max_valence = max_valence
@@ -417,6 +271,7 @@ class T1Pass:
         self._validated: tuple | None = None
         self._euler: torch.Tensor | None = None
         self._codes: torch.Tensor | None = None
+        self._refused: dict[str, torch.Tensor] = {}
 
     # ---------------------------------------------------------------- public
     def policy_codes(self, tissue: Tissue) -> torch.Tensor:
@@ -452,13 +307,17 @@ class T1Pass:
             if self.debug:
                 self._euler = euler_characteristic(tissue)
         length = edge_lengths(tissue)
-        short = (length < self.thresholds(tissue, params)) & eligible_edges(tissue)
+        threshold = self.thresholds(tissue, params)
+        short = (length < threshold) & eligible_edges(tissue)
         short = short & (tissue.status == RUNNING).unsqueeze(1)
         skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
         if not (skip and not bool(short.any())):
-            tissue, log = _resolve(tissue, short, length, self.policy_codes(tissue), self.new_length_factor,
-                                   self.stochastic, self.max_events, self.rounds, self.max_valence)
+            tissue, log, capacity = _resolve(tissue, short, length, self.policy_codes(tissue), self.new_length_factor,
+                                             self.stochastic, self.max_events, self.rounds, self.max_valence)
             self._log(log)
+            self._count_refusals("t1_capacity", capacity)
+        if self.t2_area is not None:
+            tissue = self._extrude(tissue, params, threshold, skip)
         self._calls += 1
         if self.pinch is not None and self._calls % self.pinch.every == 0:
             tissue = self.pinch.apply(tissue, params.A0)
@@ -468,9 +327,39 @@ class T1Pass:
             self.flush()
         return tissue
 
+    def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, skip: bool) -> Tissue:
+        """The T2 part of the pass: extrude the crushed triangles of every tissue."""
+        short = edge_lengths(tissue) < threshold
+        crushed, blocked = crushed_triangles(tissue, short, params.A0, self.t2_area)
+        self._count_refusals("t2_blocked", blocked.sum(1))
+        if skip and not bool(crushed.any()):
+            return tissue
+        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds)
+        self._count_refusals("t2_refused", refused)
+        n = rows.shape[0]
+        minus = torch.full((n,), -1.0, dtype=rows.dtype, device=rows.device)
+        kind = torch.full_like(minus, KIND_T2)
+        cols = [rows[:, 0], rows[:, 1], minus, minus, minus, minus, minus, minus, kind, torch.zeros_like(minus),
+                rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 7]]
+        self._log(torch.stack(cols, -1))
+        return tissue
+
+    def _count_refusals(self, name: str, per_tissue: torch.Tensor) -> None:
+        total = per_tissue.sum()
+        self._refused[name] = self._refused[name] + total if name in self._refused else total
+
+    @property
+    def refusals(self) -> dict[str, int]:
+        """Changes the pass wanted but could not make, summed over calls (candidate-steps):
+        ``t1_capacity`` (a T1 that would give a cell more than ``max_sides`` sides; the
+        tissue stops with reason "loop overflow"), ``t2_blocked`` (a crushed triangle next to
+        a cell of fewer than 4 sides or the outside) and ``t2_refused`` (a crushed triangle
+        whose vertices are not interior, 3-fold or alike)."""
+        return {k: int(v) for k, v in self._refused.items()}
+
     # ------------------------------------------------------------ event log
     def _log(self, rows: torch.Tensor) -> None:
-        """Append event rows ``[B * M, 11]`` (last column: valid) to the device buffer."""
+        """Append event rows ``[B * M, 16]`` (last column: valid) to the device buffer."""
         if self._buffer is None or self._buffer.device != rows.device:
             self._buffer = torch.zeros(self.log_capacity + 1, len(_LOG_COLUMNS), dtype=torch.float64,
                                        device=rows.device)
@@ -505,13 +394,17 @@ class T1Pass:
 
         Columns: ``tissue, time, edge`` (permanent edge id), ``lost_a, lost_b`` (cells that
         lost their shared edge, ``-1`` when none), ``gained_a, gained_b`` (cells that gained
-        one), ``policy`` (name), ``kind`` (``"t1"``, ``"kept"`` or ``"merge"``) and
-        ``attempt`` (the junction's attempt number, its ``edge_t1_count`` after the event).
+        one), ``policy`` (name), ``kind`` (``"t1"``, ``"kept"``, ``"merge"`` or ``"t2"``),
+        ``attempt`` (the junction's attempt number, its ``edge_t1_count`` after the event),
+        and for a T2 (``-1`` otherwise) ``cell`` (the extruded cell), ``cell_type`` (its
+        type index into ``tissue.type_names``) and ``nb_a, nb_b, nb_c`` (its three
+        neighbours, which lost a side each).
         """
         self.flush()
         data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(_LOG_COLUMNS)))
         df = pd.DataFrame(data, columns=list(_LOG_COLUMNS))
-        for c in ("tissue", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "attempt"):
+        for c in ("tissue", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "attempt", "cell", "cell_type", "nb_a",
+                  "nb_b", "nb_c"):
             df[c] = df[c].astype(np.int64)
         df["policy"] = pd.Categorical.from_codes(df["policy"].astype(np.int64), categories=list(POLICIES))
         df["kind"] = pd.Categorical.from_codes(df["kind"].astype(np.int64), categories=list(KINDS))
@@ -534,44 +427,6 @@ def eligible_edges(tissue: Tissue) -> torch.Tensor:
     return tissue.edge_alive & ok_h.view(B, -1, 2).all(-1)
 
 
-def _candidates(short: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Compact the first ``m`` true entries of ``short`` ``[B, E]`` into ``[B, m]`` edge ids."""
-    B, E = short.shape
-    pos = torch.cumsum(short, 1) - 1
-    slot = torch.where(short & (pos < m), pos, m)
-    ids = torch.full((B, m + 1), -1, dtype=torch.int64, device=short.device)
-    ids.scatter_(1, slot, torch.arange(E, device=short.device).expand(B, E))
-    ids = ids[:, :m]
-    return ids, ids >= 0
-
-
-def _select(cells: torch.Tensor, valid: torch.Tensor, key: torch.Tensor, n_cells: int, rounds: int) -> torch.Tensor:
-    """Greedy non-conflicting subset: no two chosen candidates share a cell.
-
-    Args:
-        cells: ``[B, M, S]`` cells each candidate touches (``-1`` padding).
-        valid: ``[B, M]`` candidates. key: ``[B, M]`` distinct priorities (low first).
-    Returns ``[B, M]`` bool, the winners.
-    """
-    B, M, S = cells.shape
-    big = torch.iinfo(torch.int64).max
-    idx = torch.where(cells >= 0, cells, n_cells).view(B, M * S)
-    pad = cells < 0
-    win = torch.zeros_like(valid)
-    open_ = valid
-    for _ in range(rounds):
-        k = torch.where(open_, key, big).unsqueeze(-1).expand(B, M, S).reshape(B, M * S)
-        claim = torch.full((B, n_cells + 1), big, dtype=torch.int64, device=cells.device)
-        claim.scatter_reduce_(1, idx, k, "amin")
-        held = (claim.gather(1, idx).view(B, M, S) == key.unsqueeze(-1)) | pad
-        new = open_ & held.all(-1)
-        win = win | new
-        blocked = torch.zeros((B, n_cells + 1), dtype=torch.int64, device=cells.device)
-        blocked.scatter_add_(1, idx, new.unsqueeze(-1).expand(B, M, S).reshape(B, M * S).long())
-        open_ = open_ & ~win & ~((blocked.gather(1, idx).view(B, M, S) > 0) & ~pad).any(-1)
-    return win
-
-
 def _resolve(
     tissue: Tissue,
     short: torch.Tensor,
@@ -585,46 +440,50 @@ def _resolve(
 ) -> tuple[Tissue, torch.Tensor]:
     """Resolve the short edges ``short`` ``[B, E]`` (lengths ``[B, E]``) of every tissue.
 
-    ``policy`` ``[B]`` holds each tissue's policy code. Returns the new tissue and the
-    event-log rows ``[B * M, 11]`` (the last column flags the real events).
+    ``policy`` ``[B]`` holds each tissue's policy code. Returns the new tissue, the
+    event-log rows ``[B * M, 16]`` (the last column flags the real events) and ``[B]`` the
+    T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
+    reason "loop overflow").
     """
     B, E, C, K = tissue.batch_size, tissue.n_edges, tissue.n_cells, tissue.max_sides
     dev, dt_ = tissue.device, tissue.dtype
     nxt, org, face = tissue.next.long(), tissue.origin.long(), tissue.face.long()
     M = min(max_events, E)
-    e, cand = _candidates(short, M)
+    e, cand = compact(short, M)
     h = 2 * e.clamp_min(0)
     t = h + 1
-    hn, tn = _g(nxt, h), _g(nxt, t)
-    hp, tp = _prev(nxt, h, K + 1), _prev(nxt, t, K + 1)
-    i, j = _g(org, h), _g(org, t)
-    A, Bc = _g(face, h), _g(face, t)
-    Cc, D = _g(face, tn ^ 1), _g(face, hn ^ 1)
-    out_i, faces_i, closed_i, inner_i = _walk_vertex(nxt, face, h, max_valence)
-    out_j, faces_j, closed_j, inner_j = _walk_vertex(nxt, face, t, max_valence)
+    hn, tn = gather_at(nxt, h), gather_at(nxt, t)
+    hp, tp = prev_half_edge(nxt, h, K + 1), prev_half_edge(nxt, t, K + 1)
+    i, j = gather_at(org, h), gather_at(org, t)
+    A, Bc = gather_at(face, h), gather_at(face, t)
+    Cc, D = gather_at(face, tn ^ 1), gather_at(face, hn ^ 1)
+    out_i, faces_i, closed_i, inner_i = walk_vertex(nxt, face, h, max_valence)
+    out_j, faces_j, closed_j, inner_j = walk_vertex(nxt, face, t, max_valence)
     three_i = closed_i & (out_i[..., 3:] < 0).all(-1) & (out_i[..., 2] >= 0)
     three_j = closed_j & (out_j[..., 3:] < 0).all(-1) & (out_j[..., 2] >= 0)
     free = tissue.free.any(-1)
-    movable = _g(free, i) & _g(free, j) & closed_i & closed_j & inner_i & inner_j
+    movable = gather_at(free, i) & gather_at(free, j) & closed_i & closed_j & inner_i & inner_j
     four = torch.stack([A, Bc, Cc, D], -1)
-    sides = _sides(tissue, four)
+    sides = sides_of(tissue, four)
     distinct = (A != Bc) & (A != Cc) & (A != D) & (Bc != Cc) & (Bc != D) & (Cc != D)
     pol = policy.unsqueeze(1).expand(B, M)
     now = tissue.t.unsqueeze(1)
     window = torch.clamp_min(stoch.window_steps * tissue.dt, stoch.window_time).unsqueeze(1)
-    recent = (pol == STOCHASTIC) & (now - _g(tissue.edge_t1_time, e) <= window)
+    recent = (pol == STOCHASTIC) & (now - gather_at(tissue.edge_t1_time, e) <= window)
     is_merge = pol == MERGE
     if stoch.merge_after is not None:
-        is_merge = is_merge | (recent & (_g(tissue.edge_t1_count, e) >= stoch.merge_after))
-    ok_t1 = three_i & three_j & distinct & (sides[..., 2] < K) & (sides[..., 3] < K)
-    ok = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc) & (is_merge | ok_t1)
+        is_merge = is_merge | (recent & (gather_at(tissue.edge_t1_count, e) >= stoch.merge_after))
+    roomy = (sides[..., 2] < K) & (sides[..., 3] < K)
+    basic = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc)
+    ok = basic & (is_merge | (three_i & three_j & distinct & roomy))
+    no_room = basic & ~is_merge & three_i & three_j & distinct & ~roomy
 
     # conflicts: a candidate touches every cell around its two vertices
     cells = torch.cat([faces_i, faces_j], -1)
-    length = _g(lengths, e)
+    length = gather_at(lengths, e)
     order = torch.argsort(torch.where(ok, length, math.inf), dim=1, stable=True)
     key = torch.empty_like(order).scatter_(1, order, torch.arange(M, device=dev).expand(B, M))
-    ev = _select(cells, ok, key, C, rounds)
+    ev = select_disjoint(cells, ok, key, C, rounds)
 
     # stochastic resolution of stubborn junctions
     stubborn = ev & recent & ~is_merge
@@ -639,13 +498,13 @@ def _resolve(
     x = tissue.x
     xi, xj = x.gather(1, i.unsqueeze(-1).expand(B, M, 3)), x.gather(1, j.unsqueeze(-1).expand(B, M, 3))
     mid = 0.5 * (xi + xj)
-    cen, varea = _sub_geometry(tissue, four)
-    d_t1 = _normalize(cen[..., 0, :] - cen[..., 1, :])
-    d_kept = _normalize(cen[..., 2, :] - cen[..., 3, :])
+    cen, varea = sub_geometry(tissue, four)
+    d_t1 = normalize(cen[..., 0, :] - cen[..., 1, :])
+    d_kept = normalize(cen[..., 2, :] - cen[..., 3, :])
     d = torch.where(t1.unsqueeze(-1), d_t1, d_kept)
-    axis = _normalize(varea.sum(-2))
+    axis = normalize(varea.sum(-2))
     angle = torch.where(stubborn, math.radians(stoch.max_angle) * (2 * u[..., 1] - 1), 0.0)
-    d = _normalize(_rotate(d, axis, angle))
+    d = normalize(rotate(d, axis, angle))
     factor = length_factor * torch.where(stubborn, 1 + stoch.length_spread * u[..., 2], 1.0)
     half = (0.5 * factor * length).unsqueeze(-1) * d
     pi = torch.where(moved.unsqueeze(-1), mid + half, mid)
@@ -653,7 +512,7 @@ def _resolve(
     fr_i = tissue.free.gather(1, i.unsqueeze(-1).expand(B, M, 3))
     fr_j = tissue.free.gather(1, j.unsqueeze(-1).expand(B, M, 3))
     pi, pj = torch.where(fr_i, pi, xi), torch.where(fr_j, pj, xj)
-    x_new = _scatter(x, torch.stack([i, j], -1), torch.stack([pi, pj], -2), ev.unsqueeze(-1).expand(B, M, 2))
+    x_new = scatter_at(x, torch.stack([i, j], -1), torch.stack([pi, pj], -2), ev.unsqueeze(-1).expand(B, M, 2))
 
     # rewiring: T1 and merge slots, one batch of scatters each array
     m1, mm = t1.unsqueeze(-1), merge.unsqueeze(-1)
@@ -667,36 +526,36 @@ def _resolve(
     next_val = torch.where(mm & (slot == 3), h.unsqueeze(-1), next_val)
     next_val = torch.where(mm & (slot == 5), t.unsqueeze(-1), next_val)
     next_ok = m1.expand(B, M, 6) | (mm & keep_mg)
-    nxt_new = _scatter(nxt, next_idx, next_val, next_ok)
+    nxt_new = scatter_at(nxt, next_idx, next_val, next_ok)
 
     # origins: T1 moves hn to i and tn to j; a merge moves every half-edge leaving j to i
     org_idx = torch.cat([torch.stack([hn, tn], -1), out_j], -1)
     org_val = torch.cat([torch.stack([i, j], -1), i.unsqueeze(-1).expand_as(out_j)], -1)
     org_ok = torch.cat([m1.expand(B, M, 2), mm & (out_j >= 0)], -1)
-    org_new = _scatter(org, org_idx, org_val, org_ok)
+    org_new = scatter_at(org, org_idx, org_val, org_ok)
 
-    face_new = _scatter(face, torch.stack([h, t], -1), torch.stack([D, Cc], -1), m1.expand(B, M, 2))
+    face_new = scatter_at(face, torch.stack([h, t], -1), torch.stack([D, Cc], -1), m1.expand(B, M, 2))
     fs = tissue.face_start.long()
-    fs_a = torch.where(_g(fs, A) == h, hn, _g(fs, A))
-    fs_b = torch.where(_g(fs, Bc) == t, tn, _g(fs, Bc))
-    fs_new = _scatter(fs, torch.stack([A, Bc], -1), torch.stack([fs_a, fs_b], -1),
+    fs_a = torch.where(gather_at(fs, A) == h, hn, gather_at(fs, A))
+    fs_b = torch.where(gather_at(fs, Bc) == t, tn, gather_at(fs, Bc))
+    fs_new = scatter_at(fs, torch.stack([A, Bc], -1), torch.stack([fs_a, fs_b], -1),
                       (t1 | merge).unsqueeze(-1).expand(B, M, 2))
 
     # loops of the touched cells only
     changed = (t1 | merge).unsqueeze(-1) & (cells >= 0)
     touched = torch.where(changed, cells, 0).view(B, -1)
-    loops, loop_he, overflow = build_loops(org_new, nxt_new, _g(fs_new, touched), K)
-    loops_new = _scatter(tissue.loops, touched, loops, changed.view(B, -1))
-    loop_he_new = _scatter(tissue.loop_he, touched, loop_he, changed.view(B, -1))
-    overflow = overflow & (tissue.status == RUNNING)
+    loops, loop_he, overflow = build_loops(org_new, nxt_new, gather_at(fs_new, touched), K)
+    loops_new = scatter_at(tissue.loops, touched, loops, changed.view(B, -1))
+    loop_he_new = scatter_at(tissue.loop_he, touched, loop_he, changed.view(B, -1))
+    overflow = (overflow | no_room.any(1)) & (tissue.status == RUNNING)
 
     # bookkeeping
-    count = _g(tissue.edge_t1_count.long(), e) + 1
-    edge_count = _scatter(tissue.edge_t1_count, e, count, ev)
-    edge_time = _scatter(tissue.edge_t1_time, e, now.expand(B, M), ev)
-    edge_noise = _scatter(tissue.edge_noise, e, 2 * u[..., 3] - 1, t1)
-    edge_alive = _scatter(tissue.edge_alive, e, torch.zeros_like(merge), merge)
-    vertex_alive = _scatter(tissue.vertex_alive, j, torch.zeros_like(merge), merge)
+    count = gather_at(tissue.edge_t1_count.long(), e) + 1
+    edge_count = scatter_at(tissue.edge_t1_count, e, count, ev)
+    edge_time = scatter_at(tissue.edge_t1_time, e, now.expand(B, M), ev)
+    edge_noise = scatter_at(tissue.edge_noise, e, 2 * u[..., 3] - 1, t1)
+    edge_alive = scatter_at(tissue.edge_alive, e, torch.zeros_like(merge), merge)
+    vertex_alive = scatter_at(tissue.vertex_alive, j, torch.zeros_like(merge), merge)
     drew = ev.any(1)
     new = tissue.replace(
         x=x_new, origin=org_new.to(torch.int32), next=nxt_new.to(torch.int32), face=face_new.to(torch.int32),
@@ -713,10 +572,10 @@ def _resolve(
     cols = [
         torch.arange(B, device=dev).unsqueeze(1).expand(B, M), now.expand(B, M), e,
         torch.where(t1 | merge, A, none), torch.where(t1 | merge, Bc, none),
-        torch.where(t1, Cc, none), torch.where(t1, D, none), pol, kind, count, ev,
+        torch.where(t1, Cc, none), torch.where(t1, D, none), pol, kind, count, none, none, none, none, none, ev,
     ]
     rows = torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))
-    return new, rows
+    return new, rows, no_room.sum(1)
 
 
 # ----------------------------------------------------------- forced changes
@@ -742,7 +601,7 @@ def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str 
     short.scatter_(1, torch.where(ids >= 0, ids, tissue.n_edges), True)
     short = short[:, :-1] & tissue.edge_alive
     code = torch.full((tissue.batch_size,), POLICIES.index(policy), device=tissue.device)
-    new, rows = _resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
+    new, rows, _ = _resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
                          max(1, ids.shape[1]), 3, max_valence)
     log = T1Pass(policy)
     log._log(rows)
@@ -751,8 +610,8 @@ def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str 
 
 # --------------------------------------------------------------- invariants
 def euler_characteristic(tissue: Tissue) -> torch.Tensor:
-    """``[B]`` ``V − E + F`` over live vertices, live edges and cells (1 for a disc)."""
-    return tissue.vertex_alive.sum(1) - tissue.edge_alive.sum(1) + tissue.n_cells
+    """``[B]`` ``V − E + F`` over live vertices, live edges and live cells (1 for a disc)."""
+    return tissue.vertex_alive.sum(1) - tissue.edge_alive.sum(1) + tissue.cell_alive.sum(1)
 
 
 def topology_problems(tissue: Tissue, euler: torch.Tensor | None = None) -> list[str]:
@@ -774,22 +633,25 @@ def topology_problems(tissue: Tissue, euler: torch.Tensor | None = None) -> list
         for b, k in torch.nonzero(bad)[:5].tolist():
             problems.append(f"tissue {b}: {what} (index {k})")
 
-    report(live & ~_g(live, nxt), "next leads to a dead half-edge")
+    report(live & ~gather_at(live, nxt), "next leads to a dead half-edge")
     hits = torch.zeros(B, H, dtype=torch.long, device=tissue.device).scatter_add_(1, nxt, live.long())
     report(live & (hits != 1), "half-edge is not the next of exactly one half-edge")
     head = org.gather(1, twin.expand(B, H))
-    report(live & (_g(org, nxt) != head), "origin of next[h] is not the head of h")
-    report(live & (_g(face, nxt) != face), "next[h] lies in another face")
+    report(live & (gather_at(org, nxt) != head), "origin of next[h] is not the head of h")
+    report(live & (gather_at(face, nxt) != face), "next[h] lies in another face")
     report(tissue.edge_alive & (tissue.edge_faces[..., 0] == tissue.edge_faces[..., 1]),
            "edge has the same face on both sides")
-    report(live & ~_g(tissue.vertex_alive, org), "live half-edge starts at a dead vertex")
+    report(live & ~gather_at(tissue.vertex_alive, org), "live half-edge starts at a dead vertex")
     report(live & (org == head), "edge joins a vertex to itself")
     loops, loop_he, overflow = build_loops(tissue.origin, tissue.next, tissue.face_start, tissue.max_sides)
     report(overflow.unsqueeze(1), "a cell loop does not close within max_sides")
     report((loops != tissue.loops).any(-1) | (loop_he != tissue.loop_he).any(-1), "padded loop is out of date")
     sides = (loop_he >= 0).sum(-1)
-    report(sides < 3, "cell has fewer than 3 sides")
-    report(_g(face, tissue.face_start.long()) != torch.arange(C, device=tissue.device), "face_start not in its cell")
+    alive = tissue.cell_alive
+    report(alive & (sides < 3), "cell has fewer than 3 sides")
+    report(~alive & (sides > 0), "dead cell has a loop")
+    own = gather_at(face, tissue.face_start.long()) == torch.arange(C, device=tissue.device)
+    report(alive & ~own, "face_start not in its cell")
     per_face = torch.zeros(B, C + 1, dtype=torch.long, device=tissue.device)
     per_face.scatter_add_(1, torch.where(live & (face >= 0), face, C), torch.ones_like(face))
     report(per_face[:, :C] != sides, "cell has half-edges off its loop")

@@ -1,0 +1,216 @@
+"""T2 extrusion of crushed triangles, loop capacity, and the patch outcomes (issue 11)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+import torchvertex as tv
+from torchvertex import topology as topo
+from torchvertex.energy import energy_terms
+from torchvertex.extrusion import crushed_triangles, extrude
+from torchvertex.geometry import tissue_geometry
+from torchvertex.outcomes import PinchCriterion
+from torchvertex.tissue import CLOSED_FLAT, COLLAPSED, FAILED, PINCHED, REASON_NAMES, RUNNING
+
+torch.set_num_threads(1)
+CENTRE = 24  # the central cell of a 7 x 7 sheet
+
+
+def triangle_sheet(batch: int = 1) -> tv.Tissue:
+    """A 7 x 7 sheet whose central hexagon was turned into a triangle by three T1s."""
+    t = tv.hex_sheet(7, 7, batch_size=batch, seed=list(range(batch)))
+    edges = [h >> 1 for h in t.loop_he[0, CENTRE].tolist()]
+    for e in edges[0::2]:
+        t, _ = topo.transition(t, torch.full((batch,), e))
+    assert int(t.sides[0, CENTRE]) == 3
+    return t
+
+
+def cable_on(t: tv.Tissue, cell: int, sigma: float) -> tv.Params:
+    """Tension ``sigma`` on the edges of ``cell`` (1 elsewhere)."""
+    sig = torch.ones(t.batch_size, t.n_edges, dtype=t.dtype)
+    edges = t.loop_he[0, cell][t.loop_he[0, cell] >= 0].long() >> 1
+    sig[:, edges] = sigma
+    return tv.Params(sigma=sig)
+
+
+def cell_terms(t: tv.Tissue, p: tv.Params, cell: int) -> torch.Tensor:
+    """``[B]`` the energy that belongs to ``cell`` alone: its area and perimeter terms and
+    the full tension of its (interior) edges."""
+    g = tissue_geometry(t)
+    own = p.a * (g.area[:, cell] - p.A0) ** 2 + p.b * g.perimeter[:, cell] ** 2
+    edges = t.loop_he[:, cell].clamp_min(0).long() >> 1
+    sig = p.sigma.gather(1, edges) * t.loop_mask[:, cell]
+    return own + (sig * g.edge_length[:, cell]).sum(-1)
+
+
+def test_crushed_triangle_is_extruded_with_valid_mesh_and_continuous_energy():
+    t = triangle_sheet()
+    p = cable_on(t, CENTRE, 1.0)
+    chi = topo.euler_characteristic(t)
+    nb = set(t.edge_faces[0, t.loop_he[0, CENTRE, :3].long() >> 1].flatten().tolist()) - {CENTRE}
+    sides = t.sides[0].clone()
+    tp = topo.T1Pass("intercalate", threshold=0.01, t2_area=0.05, debug=True)
+    after = tp(t, p)
+    assert int(after.n_t2[0]) == 1 and not bool(after.cell_alive[0, CENTRE])
+    topo.check_topology(after, euler=chi)
+    assert int(after.vertex_alive[0].sum()) == int(t.vertex_alive[0].sum()) - 2
+    assert int(after.edge_alive[0].sum()) == int(t.edge_alive[0].sum()) - 3
+    for n in nb:  # each neighbour lost one side
+        assert int(after.sides[0, n]) == int(sides[n]) - 1
+    ev = tp.events()
+    assert list(ev["kind"]) == ["t2"] and int(ev["cell"][0]) == CENTRE
+    assert {int(ev[c][0]) for c in ("nb_a", "nb_b", "nb_c")} == nb
+    # the energy loses the removed cell's own terms; the rest changes by O(its perimeter) only
+    assert energy_terms(after, p)["area"].isfinite().all()
+    jumps = []
+    cfg = tv.DynamicsConfig(dt_max=1e-4, max_step=1e-3, force_tol=1e-9, min_area=1e-6)
+    for _ in range(2):
+        rest = tv.energy(topo.T1Pass(threshold=0.001, t2_area=0.5)(t, p), p) - (tv.energy(t, p) - cell_terms(t, p, CENTRE))
+        jumps.append((float(rest.abs()[0]), float(tissue_geometry(t).perimeter[0, CENTRE])))
+        t = tv.simulate(t, p, dataclasses.replace(cfg, t_max=float(t.t[0]) + 0.016)).tissue.replace(status=t.status)
+    (big, per_big), (small, per_small) = jumps
+    assert big < 4 * per_big and small < 4 * per_small and per_small < 0.5 * per_big
+    assert abs(small / big - per_small / per_big) < 0.2 * per_small / per_big
+
+
+def test_run_goes_on_past_the_t2_with_valid_invariants():
+    t = triangle_sheet()  # its triangle shrinks under the cable: without a T2 the run would die
+    p = cable_on(t, CENTRE, 3.0)
+    cfg = tv.DynamicsConfig(t_max=3.0, force_tol=1e-6, max_step=2e-3, record_every=1)
+    dead = tv.simulate(t, p, cfg, topology=topo.T1Pass("intercalate", threshold=0.02))
+    assert dead.outcomes == ["failed"] and REASON_NAMES[int(dead.tissue.reason[0])] == "cell area collapsed"
+    tp = topo.T1Pass("intercalate", threshold=0.02, t2_area=0.005, debug=True)
+    res = tv.simulate(t, p, cfg, topology=tp)
+    assert int(res.tissue.n_t2[0]) == 1 and res.outcomes[0] in ("equilibrated", "max_time")
+    assert float(res.tissue.t[0]) > 10 * float(dead.tissue.t[0])
+    t2_time = float(tp.events().query("kind == 't2'")["time"].iloc[0])
+    assert t2_time > 0.002
+    ts = res.timeseries
+    before, after = ts[ts["t"] < t2_time], ts[ts["t"] > t2_time + 1e-9]
+    assert len(before) > 3 and len(after) > 3
+    assert (np.diff(before["energy"]) <= 1e-10).all() and (np.diff(after["energy"]) <= 1e-10).all()
+
+
+def test_batch_equals_single_runs_with_t2s():
+    t = triangle_sheet(batch=3)
+    t = t.replace(x=t.x + 0.02 * torch.rand(t.x.shape, generator=torch.Generator().manual_seed(1),
+                                             dtype=t.dtype) * t.free)
+    sigmas = [2.0, 4.0, 8.0]
+    sig = torch.cat([cable_on(t.select([b]), CENTRE, s).sigma for b, s in enumerate(sigmas)])
+    cfg = tv.DynamicsConfig(t_max=3.0, force_tol=1e-6)
+
+    def run(tissue: tv.Tissue, sigma: torch.Tensor) -> tuple[tv.Tissue, object]:
+        tp = topo.T1Pass("stochastic", threshold=0.05, t2_area=0.05)
+        return tv.simulate(tissue, tv.Params(sigma=sigma), cfg, topology=tp).tissue, tp.events()
+
+    batch, ev = run(t, sig)
+    assert int(batch.n_t2.sum()) >= 2
+    for b in range(3):
+        single, ev_b = run(t.select([b]), sig[b:b + 1])
+        assert torch.equal(single.x, batch.x[b:b + 1]) and torch.equal(single.n_t2, batch.n_t2[b:b + 1])
+        assert torch.equal(single.face_start, batch.face_start[b:b + 1])
+        mine = ev[ev["tissue"] == b].drop(columns="tissue").reset_index(drop=True)
+        assert mine.equals(ev_b.drop(columns="tissue").reset_index(drop=True))
+
+
+def test_random_t1_merge_t2_sequences_keep_every_invariant():
+    """≥ 10⁴ random T1s, merges and T2s on small sheets, invariants checked after each round."""
+    gen = torch.Generator().manual_seed(0)
+    B = 64
+    t = tv.hex_sheet(6, 6, batch_size=B, seed=list(range(B)))
+    chi = topo.euler_characteristic(t)
+    counts = {"t1": 0, "merge": 0, "t2": 0}
+    for r in range(200):
+        eligible = topo.eligible_edges(t) & (t.status == RUNNING).unsqueeze(1)
+        score = torch.rand(eligible.shape, generator=gen, dtype=torch.float64).masked_fill(~eligible, -1)
+        edges = torch.where(score.topk(6, dim=1).values > 0, score.topk(6, dim=1).indices, -1)
+        policy = "merge" if r % 10 == 9 else "intercalate"
+        t, log = topo.transition(t, edges, policy=policy)
+        counts[policy if policy == "merge" else "t1"] += int((log["kind"] != "kept").sum())
+        tri = (t.sides == 3) & (torch.rand(t.sides.shape, generator=gen) < 0.5)
+        t, rows, _ = extrude(t, tri, max_events=4)
+        counts["t2"] += int(rows[:, -1].sum())
+        topo.check_topology(t, euler=chi)
+        t = t.replace(status=torch.where(t.status == FAILED, RUNNING, t.status))
+    assert sum(counts.values()) >= 10_000 and min(counts.values()) > 100, counts
+
+
+def test_t1_beyond_max_sides_stops_the_tissue_with_loop_overflow():
+    t = tv.hex_sheet(6, 6, max_sides=6)
+    e = int(torch.nonzero(topo.eligible_edges(t)[0]).flatten()[len(t.polygons(0)) // 2])
+    i, j = t.edge_vertices[0, e].long().tolist()
+    x = t.x.clone()
+    mid = 0.5 * (x[0, i] + x[0, j])
+    x[0, i], x[0, j] = mid + 0.001, mid - 0.001
+    tp = topo.T1Pass("intercalate", threshold=0.05)
+    after = tp(t.replace(x=x), tv.Params())
+    assert int(after.status[0]) == FAILED and REASON_NAMES[int(after.reason[0])] == "loop overflow"
+    assert tp.refusals["t1_capacity"] == 1 and int(after.n_t1[0]) == 0
+
+
+def test_blocked_triangle_waits_for_its_triangular_neighbour():
+    t = triangle_sheet()
+    p = cable_on(t, CENTRE, 1.0)
+    short = tv.edge_lengths(t) < 0.01
+    crushed, blocked = crushed_triangles(t, short, p.A0, 0.05)
+    assert bool(crushed[0, CENTRE]) and not bool(blocked.any())
+    nb = int(t.edge_faces[0, int(t.loop_he[0, CENTRE, 0]) >> 1].max())
+    sides = t.sides.clone()
+    sides[0, nb] = 3  # pretend the neighbour is a triangle too
+    fake = t.replace(loop_he=torch.where(torch.arange(t.max_sides) >= 3, -1, t.loop_he)
+                     .where((torch.arange(t.n_cells) == nb).view(1, -1, 1), t.loop_he))
+    crushed, blocked = crushed_triangles(fake, short, p.A0, 0.05)
+    assert not bool(crushed[0, CENTRE]) and bool(blocked[0, CENTRE])
+
+
+# ---------------------------------------------------------------- outcomes
+def patch_sheet() -> tuple[tv.Tissue, torch.Tensor, torch.Tensor]:
+    """An 11 x 11 sheet with a 14-cell patch, its patch-only and its ring vertices."""
+    t = tv.hex_sheet(11, 11, patch_radius=2.1)
+    patch = (t.cell_type[0] == 1)
+    in_patch = torch.zeros(t.n_vertices, dtype=torch.bool)
+    in_out = torch.zeros(t.n_vertices, dtype=torch.bool)
+    in_patch[t.loops[0][patch].flatten().long()] = True
+    in_out[t.loops[0][~patch].flatten().long()] = True
+    return t, in_patch & ~in_out, in_patch & in_out
+
+
+def classify(t: tv.Tissue) -> int:
+    crit = PinchCriterion()
+    return int(crit.classify(crit.measure(t, tv.params.REFERENCE_A0))[0])
+
+
+def test_flat_sheet_has_no_outcome_yet():
+    t, _, _ = patch_sheet()
+    assert classify(t) == RUNNING
+
+
+def test_closed_ring_around_a_bud_is_pinched():
+    t, inner, ring = patch_sheet()
+    x = t.x.clone()
+    x[0, ring, :2] *= 0.03  # the neck closes to a point
+    x[0, inner, 2] = 4.0  # the patch stands tall on one side of it
+    assert classify(t.replace(x=x)) == PINCHED
+
+
+def test_closed_ring_around_a_folded_or_flat_patch_is_not_a_pinch():
+    t, inner, ring = patch_sheet()
+    x = t.x.clone()
+    x[0, ring, :2] *= 0.03
+    x[0, inner, 2] = torch.where(x[0, inner, 0] > 0, 3.0, -3.0).to(x.dtype)  # on both sides of the neck plane
+    assert classify(t.replace(x=x)) == CLOSED_FLAT
+    x[0, inner, 2] = 0.1  # a low dome: lower than two neck radii
+    assert classify(t.replace(x=x)) == CLOSED_FLAT
+
+
+def test_patch_crushed_in_the_plane_or_extruded_is_collapsed():
+    t, inner, ring = patch_sheet()
+    x = t.x.clone()
+    x[0, inner | ring, :2] *= 0.2  # every patch cell at 4 % of its area, flat
+    assert classify(t.replace(x=x)) == COLLAPSED
+    fs = torch.where(t.cell_type == 1, -1, t.face_start)  # every patch cell extruded
+    assert classify(t.replace(face_start=fs)) == COLLAPSED
