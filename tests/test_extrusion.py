@@ -69,7 +69,8 @@ def test_crushed_triangle_is_extruded_with_valid_mesh_and_continuous_energy():
     jumps = []
     cfg = tv.DynamicsConfig(dt_max=1e-4, max_step=1e-3, force_tol=1e-9, min_area=1e-6)
     for _ in range(2):
-        rest = tv.energy(topo.T1Pass(threshold=0.001, t2_area=0.5)(t, p), p) - (tv.energy(t, p) - cell_terms(t, p, CENTRE))
+        after = topo.T1Pass(threshold=0.001, t2_area=0.5)(t, p)
+        rest = tv.energy(after, p) - (tv.energy(t, p) - cell_terms(t, p, CENTRE))
         jumps.append((float(rest.abs()[0]), float(tissue_geometry(t).perimeter[0, CENTRE])))
         t = tv.simulate(t, p, dataclasses.replace(cfg, t_max=float(t.t[0]) + 0.016)).tissue.replace(status=t.status)
     (big, per_big), (small, per_small) = jumps

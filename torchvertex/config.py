@@ -209,13 +209,21 @@ class PinchConfig:
         enabled: detect them at all.
         neck_fraction: pinched when the ring is shorter than this fraction of the perimeter
             of a flat disc of the patch's area.
+        min_ring_edges: ... or when at most this many ring edges are left.
+        bud_aspect, one_side: a closed ring is a pinch-off only around a bud at least
+            ``bud_aspect`` neck radii tall with an overhang across the neck plane of at most
+            ``one_side`` of its height; otherwise it is ``closed_flat``.
         collapse_fraction: collapsed when the mean patch area falls below this fraction of
             A0 while the patch is flat (within ``flat_height``); 0 disables it.
         every: test every this many steps.
+    The rules: :mod:`torchvertex.outcomes`.
     """
 
     enabled: bool = True
     neck_fraction: float = 0.1
+    min_ring_edges: int = 2
+    bud_aspect: float = 2.0
+    one_side: float = 0.25
     collapse_fraction: float = 0.1
     flat_height: float = 0.05
     every: int = 10
@@ -237,6 +245,8 @@ class TopologyConfig:
             resolution (:class:`torchvertex.topology.StochasticResolution`).
         max_events: T1 candidate slots per tissue and step (events that share a cell wait
             a step).
+        t2_area: extrude a three-sided cell below this fraction of its A0 (or with all
+            three edges below the T1 threshold); ``null``: no T2 (:mod:`torchvertex.extrusion`).
         pinch: pinch-off / collapse detection.
     """
 
@@ -250,6 +260,7 @@ class TopologyConfig:
     max_angle: float = 30.0
     length_spread: float = 1.0
     max_events: int = 8
+    t2_area: float | None = None
     pinch: PinchConfig = field(default_factory=PinchConfig)
 
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
@@ -257,14 +268,16 @@ class TopologyConfig:
         from .topology import PinchCriterion, StochasticResolution, T1Pass
 
         p = self.pinch
-        pinch = PinchCriterion(patch=patch, neck_fraction=p.neck_fraction, collapse_fraction=p.collapse_fraction,
+        pinch = PinchCriterion(patch=patch, neck_fraction=p.neck_fraction, min_ring_edges=p.min_ring_edges,
+                               bud_aspect=p.bud_aspect, one_side=p.one_side, collapse_fraction=p.collapse_fraction,
                                flat_height=p.flat_height, every=p.every) if p.enabled else None
         stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
                                           max_angle=self.max_angle, length_spread=self.length_spread)
         return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
                       threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
                       new_length_factor=self.new_length_factor,
-                      stochastic=stochastic, pattern=pattern, pinch=pinch, max_events=self.max_events)
+                      stochastic=stochastic, pattern=pattern, pinch=pinch, t2_area=self.t2_area,
+                      max_events=self.max_events)
 
 
 def torch_dtype(name: str) -> Any:

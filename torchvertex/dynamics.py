@@ -278,7 +278,7 @@ def simulate(
         progress: show a tqdm progress bar of finished tissues.
     Returns:
         :class:`SimResult`; ``timeseries`` has one row per tissue and record with columns
-        ``tissue, step, t, dt, energy, force_norm, height, n_t1``.
+        ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2``.
     """
     t_start = time.perf_counter()
     if cfg.dt0 is not None:
@@ -342,22 +342,22 @@ def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:
 
 def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
             ) -> torch.Tensor:
-    """``[B, 8]`` one time-series row per tissue (the last column flags rows to keep)."""
+    """``[B, 9]`` one time-series row per tissue (the last column flags rows to keep)."""
     fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
-    cols = [step, tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1, active]
+    cols = [step, tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1, tissue.n_t2, active]
     return torch.stack([c.detach().to(torch.float64) for c in cols], 1)
 
 
 def _timeseries(records: list[torch.Tensor]) -> pd.DataFrame:
-    cols = ["step", "t", "dt", "energy", "force_norm", "height", "n_t1"]
+    cols = ["step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
     if not records:
         return pd.DataFrame(columns=["tissue", *cols])
-    data = torch.stack(records).cpu()  # [R, B, 8]
+    data = torch.stack(records).cpu()  # [R, B, 9]
     n_rec, batch, _ = data.shape
-    df = pd.DataFrame(data[..., :7].reshape(-1, 7).numpy(), columns=cols)
+    df = pd.DataFrame(data[..., :8].reshape(-1, 8).numpy(), columns=cols)
     df.insert(0, "tissue", torch.arange(batch).repeat(n_rec).numpy())
-    df = df[data[..., 7].reshape(-1).numpy() > 0]
-    df = df.astype({"step": int, "n_t1": int}).drop_duplicates(subset=["tissue", "step"], keep="first")
+    df = df[data[..., 8].reshape(-1).numpy() > 0]
+    df = df.astype({"step": int, "n_t1": int, "n_t2": int}).drop_duplicates(subset=["tissue", "step"], keep="first")
     return df.sort_values(["tissue", "step"]).reset_index(drop=True)
 
 

@@ -48,7 +48,7 @@ TYPES = ("surrounding", "floor", "appendage")
 SURROUNDING, FLOOR, APPENDAGE = 0, 1, 2
 
 RESULT_COLUMNS = ["tissue", "replica", "seed", "z_noise", "cable_amp", "outcome", "reason", "t_end", "energy",
-                  "energy_start", "height", "appendage_height", "n_t1", "n_attempts", "first_t1",
+                  "energy_start", "height", "appendage_height", "n_t1", "n_t2", "n_attempts", "first_t1",
                   "appendage_floor_edges", "appendage_off_floor"]
 
 
@@ -103,11 +103,12 @@ class Config:
 
     Crushing: the cable converges on the midline and squeezes the floor cell there (after
     the central appendage cell has left the floor, that floor cell has two cable edges
-    meeting at the midline). Its apical area then shrinks towards zero, the model's picture
-    of a floor cell slipping beneath the appendage. The vertex model has no cell extrusion
-    (T2), so a tissue stops with outcome ``collapsed`` once any cell's area falls below
-    ``crush_fraction · A0`` (checked after every ``crush_every`` topology passes), before
-    the integrator would fail on a degenerate cell.
+    meeting at the midline). Its apical area shrinks towards zero, the model's picture of a
+    floor cell slipping beneath the appendage. T1s on its short edges make it a triangle and
+    a T2 extrudes it (``t2_area``, :mod:`torchvertex.extrusion`); the run goes on. With
+    ``crush_fraction > 0`` (0 by default: off) a tissue instead stops as ``collapsed`` once
+    any cell's area falls below ``crush_fraction · A0`` (checked every ``crush_every``
+    topology passes), the behaviour of the study before T2s existed.
 
     Dynamics: displacement-limited explicit Euler (no vertex moves more than ``max_step``
     per step, ``dt ≤ dt_max``) up to ``t_max``, or until the largest force is below
@@ -142,7 +143,8 @@ class Config:
     length_spread: float = 1.0
     merge_after: int | None = None
     max_events: int = 16
-    crush_fraction: float = 0.02
+    t2_area: float | None = 0.05
+    crush_fraction: float = 0.0
     crush_every: int = 5
     t_max: float = 60.0
     dt_max: float = 0.01
@@ -232,7 +234,7 @@ def t1_pass(config: Config) -> T1Pass:
     return T1Pass("stochastic", stochastic=StochasticResolution(
         window_steps=config.stubborn_steps, flip_probability=config.flip_probability,
         max_angle=config.max_angle, length_spread=config.length_spread, merge_after=config.merge_after),
-        max_events=config.max_events)
+        t2_area=config.t2_area, max_events=config.max_events)
 
 
 class CrushedCellStop:
@@ -307,7 +309,7 @@ def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.Data
     ``cable_amp``; ``outcome`` and ``reason`` (status and failure reason names); ``t_end``;
     ``energy`` and ``energy_start`` (final and initial energy); ``height`` (largest |z| of the
     sheet) and ``appendage_height`` (of an appendage-cell vertex), both above the plane of
-    the fixed boundary; ``n_t1`` (neighbour exchanges); ``n_attempts`` (logged topology
+    the fixed boundary; ``n_t1`` (neighbour exchanges); ``n_t2`` (cells extruded); ``n_attempts`` (logged topology
     events: T1s and stochastic attempts that kept the neighbours); ``first_t1`` (time of the
     first T1, NaN when none); ``appendage_floor_edges`` and ``appendage_off_floor`` (live
     cable edges, appendage cells without floor contact, at the end).
@@ -317,7 +319,8 @@ def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.Data
     last = ts.groupby("tissue").tail(1).set_index("tissue")
     t1 = events[events["kind"] == "t1"] if len(events) else events
     first = t1.groupby("tissue")["time"].min() if len(t1) else pd.Series(dtype=float)
-    attempts = events.groupby("tissue").size() if len(events) else pd.Series(dtype=int)
+    moves = events[events["kind"].isin(["t1", "kept"])] if len(events) else events
+    attempts = moves.groupby("tissue").size() if len(moves) else pd.Series(dtype=int)
     n_cable, off = contacts(end)
     B = end.batch_size
     return pd.DataFrame({
@@ -334,6 +337,7 @@ def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.Data
         "height": max_height(end).detach().cpu().double().numpy(),
         "appendage_height": appendage_height(end).detach().cpu().double().numpy(),
         "n_t1": end.n_t1.cpu().numpy().astype(np.int64),
+        "n_t2": end.n_t2.cpu().numpy().astype(np.int64),
         "n_attempts": attempts.reindex(range(B)).fillna(0).to_numpy(dtype=np.int64),
         "first_t1": first.reindex(range(B)).to_numpy(dtype=float),
         "appendage_floor_edges": n_cable.cpu().numpy().astype(np.int64),

@@ -13,14 +13,14 @@ equilibrium side ℓ0 and its boundary fixed there (``tissue.stretch = 1``: equi
 domain). The free vertices start with a small uniform z-noise (3D) or flat (2D twin, the
 same seed and cable noise, z held at 0).
 
-Outcomes (``Tissue.status``): ``equilibrated`` (a buckled or flat patch at rest),
-``pinched`` (the ring closed: the bud detached), ``collapsed`` (the cable crushed the
-patch: its mean area fell in the plane, or, ``reason`` "cell area collapsed", one patch
-cell's area fell below ``dynamics.min_area``; almost always a triangle that cable T1s made
-out of a ring cell, flat or in a bud: the ``height`` column tells which. The model has no
-T2 extrusion to remove it), ``max_time``, ``failed`` (``reason`` says why), and
-``max_steps`` for a tissue still running when ``dynamics.max_steps`` ran out (T1 storms
-can shrink the step so much that ``t_max`` is never reached).
+Outcomes (``Tissue.status``, rules in :mod:`torchvertex.outcomes`): ``equilibrated`` (a
+buckled or flat patch at rest), ``pinched`` (the ring closed around a bud: the bud would
+detach), ``closed_flat`` (the ring closed without a bud), ``collapsed`` (the patch crushed
+in the plane, or every patch cell extruded), ``max_time``, ``failed`` (``reason`` says why;
+"cell area collapsed" is a cell crushed below ``dynamics.min_area`` that no T2 could remove),
+and ``max_steps`` for a tissue still running when ``dynamics.max_steps`` ran out. Crushed
+triangles are extruded (T2, ``topology.t2_area = 0.05``): a small crushed cell is an
+event, never an outcome.
 
 Step and T1 threshold: ``dt ≤ 0.01`` (the default T1 threshold ``2 σ η Δt`` grows with
 the step, and at ``T ≳ 6`` with ``Δt = 0.02`` it fires cable T1s before the patch can
@@ -53,6 +53,7 @@ from ..config import SheetConfig, TopologyConfig, torch_dtype
 from ..dynamics import DynamicsConfig, SimResult, simulate, velocity
 from ..errors import ConfigError
 from ..geometry import max_height
+from ..outcomes import patch_measures
 from ..patterning import Pattern
 from ..results import TableFile, write_npz
 from ..tissue import REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
@@ -60,17 +61,22 @@ from ..tissue import REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
 TYPES = ("outside", "patch")
 
 RESULT_COLUMNS = ["tissue", "dim", "T", "seed", "c", "f", "noise", "nx", "ny", "patch_radius", "n_patch",
-                  "outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "wall_time"]
-TIMESERIES_COLUMNS = ["tissue", "step", "t", "energy", "force_norm", "height", "n_t1"]
+                  "outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2", "n_t2_patch",
+                  "n_patch_left", "bud_height", "neck_radius", "ring_edges", "wall_time"]
+TIMESERIES_COLUMNS = ["tissue", "step", "t", "energy", "force_norm", "height", "n_t1", "n_t2"]
 
 
 def _default_dynamics() -> DynamicsConfig:
     return DynamicsConfig(integrator="euler", dt_max=0.01, max_step=0.02, t_max=100.0, force_tol=1e-3,
-                          min_area=1e-4, area_outcome="collapsed", record_every=50, check_every=100)
+                          min_area=1e-4, record_every=50, check_every=100)
+
+
+def _default_sheet() -> SheetConfig:
+    return SheetConfig(max_sides=16)  # cable T1 storms give the ring's outer cells many sides
 
 
 def _default_topology() -> TopologyConfig:
-    return TopologyConfig(min_threshold=0.05)
+    return TopologyConfig(min_threshold=0.05, t2_area=0.05)
 
 
 @dataclass(frozen=True)
@@ -101,7 +107,7 @@ class Config:
     f: float = 0.5
     noise: float = 0.15
     compare_2d: bool = True
-    tissue: SheetConfig = field(default_factory=SheetConfig)
+    tissue: SheetConfig = field(default_factory=_default_sheet)
     dynamics: DynamicsConfig = field(default_factory=_default_dynamics)
     topology: TopologyConfig = field(default_factory=_default_topology)
     device: str = "cpu"
@@ -232,7 +238,8 @@ class _JobWriter:
         step += self.offset
         open_ = ~self.written[self.ids]
         sample = pd.DataFrame({"tissue": self.ids, "step": step, "t": tissue.t.cpu().numpy(), "energy": e,
-                               "force_norm": fnorm, "height": h, "n_t1": tissue.n_t1.cpu().numpy()})
+                               "force_norm": fnorm, "height": h, "n_t1": tissue.n_t1.cpu().numpy(),
+                               "n_t2": tissue.n_t2.cpu().numpy()})
         self.samples.append(sample[open_])
         self.n_t1[self.ids] = sample["n_t1"].to_numpy()
         new = (tissue.status != RUNNING).cpu().numpy() & open_
@@ -255,6 +262,8 @@ class _JobWriter:
         rows["energy"] = e[local]
         rows["height"] = h[local]
         rows["n_t1"] = tissue.n_t1.cpu().numpy()[local]
+        for k, v in self._outcome_measures(tissue, local).items():
+            rows[k] = v
         rows["wall_time"] = time.perf_counter() - self.start
         rows = rows[RESULT_COLUMNS]
         self.rows.append(rows)
@@ -268,6 +277,21 @@ class _JobWriter:
         self.events.append(events[events["tissue"].isin(ids)])
         if self.config.save_geometry:
             self._save_geometry(tissue, local)
+
+    def _outcome_measures(self, tissue: Tissue, local: np.ndarray) -> dict[str, np.ndarray]:
+        """T2 counts and the patch measures (:func:`torchvertex.outcomes.patch_measures`) of
+        the tissues at rows ``local``, as they stand now (a stopped tissue is frozen at its
+        outcome)."""
+        A0 = self.pattern.resolve(tissue).A0
+        A0 = A0[torch.as_tensor(local)] if isinstance(A0, torch.Tensor) and A0.dim() == 2 else A0
+        sub = tissue.select(local.tolist())
+        m = patch_measures(sub, TYPES.index("patch"), A0)
+        ev = pd.concat([*self.past_events, self._round_events()], ignore_index=True)
+        patch_t2 = ev[(ev["kind"] == "t2") & (ev["cell_type"] == TYPES.index("patch"))].groupby("tissue").size()
+        return {"n_t2": sub.n_t2.cpu().numpy(),
+                "n_t2_patch": patch_t2.reindex(self.ids[local]).fillna(0).to_numpy(np.int64),
+                "n_patch_left": m["n_patch"].cpu().numpy(), "bud_height": m["bud_height"].cpu().numpy(),
+                "neck_radius": m["neck_radius"].cpu().numpy(), "ring_edges": m["ring_edges"].cpu().numpy()}
 
     def _round_events(self) -> pd.DataFrame:
         """This round's event log with the job's tissue ids."""
