@@ -316,8 +316,9 @@ class T1Pass:
                                              self.stochastic, self.max_events, self.rounds, self.max_valence)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
+            length = None  # the T1s moved vertices
         if self.t2_area is not None:
-            tissue = self._extrude(tissue, params, threshold, skip)
+            tissue = self._extrude(tissue, params, threshold, length, skip)
         self._calls += 1
         if self.pinch is not None and self._calls % self.pinch.every == 0:
             tissue = self.pinch.apply(tissue, params.A0)
@@ -327,9 +328,13 @@ class T1Pass:
             self.flush()
         return tissue
 
-    def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, skip: bool) -> Tissue:
-        """The T2 part of the pass: extrude the crushed triangles of every tissue."""
-        short = edge_lengths(tissue) < threshold
+    def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, length: torch.Tensor | None,
+                 skip: bool) -> Tissue:
+        """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
+        the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
+        if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
+            return tissue
+        short = (edge_lengths(tissue) if length is None else length) < threshold
         crushed, blocked = crushed_triangles(tissue, short, params.A0, self.t2_area)
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(crushed.any()):

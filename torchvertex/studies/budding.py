@@ -62,7 +62,7 @@ TYPES = ("outside", "patch")
 
 RESULT_COLUMNS = ["tissue", "dim", "T", "seed", "c", "f", "noise", "nx", "ny", "patch_radius", "n_patch",
                   "outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2", "n_t2_patch",
-                  "n_patch_left", "bud_height", "neck_radius", "ring_edges", "wall_time"]
+                  "n_patch_left", "bud_height", "overhang", "neck_radius", "ring_edges", "wall_time"]
 TIMESERIES_COLUMNS = ["tissue", "step", "t", "energy", "force_norm", "height", "n_t1", "n_t2"]
 
 
@@ -291,6 +291,7 @@ class _JobWriter:
         return {"n_t2": sub.n_t2.cpu().numpy(),
                 "n_t2_patch": patch_t2.reindex(self.ids[local]).fillna(0).to_numpy(np.int64),
                 "n_patch_left": m["n_patch"].cpu().numpy(), "bud_height": m["bud_height"].cpu().numpy(),
+                "overhang": m["overhang"].cpu().numpy(),
                 "neck_radius": m["neck_radius"].cpu().numpy(), "ring_edges": m["ring_edges"].cpu().numpy()}
 
     def _round_events(self) -> pd.DataFrame:
