@@ -185,10 +185,22 @@ class SheetConfig:
     max_sides: int = 10
 
     def __post_init__(self) -> None:
+        import math
+
+        from .tissue import patch_cells
+
         if self.nx < 2 or self.ny < 2:
             raise ConfigError(f"tissue.nx and tissue.ny must be >= 2, got {self.nx} x {self.ny}")
-        if self.patch_radius < 0 or self.z_noise < 0 or self.stretch <= 0:
-            raise ConfigError("tissue.patch_radius and tissue.z_noise must be >= 0, tissue.stretch > 0")
+        for name in ("patch_radius", "z_noise"):
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ConfigError(f"tissue.{name} must be finite and >= 0, got {getattr(self, name)}")
+        if not 0 < self.stretch < math.inf:
+            raise ConfigError(f"tissue.stretch must be finite and > 0, got {self.stretch}")
+        if self.max_sides < 6:
+            raise ConfigError(f"tissue.max_sides must be >= 6 (the hexagons), got {self.max_sides}")
+        if patch_cells(self.nx, self.ny, self.patch_radius).all():
+            raise ConfigError(f"tissue.patch_radius = {self.patch_radius} makes every cell of the {self.nx} x "
+                              f"{self.ny} sheet patch; the cable needs outside cells around it")
 
     def build(self, seeds: Sequence[int], side: float | None = None, dtype: Any = None, device: Any = None) -> Any:
         """A batch of ``len(seeds)`` such sheets (:func:`torchvertex.hex_sheet`), one seed each."""
@@ -267,13 +279,20 @@ class TopologyConfig:
                       stochastic=stochastic, pattern=pattern, pinch=pinch, max_events=self.max_events)
 
 
-def torch_dtype(name: str) -> Any:
-    """The torch floating dtype called ``name`` (``float64``, ``float32``)."""
+def torch_dtype(name: str, key: str = "experiment.dtype") -> Any:
+    """The torch floating dtype called ``name``: ``float64`` or ``float32`` only.
+
+    Raises:
+        ConfigError: any other name (``float16``, ``bfloat16``, ``int32``, a typo), naming ``key``.
+    """
     import torch
 
-    dtype = getattr(torch, name, None)
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise ConfigError(f"unknown dtype {name!r}; use float64 or float32")
+    from .tissue import SUPPORTED_DTYPES
+
+    dtype = getattr(torch, str(name), None)
+    if dtype not in SUPPORTED_DTYPES:
+        raise ConfigError(f"{key} = {name!r} is not supported; use float64 or float32 "
+                          "(float16 and bfloat16 are too coarse for the vertex model)")
     return dtype
 
 

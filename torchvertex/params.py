@@ -60,7 +60,22 @@ class Params:
             raise ParameterError(f"parameter sigma = {s} is not finite")
 
     def resolve(self, tissue: Tissue) -> Params:
-        """Parameters for ``tissue`` at its current state (plain Params are constant)."""
+        """Parameters for ``tissue`` at its current state (plain Params are constant).
+
+        Raises:
+            ParameterError: a tensor that does not broadcast against ``[B, C]`` (``a, b, A0``)
+                or ``[B, E]`` (``sigma, c``); the message names the parameter. The check
+                reads shapes only (no host sync).
+        """
+        B, C, E = tissue.batch_size, tissue.n_cells, tissue.n_edges
+        for name, n, what in (("a", C, "C cells"), ("b", C, "C cells"), ("A0", C, "C cells"),
+                              ("sigma", E, "E edges"), ("c", E, "E edges")):
+            v = getattr(self, name)
+            if isinstance(v, torch.Tensor) and (v.dim() > 2 or any(
+                    s not in (1, want) for s, want in zip(reversed(v.shape), (n, B)))):
+                raise ParameterError(f"parameter {name} has shape {tuple(v.shape)}, which does not broadcast "
+                                     f"to [B, {what[0]}] = [{B}, {n}] (B tissues, {what}); use a number, [{n}], "
+                                     f"[{B}, 1] or [{B}, {n}]")
         return self
 
     def select(self, index: torch.Tensor, batch_size: int) -> Params:

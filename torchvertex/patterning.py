@@ -19,7 +19,7 @@ positions, so they exert no force through their derivative.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -28,7 +28,7 @@ from . import rng
 from .errors import ConfigError, ParameterError
 from .geometry import cell_centroids, edge_midpoints
 from .params import REFERENCE_A0, Params
-from .tissue import Tissue
+from .tissue import Tissue, check_dtype
 
 Pair = tuple[str, str]
 
@@ -153,7 +153,7 @@ class Pattern:
                 raise ConfigError(f"{where} needs a pair of cell types, got {pair!r}")
             return type_index(pair[0], where), type_index(pair[1], where)
 
-        opts = dict(dtype=dtype, device=device)
+        opts = dict(dtype=check_dtype(dtype), device=device)
         defaults = {"a": 1.0, "b": 0.1, "A0": REFERENCE_A0}
         tables = {k: torch.full((1, n), v, **opts) for k, v in defaults.items()}
         for name, values in (cells or {}).items():
@@ -176,40 +176,44 @@ class Pattern:
             bsig[0, type_index(name, "boundary_tension")] = float(v)
         c = pair_table(bending, default_bending, "bending")
         amp = pair_table(noise, 0.0, "noise")
-        for key, t in (("a", tables["a"]), ("b", tables["b"]), ("A0", tables["A0"]), ("bending", c),
-                       ("noise", amp)):
-            if (t < 0).any():
-                raise ParameterError(f"{key} must be >= 0, got {t.min().item()}")
-        if (amp > 1).any():
-            raise ParameterError("noise amplitude must be <= 1 so that tensions keep their sign")
 
-        def scalar(v: object) -> torch.Tensor:
-            return torch.tensor([float(v)], **opts)
-
-        ramp_objs = []
-        for r in ramps:
-            r = dict(r)
-            unknown = set(r) - {"pair", "t0", "t1", "start", "end"}
-            if unknown:
-                raise ConfigError(f"unknown ramp keys {sorted(unknown)}")
-            if not float(r["t1"]) > float(r["t0"]):
-                raise ParameterError(f"ramp needs t1 > t0, got t0={r['t0']}, t1={r['t1']}")
-            ramp_objs.append(Ramp(pair_index(r["pair"], "ramps"), scalar(r["t0"]), scalar(r["t1"]),
-                                  scalar(r["start"]), scalar(r["end"])))
-        prof_objs = []
-        for p in profiles:
-            p = dict(p)
-            unknown = set(p) - {"pair", "centre", "base", "amp", "width"}
-            if unknown:
-                raise ConfigError(f"unknown profile keys {sorted(unknown)}")
-            if not float(p.get("width", 200.0)) > 0:
-                raise ParameterError("profile width must be positive")
-            centre = torch.tensor([list(p.get("centre", (0.0, 0.0)))], **opts)
-            prof_objs.append(MidlineProfile(pair_index(p["pair"], "profiles"), centre,
-                                            scalar(p.get("base", 1.4)), scalar(p.get("amp", 2.0)),
-                                            scalar(p.get("width", 200.0))))
+        ramp_objs, prof_objs = _modifiers(ramps, profiles, pair_index, opts)
         return Pattern(names, tables["a"], tables["b"], tables["A0"], sigma, bsig, c, amp,
-                       tuple(ramp_objs), tuple(prof_objs))
+                       ramp_objs, prof_objs).validate()
+
+    def validate(self) -> Pattern:
+        """This pattern, after checking every value of every tissue (once, at construction).
+
+        Raises:
+            ParameterError: a non-finite value anywhere (tables, ramps, profiles), a
+                negative ``a``, ``b``, ``A0``, bending or noise, or a noise amplitude above 1;
+                the message names the parameter, the cell type or pair and the tissue.
+        """
+        names = self.type_names
+        checks = [("a", self.a, True, "type"), ("b", self.b, True, "type"), ("A0", self.A0, True, "type"),
+                  ("tension", self.sigma, False, "pair"), ("boundary_tension", self.boundary_sigma, False, "type"),
+                  ("bending", self.c, True, "pair"), ("noise", self.noise, True, "pair")]
+        for i, obj in enumerate(self.ramps):
+            checks += [(f"ramp {i} ({_pair_name(names, obj.pair)}) {f}", getattr(obj, f), False, "")
+                       for f in ("t0", "t1", "start", "end")]
+        for i, obj in enumerate(self.profiles):
+            checks += [(f"profile {i} ({_pair_name(names, obj.pair)}) {f}", getattr(obj, f), f == "width", "")
+                       for f in ("centre", "base", "amp", "width")]
+        for name, table, nonnegative, kind in checks:
+            bad = ~torch.isfinite(table)
+            if nonnegative:
+                bad = bad | (table < 0)
+            if name == "noise":
+                bad = bad | (table > 1)
+            if bool(bad.any()):
+                where = torch.nonzero(bad)[0].tolist()
+                element = f" of type {names[where[1]]!r}" if kind == "type" else \
+                    f" of type pair ({names[where[1]]!r}, {names[where[2]]!r})" if kind == "pair" else ""
+                rule = "must be finite" + (" and >= 0" if nonnegative else "") + \
+                    (" and <= 1 (tensions keep their sign)" if name == "noise" else "")
+                raise ParameterError(f"{name}{element} = {float(table[tuple(where)])} in tissue {where[0]} of "
+                                     f"the pattern; it {rule}")
+        return self
 
     @staticmethod
     def stack(patterns: Sequence[Pattern]) -> Pattern:
@@ -232,7 +236,7 @@ class Pattern:
         out = dataclasses.replace(cat(patterns, Pattern), has_bending=any(p.has_bending for p in patterns))
         ramps = tuple(cat([p.ramps[i] for p in patterns], Ramp) for i in range(len(ref.ramps)))
         profiles = tuple(cat([p.profiles[i] for p in patterns], MidlineProfile) for i in range(len(ref.profiles)))
-        return dataclasses.replace(out, ramps=ramps, profiles=profiles)
+        return dataclasses.replace(out, ramps=ramps, profiles=profiles).validate()
 
     def expand(self, batch_size: int) -> Pattern:
         """This batch-1 pattern repeated for ``batch_size`` tissues."""
@@ -309,6 +313,46 @@ class Pattern:
         sigma = sigma * (1 + amp * tissue.edge_noise)
         c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
         return Params(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
+
+
+RAMP_KEYS = frozenset({"pair", "t0", "t1", "start", "end"})
+PROFILE_KEYS = frozenset({"pair", "centre", "base", "amp", "width"})
+
+
+def _modifiers(ramps: Sequence[Mapping[str, object]], profiles: Sequence[Mapping[str, object]],
+               pair_index: Callable[[Sequence[str], str], tuple[int, int]], opts: dict
+               ) -> tuple[tuple[Ramp, ...], tuple[MidlineProfile, ...]]:
+    """The :class:`Ramp` and :class:`MidlineProfile` objects of :meth:`Pattern.build` (batch 1)."""
+
+    def scalar(v: object) -> torch.Tensor:
+        return torch.tensor([float(v)], **opts)
+
+    ramp_objs = []
+    for i, r in enumerate(ramps):
+        r = dict(r)
+        if set(r) != RAMP_KEYS:
+            raise ConfigError(f"ramp {i} has keys {sorted(r)}; a ramp needs exactly {sorted(RAMP_KEYS)}")
+        if not float(r["t1"]) > float(r["t0"]):
+            raise ParameterError(f"ramp {i} needs t1 > t0, got t0={r['t0']}, t1={r['t1']}")
+        ramp_objs.append(Ramp(pair_index(r["pair"], "ramps"), scalar(r["t0"]), scalar(r["t1"]),
+                              scalar(r["start"]), scalar(r["end"])))
+    prof_objs = []
+    for p in profiles:
+        p = dict(p)
+        unknown = set(p) - PROFILE_KEYS
+        if unknown:
+            raise ConfigError(f"unknown profile keys {sorted(unknown)}")
+        if not float(p.get("width", 200.0)) > 0:
+            raise ParameterError("profile width must be positive")
+        centre = torch.tensor([list(p.get("centre", (0.0, 0.0)))], **opts)
+        prof_objs.append(MidlineProfile(pair_index(p["pair"], "profiles"), centre,
+                                        scalar(p.get("base", 1.4)), scalar(p.get("amp", 2.0)),
+                                        scalar(p.get("width", 200.0))))
+    return tuple(ramp_objs), tuple(prof_objs)
+
+
+def _pair_name(names: Sequence[str], pair: Sequence[int]) -> str:
+    return f"{names[pair[0]]}|{names[pair[1]]}"
 
 
 def uniform_pattern(type_names: Sequence[str] = ("cell",), a: float = 1.0, b: float = 0.1, sigma: float = 1.0,

@@ -15,6 +15,7 @@ are derived from the half-edges by :func:`build_loops`, once per topology change
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 from . import rng
-from .errors import MeshError
+from .errors import ConfigError, MeshError
 
 #: Per-tissue status codes (``Tissue.status``).
 #: The one outcome vocabulary of every study: ``closed_flat`` a cable ring that closed
@@ -232,9 +233,12 @@ class Tissue:
             max_sides: loop capacity ``K`` (default ``max(10, largest polygon)``).
             fix_boundary: fix the outer-boundary vertices in all three directions.
             seed: one seed, or ``B`` seeds, for the per-tissue random streams.
+            dtype: float64 or float32.
         Raises:
             MeshError: the mesh is malformed; the message names the polygon, edge or vertex.
+            ConfigError: ``batch_size``, ``seed`` or ``dtype`` is invalid (the message names it).
         """
+        seeds = _check_batch(batch_size, seed, dtype)
         topo = _polygon_topology(vertices, polygons, max_sides)
         n_cells = len(topo["polygons"])
         if cell_types is None:
@@ -244,7 +248,6 @@ class Tissue:
             raise MeshError(f"cell_types has shape {cell_types.shape}, expected ({n_cells},)")
         if len(type_names) == 0 or cell_types.min() < 0 or cell_types.max() >= len(type_names):
             raise MeshError(f"cell_types must index type_names {tuple(type_names)}")
-        seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (batch_size,)).copy()
 
         def rep(a: np.ndarray, dt: torch.dtype) -> torch.Tensor:
             t = torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
@@ -327,63 +330,94 @@ def build_loops(
 
 
 # --------------------------------------------------------- mesh validation
-def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
-    """Validate a polygon mesh and build its half-edge arrays (numpy, done once)."""
-    if isinstance(vertices, torch.Tensor):
-        vertices = vertices.detach().cpu().numpy()
+#: Floating dtypes a tissue may hold (float16 / bfloat16 lack the precision of the
+#: area and force balances: the energy differences of a step vanish below their epsilon).
+SUPPORTED_DTYPES = (torch.float64, torch.float32)
+#: Relative tolerance of the degenerate-geometry checks (edge length, polygon area).
+_DEGENERATE = 1e-9
+
+
+def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
+    """``dtype`` if it is float64 or float32, else :class:`ConfigError` naming ``name``."""
+    if dtype not in SUPPORTED_DTYPES:
+        raise ConfigError(f"{name} = {dtype} is not supported; use torch.float64 or torch.float32 "
+                          "(float16 and bfloat16 are too coarse for the vertex model)")
+    return dtype
+
+
+def _check_batch(batch_size: object, seed: int | Sequence[int], dtype: object) -> np.ndarray:
+    """The ``[B]`` int64 seeds, after checking ``batch_size``, ``seed`` and ``dtype``."""
+    check_dtype(dtype)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+    values = np.asarray(list(seed) if isinstance(seed, (range, Sequence)) else seed)
+    if values.ndim > 1 or values.dtype.kind not in "iu":
+        raise ConfigError(f"seed must be an integer or a sequence of batch_size integers, got {seed!r}")
+    if values.ndim == 1 and len(values) != batch_size:
+        raise ConfigError(f"seed has {len(values)} values, but batch_size = {batch_size}; give one seed or "
+                          f"{batch_size}")
+    return np.broadcast_to(values.astype(np.int64), (batch_size,)).copy()
+
+
+def _vertex_index(i: object, c: int) -> int:
+    """Vertex index ``i`` of polygon ``c`` as an int; a fractional or non-numeric index is refused."""
     try:
-        verts = np.asarray(vertices, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise MeshError(f"vertices must be a numeric (V, 3) array: {exc}") from None
-    if verts.ndim != 2 or verts.shape[1] not in (2, 3):
-        raise MeshError(f"vertices must have shape (V, 3) or (V, 2), got {verts.shape}")
-    if verts.shape[1] == 2:
-        verts = np.concatenate([verts, np.zeros((len(verts), 1))], axis=1)
-    bad = np.flatnonzero(~np.isfinite(verts).all(1))
-    if bad.size:
-        raise MeshError(f"vertex {bad[0]} has a non-finite coordinate {verts[bad[0]].tolist()}")
-    n_v = len(verts)
-    polys: list[list[int]] = []
-    for c, p in enumerate(polygons):
-        try:
-            p = [int(i) for i in p]
-        except (TypeError, ValueError):
-            raise MeshError(f"polygon {c} is not a sequence of integer vertex indices: {p!r}") from None
-        if len(p) < 3:
-            raise MeshError(f"polygon {c} has {len(p)} vertices; a cell needs at least 3")
-        out = [i for i in p if i < 0 or i >= n_v]
-        if out:
-            raise MeshError(f"polygon {c} refers to vertex {out[0]}, outside 0..{n_v - 1}")
-        if len(set(p)) != len(p):
-            raise MeshError(f"polygon {c} visits a vertex twice: {p}")
-        polys.append(p)
-    if not polys:
-        raise MeshError("the mesh has no polygons")
-    used = np.zeros(n_v, dtype=bool)
-    used[[i for p in polys for i in p]] = True
-    if not used.all():
-        raise MeshError(f"vertex {int(np.flatnonzero(~used)[0])} belongs to no polygon")
-    k_max = max(len(p) for p in polys)
-    if max_sides is None:
-        max_sides = max(DEFAULT_MAX_SIDES, k_max)
-    if k_max > max_sides:
-        raise MeshError(f"a polygon has {k_max} vertices, more than max_sides={max_sides}")
+        value = float(i)
+        index = int(i)
+    except (TypeError, ValueError):
+        raise MeshError(f"polygon {c} has a vertex index {i!r} that is not an integer") from None
+    if value != index:
+        raise MeshError(f"polygon {c} has a fractional vertex index {i!r}; indices must be integers")
+    return index
 
-    # undirected edge -> [(polygon, +1 if traversed low->high else -1)]
-    edges: dict[tuple[int, int], list[tuple[int, int]]] = {}
+
+def _check_polygon(p: object, c: int, n_v: int) -> list[int]:
+    """Polygon ``c`` as a list of valid, distinct vertex indices."""
+    if isinstance(p, (str, bytes)) or not hasattr(p, "__iter__"):
+        raise MeshError(f"polygon {c} is not a sequence of integer vertex indices: {p!r}")
+    p = [_vertex_index(i, c) for i in p]
+    if len(p) < 3:
+        raise MeshError(f"polygon {c} has {len(p)} vertices; a cell needs at least 3")
+    out = [i for i in p if i < 0 or i >= n_v]
+    if out:
+        raise MeshError(f"polygon {c} refers to vertex {out[0]}, outside 0..{n_v - 1}")
+    if len(set(p)) != len(p):
+        raise MeshError(f"polygon {c} visits a vertex twice: {p}")
+    return p
+
+
+def _check_geometry(verts: np.ndarray, polys: list[list[int]]) -> None:
+    """Refuse duplicate polygons, coincident vertices and zero-area (collinear) polygons."""
+    seen: dict[frozenset[int], int] = {}
     for c, p in enumerate(polys):
-        for k in range(len(p)):
-            u, v = p[k], p[(k + 1) % len(p)]
-            key = (min(u, v), max(u, v))
-            edges.setdefault(key, []).append((c, 1 if u < v else -1))
-    for key, users in edges.items():
-        if len(users) > 2:
-            raise MeshError(f"edge {key} is shared by {len(users)} cells {[u[0] for u in users]}; "
-                            "at most two cells may share an edge")
-        if len(users) == 2 and users[0][0] == users[1][0]:
-            raise MeshError(f"edge {key} appears twice in polygon {users[0][0]}")
+        key = frozenset(p)
+        if key in seen:
+            raise MeshError(f"polygon {c} duplicates polygon {seen[key]} (the same vertices {sorted(key)})")
+        seen[key] = c
+    _, first, counts = np.unique(verts, axis=0, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        v = int(first[np.flatnonzero(counts > 1)[0]])
+        twin = int(np.flatnonzero((verts == verts[v]).all(1))[1])
+        raise MeshError(f"vertices {v} and {twin} coincide at {verts[v].tolist()}")
+    for c, p in enumerate(polys):
+        loop = verts[p]
+        edges = np.roll(loop, -1, axis=0) - loop
+        lengths = np.linalg.norm(edges, axis=1)
+        scale = lengths.sum()
+        k = int(np.argmin(lengths))
+        if lengths[k] <= _DEGENERATE * scale:
+            raise MeshError(f"vertices {p[k]} and {p[(k + 1) % len(p)]} of polygon {c} coincide "
+                            f"(edge length {lengths[k]:.3g})")
+        rel = loop - loop[0]
+        area = 0.5 * np.linalg.norm(np.cross(rel, np.roll(rel, -1, axis=0)).sum(0))
+        if area <= _DEGENERATE * scale**2:
+            raise MeshError(f"polygon {c} has zero area (its vertices {p} are collinear)")
 
-    # orientation: BFS over the cell adjacency, flipping cells to agree with neighbours
+
+def _orient(verts: np.ndarray, polys: list[list[int]], edges: dict[tuple[int, int], list[tuple[int, int]]]
+            ) -> list[list[int]]:
+    """The polygons re-oriented consistently, each connected component's normal towards +z."""
+    # BFS over the cell adjacency, flipping cells to agree with neighbours
     adj: list[list[tuple[int, int, int]]] = [[] for _ in polys]
     for users in edges.values():
         if len(users) == 2:
@@ -415,7 +449,54 @@ def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
         axis = 2 if abs(area[2]) > 1e-12 * max(1.0, np.abs(area).max()) else int(np.argmax(np.abs(area)))
         if area[axis] < 0:
             flip[comp] *= -1
-    polys = [p if flip[c] > 0 else p[::-1] for c, p in enumerate(polys)]
+    return [p if flip[c] > 0 else p[::-1] for c, p in enumerate(polys)]
+
+
+def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
+    """Validate a polygon mesh and build its half-edge arrays (numpy, done once)."""
+    if isinstance(vertices, torch.Tensor):
+        vertices = vertices.detach().cpu().numpy()
+    try:
+        verts = np.asarray(vertices, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"vertices must be a numeric (V, 3) array: {exc}") from None
+    if verts.ndim != 2 or verts.shape[1] not in (2, 3):
+        raise MeshError(f"vertices must have shape (V, 3) or (V, 2), got {verts.shape}")
+    if verts.shape[1] == 2:
+        verts = np.concatenate([verts, np.zeros((len(verts), 1))], axis=1)
+    bad = np.flatnonzero(~np.isfinite(verts).all(1))
+    if bad.size:
+        raise MeshError(f"vertex {bad[0]} has a non-finite coordinate {verts[bad[0]].tolist()}")
+    n_v = len(verts)
+    polys = [_check_polygon(p, c, n_v) for c, p in enumerate(polygons)]
+    if not polys:
+        raise MeshError("the mesh has no polygons")
+    _check_geometry(verts, polys)
+    used = np.zeros(n_v, dtype=bool)
+    used[[i for p in polys for i in p]] = True
+    if not used.all():
+        raise MeshError(f"vertex {int(np.flatnonzero(~used)[0])} belongs to no polygon")
+    k_max = max(len(p) for p in polys)
+    if max_sides is None:
+        max_sides = max(DEFAULT_MAX_SIDES, k_max)
+    if k_max > max_sides:
+        raise MeshError(f"a polygon has {k_max} vertices, more than max_sides={max_sides}")
+
+    # undirected edge -> [(polygon, +1 if traversed low->high else -1)]
+    edges: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for c, p in enumerate(polys):
+        for k in range(len(p)):
+            u, v = p[k], p[(k + 1) % len(p)]
+            key = (min(u, v), max(u, v))
+            edges.setdefault(key, []).append((c, 1 if u < v else -1))
+    for key, users in edges.items():
+        if len(users) > 2:
+            raise MeshError(f"edge {key} is shared by {len(users)} cells {[u[0] for u in users]}; "
+                            "at most two cells may share an edge")
+        if len(users) == 2 and users[0][0] == users[1][0]:
+            raise MeshError(f"edge {key} appears twice in polygon {users[0][0]}")
+
+    polys = _orient(verts, polys, edges)
 
     # half-edges: edge e has half-edges 2e and 2e + 1
     keys = sorted(edges)
@@ -484,6 +565,14 @@ def hexagon_polygons(nx: int, ny: int, side: float) -> tuple[np.ndarray, list[li
     return v, polys, np.asarray(centres)
 
 
+def patch_cells(nx: int, ny: int, patch_radius: float) -> np.ndarray:
+    """``(C,)`` bool, the cells of an ``nx`` x ``ny`` hexagonal sheet whose centres lie within
+    ``patch_radius`` cell spacings (√3 ℓ) of the sheet centre (independent of ℓ)."""
+    _, _, centres = hexagon_polygons(nx, ny, 1.0)
+    centres = centres - (centres.max(0) + centres.min(0)) / 2
+    return np.hypot(*centres.T) <= patch_radius * np.sqrt(3.0) + 1e-9
+
+
 def hex_sheet(
     nx: int,
     ny: int,
@@ -513,15 +602,18 @@ def hex_sheet(
         from .boundary import equilibrium_side
 
         side = equilibrium_side(1.0, 0.1, 1.0, 1.5 * np.sqrt(3.0))
-    if not stretch > 0:
-        raise MeshError(f"stretch must be positive, got {stretch}")
+    if not stretch > 0 or not math.isfinite(stretch):
+        raise MeshError(f"stretch must be positive and finite, got {stretch}")
+    if not 0 <= z_noise < math.inf:
+        raise MeshError(f"z_noise must be finite and >= 0, got {z_noise}")
+    if patch_radius is not None and not 0 <= patch_radius < math.inf:
+        raise MeshError(f"patch_radius must be finite and >= 0 (or None), got {patch_radius}")
     verts, polys, centres = hexagon_polygons(nx, ny, side)
     mid = (centres.max(0) + centres.min(0)) / 2
     verts[:, :2] -= mid
-    centres = centres - mid
     types = np.zeros(len(polys), dtype=np.int64)
     if patch_radius is not None:
-        types[np.hypot(*centres.T) <= patch_radius * np.sqrt(3.0) * side + 1e-9] = 1
+        types[patch_cells(nx, ny, patch_radius)] = 1
     verts[:, :2] *= stretch
     tissue = Tissue.from_polygons(verts, polys, batch_size=batch_size, cell_types=types,
                                   type_names=type_names, max_sides=max_sides, seed=seed,
