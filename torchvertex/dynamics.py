@@ -53,6 +53,7 @@ from .tissue import (
     REASON_DT,
     REASON_NAN,
     RUNNING,
+    STALLED,
     STATUS_NAMES,
     Tissue,
 )
@@ -76,7 +77,11 @@ class DynamicsConfig:
     ``area_outcome`` is the status of a tissue in which a cell's area fell below
     ``min_area``: ``"failed"``, or ``"collapsed"`` where a crushed cell is a result of the
     study (a patch crushed by its cable, DESIGN.md §8); the reason is "cell area collapsed"
-    either way.
+    either way. ``min_progress`` is a per-tissue progress budget: a running tissue whose
+    clock advanced by less than ``min_progress * progress_window`` over a window of
+    ``progress_window`` steps (counted from the start of each :func:`simulate` call) stops
+    as ``STALLED``, so one tissue crawling with tiny steps (a huge tension) cannot hold the
+    batch to ``max_steps``; ``None`` disables it.
     """
 
     integrator: str = "euler"
@@ -92,6 +97,8 @@ class DynamicsConfig:
     min_area: float = 1e-3
     area_outcome: str = "failed"
     max_steps: int = 1_000_000
+    min_progress: float | None = None
+    progress_window: int = 200
     record_every: int = 20
     check_every: int = 100
     compile: bool = False
@@ -109,9 +116,13 @@ class DynamicsConfig:
                 raise ConfigError(f"dynamics.{name} must be positive, got {getattr(self, name)}")
         if self.dt_min > self.dt_max:
             raise ConfigError(f"dynamics.dt_min ({self.dt_min}) exceeds dt_max ({self.dt_max})")
-        for name in ("record_every", "check_every", "max_steps"):
+        if not 0 <= self.min_area < math.inf:
+            raise ConfigError(f"dynamics.min_area must be finite and >= 0 (a cell area), got {self.min_area}")
+        if self.min_progress is not None and not 0 < self.min_progress < math.inf:
+            raise ConfigError(f"dynamics.min_progress must be positive and finite or None, got {self.min_progress}")
+        for name in ("record_every", "check_every", "max_steps", "progress_window"):
             if getattr(self, name) < 1:
-                raise ConfigError(f"dynamics.{name} must be >= 1")
+                raise ConfigError(f"dynamics.{name} must be >= 1, got {getattr(self, name)}")
 
 
 def resolve_params(source: ParamSource, tissue: Tissue) -> Params:
@@ -296,6 +307,7 @@ def simulate(
     n = 0
     stiffness = None
     stop_step = torch.zeros_like(tissue.status)
+    t_mark = tissue.t
     for n in range(1, cfg.max_steps + 1):
         before = tissue.status == RUNNING
         x_old, v_old = tissue.x, v
@@ -310,6 +322,8 @@ def simulate(
         lam = stiffness_estimate(x_old, v_old, tissue.x, v)
         stiffness = lam if stiffness is None else torch.where(smooth, lam, stiffness)
         tissue = check_status(tissue, e, f, cfg, amin, quiet)
+        if cfg.min_progress is not None and n % cfg.progress_window == 0:
+            tissue, t_mark = _check_progress(tissue, t_mark, cfg)
         stop_step = torch.where(before, n, stop_step)
         if n % cfg.record_every == 0:
             records.append(_record(tissue, e, f, before, stop_step))
@@ -330,6 +344,14 @@ def simulate(
         on_check(tissue, n)
     return SimResult(tissue=tissue, timeseries=_timeseries(records), steps=n,
                      wall_time=time.perf_counter() - t_start)
+
+
+def _check_progress(tissue: Tissue, t_mark: torch.Tensor, cfg: DynamicsConfig) -> tuple[Tissue, torch.Tensor]:
+    """Mark ``STALLED`` the running tissues whose clock advanced less than
+    ``cfg.min_progress * cfg.progress_window`` since ``t_mark`` ``[B]`` (the clocks one window
+    ago); returns the tissue and the new marks (tensor ops only)."""
+    slow = (tissue.status == RUNNING) & (tissue.t - t_mark < cfg.min_progress * cfg.progress_window)
+    return tissue.replace(status=torch.where(slow, STALLED, tissue.status)), tissue.t
 
 
 def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:
@@ -390,13 +412,15 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
     times more steps than the rest); the FIRE state is kept across compactions.
 
     Tissues that are not running on entry are left as they are (reset their ``status``
-    to relax them again); the others end ``EQUILIBRATED`` or, after ``cfg.max_steps``,
+    to relax them again); the others end ``EQUILIBRATED``, ``FAILED`` with reason
+    "non-finite state" (their positions or forces became NaN or infinite, checked every
+    ``cfg.check_every`` steps; the others go on unaffected) or, after ``cfg.max_steps``,
     still ``RUNNING``. Returns the relaxed batch.
     """
     dyn = DynamicsConfig()
     params = resolve_params(source, tissue)
     B = tissue.batch_size
-    x_out, status = tissue.x.clone(), tissue.status.clone()
+    x_out, status, reason = tissue.x.clone(), tissue.status.clone(), tissue.reason.clone()
     idx = torch.nonzero(status == RUNNING).flatten()
     if not idx.numel():
         return tissue
@@ -413,10 +437,13 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
         _, f, _ = velocity(sub.replace(x=x), p, dyn, ext_sub)
         if step_no % cfg.check_every == 0 or step_no == cfg.max_steps:
             fmax = _vmax(f)
-            done = (fmax < cfg.force_tol) | ~torch.isfinite(fmax)
+            finite = torch.isfinite(fmax) & torch.isfinite(x).flatten(1).all(1)
+            done = (fmax < cfg.force_tol) | ~finite
             if bool(done.any()):
                 x_out[idx] = x
-                status[idx[done & torch.isfinite(fmax)]] = EQUILIBRATED
+                status[idx[done & finite]] = EQUILIBRATED
+                status[idx[~finite]] = FAILED
+                reason[idx[~finite]] = REASON_NAN
                 keep = ~done
                 idx = idx[keep]
                 if not idx.numel():
@@ -440,4 +467,4 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
         x = x + scale.view(shape) * dx
     if idx.numel():
         x_out[idx] = x
-    return tissue.replace(x=x_out, status=status)
+    return tissue.replace(x=x_out, status=status, reason=reason)

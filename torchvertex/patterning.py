@@ -211,8 +211,8 @@ class Pattern:
                     f" of type pair ({names[where[1]]!r}, {names[where[2]]!r})" if kind == "pair" else ""
                 rule = "must be finite" + (" and >= 0" if nonnegative else "") + \
                     (" and <= 1 (tensions keep their sign)" if name == "noise" else "")
-                raise ParameterError(f"{name}{element} = {float(table[tuple(where)])} in tissue {where[0]} of "
-                                     f"the pattern; it {rule}")
+                tissue = f" in tissue {where[0]} of the pattern" if self.batch_size > 1 else ""
+                raise ParameterError(f"{name}{element} = {float(table[tuple(where)])}{tissue}; it {rule}")
         return self
 
     @staticmethod
