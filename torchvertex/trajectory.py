@@ -24,6 +24,14 @@ array. Datasets are chunked one frame per chunk and grow along the frame axis; t
 ``n_frames`` attribute is updated after a frame's data and the file is flushed, so a
 job killed mid-run leaves every frame written before the kill readable.
 
+Checksums (format version 2): every dataset carries HDF5's Fletcher-32 checksum filter,
+one checksum per chunk, i.e. per frame and field, and the file's own structures (object
+headers, attributes) are written in the HDF5 1.8 format, which checksums them too. A
+corrupt chunk is a :class:`~torchvertex.errors.FileFormatError` naming the file, the
+dataset and the frame, never different data. Version 1 files (no checksums, written
+before ``Tissue.n_t2`` existed) are still read: their missing ``frames/n_t2`` reads as
+zeros; they cannot be appended to.
+
 Every dataclass field of :class:`~torchvertex.Tissue` is stored, so a frame read back
 with :meth:`Trajectory.tissue` continues exactly as the uninterrupted run would (with
 ``integrator="euler"``; :func:`~torchvertex.simulate` restarts a heun run's step size at
@@ -62,7 +70,14 @@ from .patterning import MidlineProfile, Pattern, Ramp
 from .tissue import RUNNING, Tissue
 
 FORMAT = "torchvertex-trajectory"
-VERSION = 1
+VERSION = 2
+#: Oldest format version the reader understands.
+MIN_VERSION = 1
+#: Tissue fields a file may lack (written before the field existed) and how to fill them,
+#: from the batch size: ``n_t2`` (T2 extrusions, added in version 2) is zero.
+_OPTIONAL_FIELDS = {"n_t2": lambda batch: np.zeros(batch, dtype=np.int64)}
+#: HDF5 structure versions of written files (1.8: checksummed object headers).
+_LIBVER = ("v108", "latest")
 #: Tensor fields of :class:`Tissue`, in declaration order; each is one dataset per frame.
 TISSUE_FIELDS = tuple(f.name for f in dataclasses.fields(Tissue) if f.name != "type_names")
 _SIZE_ATTRS = ("batch_size", "n_vertices", "n_edges", "n_cells", "max_sides")
@@ -81,6 +96,11 @@ def _fail(path: Path | str, what: str) -> FileFormatError:
     return FileFormatError(f"{path}: {what}")
 
 
+#: What h5py raises on corrupt data or structures (a failed checksum is an OSError; a
+#: garbled name or header can surface as any of these).
+_CORRUPT = (OSError, KeyError, RuntimeError, TypeError, UnicodeDecodeError, json.JSONDecodeError)
+
+
 def _open(path: Path | str, mode: str = "r") -> h5py.File:
     """Open an HDF5 file, turning h5py's low-level errors into :class:`FileFormatError`."""
     path = Path(path)
@@ -96,7 +116,7 @@ def _open(path: Path | str, mode: str = "r") -> h5py.File:
             except OSError as exc:
                 if "locking flag" not in str(exc):
                     raise
-        return h5py.File(path, mode)
+        return h5py.File(path, mode, libver=_LIBVER)
     except OSError as exc:
         if mode == "r" or path.exists():
             raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
@@ -122,7 +142,7 @@ def _write_source(group: h5py.Group, source: Any) -> None:
         group.attrs["kind"] = "pattern"
         group.attrs["type_names"] = json.dumps(list(source.type_names))
         for name in _PATTERN_TABLES:
-            group.create_dataset(name, data=_numpy(getattr(source, name)))
+            group.create_dataset(name, data=_numpy(getattr(source, name)), fletcher32=True)
         for kind, objs in (("ramps", source.ramps), ("profiles", source.profiles)):
             sub = group.create_group(kind)
             for i, obj in enumerate(objs):
@@ -130,13 +150,13 @@ def _write_source(group: h5py.Group, source: Any) -> None:
                 g.attrs["pair"] = np.asarray(obj.pair, dtype=np.int64)
                 for f in dataclasses.fields(obj):
                     if f.name != "pair":
-                        g.create_dataset(f.name, data=_numpy(getattr(obj, f.name)))
+                        g.create_dataset(f.name, data=_numpy(getattr(obj, f.name)), fletcher32=True)
     elif isinstance(source, Params):
         group.attrs["kind"] = "params"
         for name in _PARAM_NAMES:
             v = getattr(source, name)
             if isinstance(v, torch.Tensor):
-                group.create_dataset(name, data=_numpy(v))
+                group.create_dataset(name, data=_numpy(v), fletcher32=True)
             else:
                 group.attrs[name] = float(v)
     else:
@@ -280,15 +300,16 @@ class TrajectoryWriter:
         g.attrs["metadata"] = json.dumps(self.metadata, default=str)
         g.attrs["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         frames = g.create_group("frames")
-        frames.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,))
-        frames.create_dataset("wall_time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,))
+        frames.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int64, chunks=(1024,), fletcher32=True)
+        frames.create_dataset("wall_time", shape=(0,), maxshape=(None,), dtype=np.float64, chunks=(1024,),
+                              fletcher32=True)
         fields = {name: getattr(tissue, name) for name in TISSUE_FIELDS}
         if self.source is not None:
             fields["tension"] = edge_tension(tissue, self.source)
         for name, v in fields.items():
             a = _numpy(v)
             frames.create_dataset(name, shape=(0, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype,
-                                  chunks=(1, *a.shape), compression=self.compression)
+                                  chunks=(1, *a.shape), compression=self.compression, fletcher32=True)
         if self.source is not None:
             _write_source(g.create_group("source"), self.source)
         g.attrs["n_frames"] = 0
@@ -296,6 +317,9 @@ class TrajectoryWriter:
 
     def _check_sizes(self, tissue: Tissue) -> None:
         g = self._group
+        if int(g.attrs.get("version", 0)) != VERSION:
+            raise _fail(self.path, f"run {self.run!r} has format version {g.attrs.get('version')}; only version "
+                                   f"{VERSION} runs can be appended to (write to a new run with run=...)")
         have = tuple(int(g.attrs[n]) for n in _SIZE_ATTRS)
         want = tuple(int(getattr(tissue, n)) for n in _SIZE_ATTRS)
         if have != want or json.loads(g.attrs["type_names"]) != list(tissue.type_names):
@@ -368,7 +392,7 @@ class Trajectory:
 
     def __init__(self, path: Path | str, run: str | None = None) -> None:
         self.path = Path(path)
-        with _open(self.path) as f:
+        with _open(self.path) as f, self._guard("the run's structure"):
             runs = [k for k, v in f.items() if isinstance(v, h5py.Group) and v.attrs.get("format") == FORMAT]
             if run is None:
                 if not runs:
@@ -382,12 +406,19 @@ class Trajectory:
             self.run = run
             self._validate(f[run])
 
+    def _guard(self, what: str) -> Any:
+        """A context turning h5py's errors on corrupt data into :class:`FileFormatError`
+        naming the file and ``what`` (a dataset and frame)."""
+        return _CorruptGuard(self.path, what)
+
     def _validate(self, g: h5py.Group) -> None:
-        for name in ("type_names", "dtype", "n_frames", *_SIZE_ATTRS):
+        for name in ("version", "type_names", "dtype", "n_frames", *_SIZE_ATTRS):
             if name not in g.attrs:
                 raise _fail(self.path, f"run {self.run!r} lacks attribute {name!r}")
-        if int(g.attrs["version"]) > VERSION:
-            raise _fail(self.path, f"run {self.run!r} has format version {g.attrs['version']}, newer than {VERSION}")
+        self.version = int(g.attrs["version"])
+        if not MIN_VERSION <= self.version <= VERSION:
+            raise _fail(self.path, f"run {self.run!r} has format version {self.version}; this reader reads "
+                                   f"versions {MIN_VERSION} to {VERSION}")
         if "frames" not in g:
             raise _fail(self.path, f"run {self.run!r} lacks group 'frames'")
         self.type_names = tuple(json.loads(g.attrs["type_names"]))
@@ -399,7 +430,10 @@ class Trajectory:
                       edge_alive=(B, E), edge_noise=(B, E), edge_t1_count=(B, E), edge_t1_time=(B, E))
         frames = g["frames"]
         n = int(g.attrs["n_frames"])
+        self.missing_fields = tuple(n for n in _OPTIONAL_FIELDS if n not in frames)
         for name in ("step", *TISSUE_FIELDS):
+            if name in self.missing_fields:
+                continue
             if name not in frames:
                 raise _fail(self.path, f"run {self.run!r} lacks dataset frames/{name}")
             ds = frames[name]
@@ -423,11 +457,18 @@ class Trajectory:
         return frame % self.n_frames
 
     def _read(self, name: str, frame: int | slice) -> np.ndarray:
+        """``frames/<name>`` at one frame or a slice; a corrupt chunk raises naming its frame."""
         with _open(self.path) as f:
+            with self._guard(f"frames/{name} of run {self.run!r}"):
+                ds = f[self.run]["frames"][name]
             try:
-                return f[self.run]["frames"][name][frame]
-            except (OSError, KeyError) as exc:
-                raise _fail(self.path, f"cannot read frames/{name}[{frame}] of run {self.run!r}: {exc}") from None
+                return ds[frame]
+            except _CORRUPT:
+                pass
+            for i in range(*frame.indices(ds.shape[0])) if isinstance(frame, slice) else (frame,):
+                with self._guard(f"frame {i}, dataset frames/{name} of run {self.run!r}"):
+                    ds[i]
+            raise _fail(self.path, f"cannot read frames/{name}[{frame}] of run {self.run!r} (corrupt data?)")
 
     @property
     def steps(self) -> np.ndarray:
@@ -442,12 +483,17 @@ class Trajectory:
     def tissue(self, frame: int = -1, device: torch.device | str | None = None) -> Tissue:
         """The batch at ``frame`` (negative counts from the end) as a :class:`Tissue`."""
         i = self._frame_index(frame)
+        fields = {}
         with _open(self.path) as f:
-            frames = f[self.run]["frames"]
-            try:
-                fields = {name: torch.as_tensor(frames[name][i], device=device) for name in TISSUE_FIELDS}
-            except OSError as exc:
-                raise _fail(self.path, f"cannot read frame {i} of run {self.run!r} (corrupt data?): {exc}") from None
+            with self._guard(f"frame {i} of run {self.run!r}"):
+                frames = f[self.run]["frames"]
+            for name in TISSUE_FIELDS:
+                if name in self.missing_fields:
+                    value = _OPTIONAL_FIELDS[name](self.batch_size)
+                else:
+                    with self._guard(f"frame {i}, dataset frames/{name} of run {self.run!r}"):
+                        value = frames[name][i]
+                fields[name] = torch.as_tensor(value, device=device)
         return Tissue(**fields, type_names=self.type_names)
 
     def __iter__(self) -> Iterator[Tissue]:
@@ -468,8 +514,23 @@ class Trajectory:
         none was stored or it was a callable (``kind = "opaque"``)."""
         if not self.has_source:
             return None
-        with _open(self.path) as f:
+        with _open(self.path) as f, self._guard(f"the parameter source of run {self.run!r}"):
             return _read_source(self.path, f[self.run]["source"], device)
+
+
+class _CorruptGuard:
+    """Context manager: h5py errors on corrupt data become :class:`FileFormatError`."""
+
+    def __init__(self, path: Path, what: str) -> None:
+        self.path, self.what = path, what
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, kind: type | None, exc: BaseException | None, tb: object) -> bool:
+        if exc is not None and isinstance(exc, _CORRUPT) and not isinstance(exc, FileFormatError):
+            raise _fail(self.path, f"cannot read {self.what}: corrupt data (checksum or structure): {exc}") from None
+        return False
 
 
 def read_tissue(path: Path | str, frame: int = -1, run: str | None = None,
