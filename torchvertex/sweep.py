@@ -29,6 +29,15 @@ It writes ``tcrit.csv`` (one row per outer point), ``phase_diagram.png`` (``T_cr
 ``outcomes.png`` (per ``(c, f)`` the fraction of each outcome against T) and, when 2D twins were run,
 ``energy_3d_vs_2d.csv`` (final energies of each 3D tissue and its confined twin) and
 ``jobs.csv`` (each job's ``job_summary.json``: tissues, steps, wall time, steps/s).
+
+Completeness (:func:`job_status`, ``job_status.csv``): each job is ``complete`` (its
+``job_summary.json`` is written and ``results.parquet`` holds a row for each of its
+``tissues``), ``partial`` (summary written, rows missing), ``unfinished`` (no summary: the
+job failed, was killed or still runs; the rows it wrote count) or ``missing`` (no job
+directory: a gap in Hydra's job numbers, or fewer directories than the jobs the sweep
+overrides in ``multirun.yaml`` describe). The command prints every job that is not
+complete, and ``tcrit.csv`` / ``tcrit_closure.csv`` say per ``(c, f)`` whether all its
+jobs are complete (``complete``) and which are not (``incomplete_jobs``).
 """
 
 from __future__ import annotations
@@ -58,6 +67,10 @@ OUTCOME_COLOURS = {"equilibrated": "#4c72b0", "max_time": "#8fb0d8", "max_steps"
                    "collapsed": "#c44e52", "failed": "#333333"}
 ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
 JOBS = "jobs.csv"
+JOB_STATUS = "job_status.csv"
+SUMMARY = "job_summary.json"
+#: Files whose presence makes a directory below the sweep a job directory.
+_JOB_MARKERS = (".hydra", RESULTS, SUMMARY, "budding_config.json")
 DEFAULT_BY = ("c", "f")
 
 
@@ -98,6 +111,119 @@ def job_summaries(sweep_dir: Path | str) -> pd.DataFrame:
         except (OSError, ValueError) as exc:
             log.warning("skipping unreadable %s: %s", path, exc)
     return pd.DataFrame(rows)
+
+
+def _job_dirs(root: Path) -> list[Path]:
+    """The job directories below ``root`` (outside hidden folders such as ``.submitit``)."""
+    dirs = set()
+    for marker in _JOB_MARKERS:
+        for path in root.rglob(marker):
+            job = path.parent
+            if job != root and not any(part.startswith(".") for part in job.relative_to(root).parts):
+                dirs.add(job)
+    return sorted(dirs, key=lambda d: (len(d.parts), int(d.name) if d.name.isdigit() else math.inf, str(d)))
+
+
+def expected_jobs(sweep_dir: Path | str) -> int | None:
+    """Number of jobs the sweep overrides in ``multirun.yaml`` describe (the product of the
+    sweep lengths), or None without the file or for a sweep that cannot be enumerated."""
+    path = Path(sweep_dir) / "multirun.yaml"
+    if not path.is_file():
+        return None
+    try:
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+        from omegaconf import OmegaConf
+
+        task = OmegaConf.select(OmegaConf.load(path), "hydra.overrides.task") or []
+        n = 1
+        for override in OverridesParser.create().parse_overrides(list(task)):
+            if override.is_sweep_override():
+                n *= len(list(override.sweep_string_iterator()))
+        return n
+    except Exception as exc:  # noqa: BLE001 - an unreadable or non-enumerable sweep: no count
+        log.warning("cannot count the jobs of %s: %s", path, exc)
+        return None
+
+
+def _job_point(job: Path, rows: pd.DataFrame, by: Sequence[str]) -> dict[str, Any]:
+    """The outer point (``by`` values) of a job: from its rows, else its ``budding_config.json``."""
+    if len(rows):
+        return {k: rows[k].iloc[0] for k in by if k in rows}
+    import json
+
+    try:
+        config = json.loads((job / "budding_config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return {k: config[k] for k in by if k in config}
+
+
+def job_status(sweep_dir: Path | str, results: pd.DataFrame | None = None,
+               by: Sequence[str] = DEFAULT_BY) -> pd.DataFrame:
+    """One row per job of the sweep: ``job``, the ``by`` values (when known), ``expected``
+    (``tissues`` of its ``job_summary.json``), ``found`` (its rows in ``results``, default
+    :func:`collect`) and ``status`` (``complete``, ``partial``, ``unfinished``, ``missing``)."""
+    import json
+
+    root = Path(sweep_dir)
+    results = collect(root) if results is None else results
+    counts = results.groupby("job").size() if len(results) else pd.Series(dtype=int)
+    rows = []
+    for job in _job_dirs(root):
+        name = str(job.relative_to(root))
+        mine = results[results["job"] == name] if len(results) else results
+        try:
+            expected = int(json.loads((job / SUMMARY).read_text())["tissues"])
+        except (OSError, ValueError, KeyError, TypeError):
+            expected = None
+        found = int(counts.get(name, 0))
+        status = "unfinished" if expected is None else "complete" if found >= expected else "partial"
+        rows.append({"job": name, **_job_point(job, mine, by), "expected": expected, "found": found,
+                     "status": status})
+    names = {r["job"] for r in rows}
+    numbered = sorted(int(n) for n in names if n.isdigit())
+    total = expected_jobs(root)
+    top = max([*numbered, -1]) + 1
+    gaps = [str(i) for i in range(max(top, total or 0)) if str(i) not in names] if numbered or not names else []
+    n_missing = max(len(gaps), (total or 0) - len(rows))
+    for i in range(n_missing):
+        rows.append({"job": gaps[i] if i < len(gaps) else f"(unnamed {i + 1})", "expected": None, "found": 0,
+                     "status": "missing"})
+    table = pd.DataFrame(rows, columns=["job", *[k for k in by if any(k in r for r in rows)], "expected", "found",
+                                        "status"])
+    return table.astype({"expected": "Int64"})
+
+
+def mark_complete(table: pd.DataFrame, status: pd.DataFrame, by: Sequence[str] = DEFAULT_BY) -> pd.DataFrame:
+    """``table`` (one row per outer point) with ``complete`` (every job of the point is
+    complete) and ``incomplete_jobs`` (``job:status`` of the others, ``;``-separated)."""
+    keys = [k for k in by if k in table and k in status]
+    bad = status[status["status"] != "complete"]
+    flags, names = [], []
+    for _, row in table.iterrows():
+        hit = bad
+        for k in keys:
+            hit = hit[np.isclose(hit[k].astype(float), float(row[k]))] if len(hit) else hit
+        flags.append(hit.empty)
+        names.append(";".join(f"{j}:{s}" for j, s in zip(hit["job"], hit["status"])))
+    return table.assign(complete=flags, incomplete_jobs=names)
+
+
+def completeness_report(status: pd.DataFrame) -> str:
+    """Lines saying how many jobs are complete and which are not (and why)."""
+    counts = status["status"].value_counts()
+    head = (f"jobs: {len(status)}; " + ", ".join(f"{counts.get(s, 0)} {s}" for s in
+                                                ("complete", "partial", "unfinished", "missing")))
+    lines = [head]
+    point_keys = [c for c in status.columns if c not in ("job", "expected", "found", "status")]
+    for _, r in status[status["status"] != "complete"].iterrows():
+        point = ", ".join(f"{k}={r[k]:g}" for k in point_keys if pd.notna(r[k]))
+        where = f"job {r['job']}" + (f" ({point})" if point else "")
+        why = {"partial": f"{r['found']} of {r['expected']} tissues in {RESULTS}",
+               "unfinished": f"no {SUMMARY} (failed, killed or still running); {r['found']} tissues written",
+               "missing": "no job directory (or nothing in it)"}[r["status"]]
+        lines.append(f"  {r['status']}: {where}: {why}")
+    return "\n".join(lines)
 
 
 def logistic_posterior(T: Sequence[float], pinched: Sequence[bool], n_grid: int = 401,
@@ -282,7 +408,7 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
     """Gather a sweep and write its tables and figure into ``sweep_dir``.
 
     Returns ``{"results", "tcrit", "closure"`` (both None without T and outcome columns),
-    ``"energy", "jobs"}`` DataFrames and the ``paths`` written.
+    ``"energy", "jobs", "job_status"}`` DataFrames and the ``paths`` written.
     """
     root = Path(sweep_dir)
     results = collect(root)
@@ -290,11 +416,15 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
     from .results import write_parquet
 
     paths.append(write_parquet(results, root / SWEEP_RESULTS))
+    status = job_status(root, results, by)
+    if len(status):
+        status.to_csv(root / JOB_STATUS, index=False)
+        paths.append(root / JOB_STATUS)
     tcrit = closure = None
     if {"T", "outcome"} <= set(results.columns) and len(results):
-        tcrit = tcrit_table(results, by)
+        tcrit = mark_complete(tcrit_table(results, by), status, by)
         tcrit.to_csv(root / TCRIT, index=False)
-        closure = tcrit_table(results, by, events=CLOSURE)
+        closure = mark_complete(tcrit_table(results, by, events=CLOSURE), status, by)
         closure.to_csv(root / TCLOSE, index=False)
         paths += [root / TCRIT, root / TCLOSE]
         if plot:
@@ -309,7 +439,8 @@ def aggregate(sweep_dir: Path | str, by: Sequence[str] = DEFAULT_BY, plot: bool 
         energy.to_csv(root / ENERGY_COMPARISON, index=False)
         paths.append(root / ENERGY_COMPARISON)
     log.info("aggregated %d rows from %s", len(results), root)
-    return {"results": results, "tcrit": tcrit, "closure": closure, "energy": energy, "jobs": jobs, "paths": paths}
+    return {"results": results, "tcrit": tcrit, "closure": closure, "energy": energy, "jobs": jobs,
+            "job_status": status, "paths": paths}
 
 
 try:
@@ -332,6 +463,8 @@ class AggregateCallback(_Callback):
         """Aggregate ``config.hydra.sweep.dir``."""
         out = aggregate(config.hydra.sweep.dir, self.by)
         print(f"aggregated {len(out['results'])} tissues into {Path(config.hydra.sweep.dir) / SWEEP_RESULTS}")
+        if len(out["job_status"]):
+            print(completeness_report(out["job_status"]))
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -343,6 +476,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     out = aggregate(args.sweep_dir, args.by, plot=not args.no_plot)
     print(f"{len(out['results'])} tissues from {out['results']['job'].nunique() if len(out['results']) else 0} jobs")
+    if len(out["job_status"]):
+        print(completeness_report(out["job_status"]))
     jobs = out["jobs"]
     if len(jobs):
         print(f"wall time per job: mean {jobs['wall_time'].mean():.1f} s, max {jobs['wall_time'].max():.1f} s, "
@@ -357,8 +492,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"wrote {p}")
 
 
-__all__ = ["CLOSURE", "AggregateCallback", "aggregate", "collect", "energy_comparison", "job_summaries",
-           "logistic_posterior", "plot_outcomes", "plot_phase_diagram", "tcrit_table"]
+__all__ = ["CLOSURE", "AggregateCallback", "aggregate", "collect", "completeness_report", "energy_comparison",
+           "expected_jobs", "job_status", "job_summaries", "logistic_posterior", "mark_complete", "plot_outcomes",
+           "plot_phase_diagram", "tcrit_table"]
 
 
 if __name__ == "__main__":
