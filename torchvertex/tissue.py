@@ -399,19 +399,25 @@ def _check_geometry(verts: np.ndarray, polys: list[list[int]]) -> None:
         v = int(first[np.flatnonzero(counts > 1)[0]])
         twin = int(np.flatnonzero((verts == verts[v]).all(1))[1])
         raise MeshError(f"vertices {v} and {twin} coincide at {verts[v].tolist()}")
-    for c, p in enumerate(polys):
-        loop = verts[p]
-        edges = np.roll(loop, -1, axis=0) - loop
-        lengths = np.linalg.norm(edges, axis=1)
-        scale = lengths.sum()
-        k = int(np.argmin(lengths))
-        if lengths[k] <= _DEGENERATE * scale:
-            raise MeshError(f"vertices {p[k]} and {p[(k + 1) % len(p)]} of polygon {c} coincide "
-                            f"(edge length {lengths[k]:.3g})")
-        rel = loop - loop[0]
-        area = 0.5 * np.linalg.norm(np.cross(rel, np.roll(rel, -1, axis=0)).sum(0))
-        if area <= _DEGENERATE * scale**2:
-            raise MeshError(f"polygon {c} has zero area (its vertices {p} are collinear)")
+    sizes = np.array([len(p) for p in polys])
+    index = np.zeros((len(polys), sizes.max()), dtype=np.int64)
+    mask = np.arange(index.shape[1]) < sizes[:, None]
+    index[mask] = np.concatenate(polys)
+    after = np.take_along_axis(index, (np.arange(index.shape[1]) + 1) % sizes[:, None], axis=1)
+    lengths = np.where(mask, np.linalg.norm(verts[after] - verts[index], axis=-1), np.inf)
+    scale = np.where(mask, lengths, 0.0).sum(1)
+    short = lengths.min(1) <= _DEGENERATE * scale
+    if short.any():
+        c = int(np.flatnonzero(short)[0])
+        k = int(np.argmin(lengths[c]))
+        raise MeshError(f"vertices {polys[c][k]} and {polys[c][(k + 1) % sizes[c]]} of polygon {c} coincide "
+                        f"(edge length {lengths[c, k]:.3g})")
+    rel = verts[index] - verts[index[:, :1]]
+    cross = np.cross(rel, verts[after] - verts[index[:, :1]]) * mask[..., None]
+    flat = 0.5 * np.linalg.norm(cross.sum(1), axis=-1) <= _DEGENERATE * scale**2
+    if flat.any():
+        c = int(np.flatnonzero(flat)[0])
+        raise MeshError(f"polygon {c} has zero area (its vertices {polys[c]} are collinear)")
 
 
 def _orient(verts: np.ndarray, polys: list[list[int]], edges: dict[tuple[int, int], list[tuple[int, int]]]
@@ -568,9 +574,13 @@ def hexagon_polygons(nx: int, ny: int, side: float) -> tuple[np.ndarray, list[li
 def patch_cells(nx: int, ny: int, patch_radius: float) -> np.ndarray:
     """``(C,)`` bool, the cells of an ``nx`` x ``ny`` hexagonal sheet whose centres lie within
     ``patch_radius`` cell spacings (√3 ℓ) of the sheet centre (independent of ℓ)."""
-    _, _, centres = hexagon_polygons(nx, ny, 1.0)
+    return _within(hexagon_polygons(nx, ny, 1.0)[2], patch_radius, 1.0)
+
+
+def _within(centres: np.ndarray, patch_radius: float, side: float) -> np.ndarray:
+    """``(C,)`` bool, the cell ``centres`` within ``patch_radius`` spacings of the sheet centre."""
     centres = centres - (centres.max(0) + centres.min(0)) / 2
-    return np.hypot(*centres.T) <= patch_radius * np.sqrt(3.0) + 1e-9
+    return np.hypot(*centres.T) <= patch_radius * np.sqrt(3.0) * side + 1e-9
 
 
 def hex_sheet(
@@ -613,7 +623,7 @@ def hex_sheet(
     verts[:, :2] -= mid
     types = np.zeros(len(polys), dtype=np.int64)
     if patch_radius is not None:
-        types[patch_cells(nx, ny, patch_radius)] = 1
+        types[_within(centres, patch_radius, side)] = 1
     verts[:, :2] *= stretch
     tissue = Tissue.from_polygons(verts, polys, batch_size=batch_size, cell_types=types,
                                   type_names=type_names, max_sides=max_sides, seed=seed,
