@@ -10,9 +10,9 @@ and spokes ``s_k = next[t_k]`` (the third edge at ``v_k``) is extruded when
 * its three vertices are interior, 3-fold (``next[s_k ^ 1] == t_{k−1}``), movable and
   constrained alike (``free`` equal on the three),
 * its three neighbours are distinct cells with at least 4 sides each (a neighbour that is
-  itself a triangle would be left with two sides: that triangle is *blocked* and waits —
-  its neighbour is extruded first if it is crushed too, after which it has a free side
-  again; Chaste throws here),
+  itself a triangle would be left with two sides: the triangle is *blocked*, left as it is
+  and counted; Chaste throws here. If it goes on shrinking, its tissue stops at
+  ``DynamicsConfig.min_area`` with reason "cell area collapsed"),
 * and no other extrusion of the same pass touches ``T`` or a neighbour (smallest first).
 
 Extrusion: ``v_1, v_2`` merge into ``v_0``, placed at the triangle's centroid (on its free
