@@ -62,7 +62,7 @@ def test_ring_closure_counts_collapses_as_events():
     close = tcrit_table(df, events=CLOSURE).iloc[0]
     assert pinch["n_event"] == (df["outcome"] == "pinched").sum() and close["n_event"] == (~df["outcome"].isin(
         ["equilibrated"])).sum()
-    assert close["event"] == "pinched|collapsed" and (close["T_lo"], close["T_hi"]) == (3.0, 4.0)
+    assert close["event"] == "pinched|closed_flat|collapsed" and (close["T_lo"], close["T_hi"]) == (3.0, 4.0)
     assert 3.0 < close["T_crit"] < 4.0
 
 

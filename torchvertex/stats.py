@@ -54,7 +54,8 @@ OUTPUT_COLUMNS = frozenset({
 #: File names of a job's tables (DESIGN.md §7, the Hydra app).
 TABLE_FILES = {"results": "results.parquet", "events": "events.parquet", "timeseries": "timeseries.parquet"}
 #: Outcome names in display order (others are appended alphabetically).
-OUTCOME_ORDER = ("equilibrated", "pinched", "collapsed", "max_time", "failed", "running")
+OUTCOME_ORDER = ("equilibrated", "pinched", "closed_flat", "collapsed", "max_time", "max_steps", "stalled", "failed",
+                 "running")
 
 RNGLike = int | np.random.Generator | None
 Statistic = Callable[..., np.ndarray]

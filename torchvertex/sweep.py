@@ -59,12 +59,12 @@ SWEEP_RESULTS = "sweep_results.parquet"
 TCRIT = "tcrit.csv"
 TCLOSE = "tcrit_closure.csv"
 #: Outcomes that count as "the ring closed" for ``T_close``.
-CLOSURE = ("pinched", "collapsed")
+CLOSURE = ("pinched", "closed_flat", "collapsed")
 PHASE_DIAGRAM = "phase_diagram.png"
 OUTCOMES = "outcomes.png"
 #: Colours of the outcomes in :func:`plot_outcomes`.
 OUTCOME_COLOURS = {"equilibrated": "#4c72b0", "max_time": "#8fb0d8", "max_steps": "#c8d6e8", "pinched": "#55a868",
-                   "collapsed": "#c44e52", "failed": "#333333"}
+                   "closed_flat": "#dd8452", "collapsed": "#c44e52", "stalled": "#937860", "failed": "#333333"}
 ENERGY_COMPARISON = "energy_3d_vs_2d.csv"
 JOBS = "jobs.csv"
 JOB_STATUS = "job_status.csv"
