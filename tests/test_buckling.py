@@ -84,8 +84,18 @@ def test_cable_outputs_written(cable):
     for png in ("cable_height.png", "cable_lambda.png", "cable_render.png"):
         assert (out / png).stat().st_size > 10_000
     assert list(res.critical.columns) == ["case", "stretch", "c", "crit_lambda", "crit_h", "crit_h_lo",
-                                          "crit_h_hi", "spacing", "agree"]
-    assert set(res.timings) == {"flat_relax", "eigensolver", "relax_3d", "bisection", "total"}
+                                          "crit_h_hi", "spacing", "agree", "crit_lambda_bisect", "crit_lambda_lo",
+                                          "crit_lambda_hi"]
+    assert set(res.timings) == {"flat_relax", "eigensolver", "relax_3d", "bisection", "lambda_bisection", "total"}
+
+
+def test_lambda_crossing_is_bisected_to_the_relative_tolerance(cable):
+    _, res, _ = cable
+    crit = res.critical
+    width = crit.crit_lambda_hi - crit.crit_lambda_lo
+    assert (width > 0).all() and (width <= 1e-3 * crit.crit_lambda_bisect).all()
+    # inside the grid interval that the interpolated crossing came from, and close to it
+    assert ((crit.crit_lambda_bisect - crit.crit_lambda).abs() < crit.spacing).all()
 
 
 def test_no_bistability_just_below_the_transition(cable):

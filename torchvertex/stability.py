@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -469,7 +470,45 @@ def crossing(values: torch.Tensor | np.ndarray, lam: torch.Tensor | np.ndarray, 
     return math.nan
 
 
-__all__ = ["HessianOperator", "StabilityConfig", "StabilityResult", "add_z_noise", "crossing",
+def grid_bracket(values: np.ndarray, lam: np.ndarray, unstable_above: bool = True) -> tuple[float, float]:
+    """The grid interval ``(lo, hi)`` where λ_m first turns from ``< 0`` to ``>= 0``, scanning
+    from the stable end (``(nan, nan)`` if it does not change sign)."""
+    v, y = np.asarray(values, dtype=float), np.asarray(lam, dtype=float)
+    order = np.argsort(v) if unstable_above else np.argsort(-v)
+    v, y = v[order], y[order]
+    for i in range(1, len(v)):
+        if y[i - 1] < 0 <= y[i]:
+            return tuple(sorted((float(v[i - 1]), float(v[i]))))
+    return math.nan, math.nan
+
+
+def bisect_crossing(lam_at: Callable[[np.ndarray, np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray,
+                    unstable_above: bool = True, rtol: float = 1e-3, max_iter: int = 40
+                    ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Batched bisection of ``λ_m(v) = 0`` inside brackets ``[lo, hi]`` (``[n]`` each).
+
+    ``lam_at(mid, which)`` returns λ_m at the midpoints ``mid`` of the brackets ``which``
+    (indices into ``lo``), all in one batch. Brackets with a ``nan`` end are left alone.
+    Iterates until every bracket is narrower than ``rtol`` times its midpoint. Returns the
+    final ``lo``, ``hi`` and the number of batched λ_m evaluations.
+    """
+    lo, hi = np.array(lo, dtype=float), np.array(hi, dtype=float)
+    n_eval = 0
+    for _ in range(max_iter):
+        live = np.flatnonzero(np.isfinite(lo) & np.isfinite(hi) & (hi - lo > rtol * np.abs(0.5 * (lo + hi))))
+        if not live.size:
+            break
+        mid = 0.5 * (lo[live] + hi[live])
+        unstable = np.asarray(lam_at(mid, live)) >= 0
+        n_eval += 1
+        upper = unstable if unstable_above else ~unstable
+        hi[live] = np.where(upper, mid, hi[live])
+        lo[live] = np.where(upper, lo[live], mid)
+    return lo, hi, n_eval
+
+
+__all__ = ["HessianOperator", "StabilityConfig", "StabilityResult", "add_z_noise", "bisect_crossing", "crossing",
+           "grid_bracket",
            "distance2_colouring", "flat_equilibrium", "hessian", "is_flat", "lanczos_lowest",
            "leading_eigenvalue", "linear_stability", "relax_batch", "resolve_block",
            "vertex_coupling"]

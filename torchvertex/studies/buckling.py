@@ -56,7 +56,16 @@ import torch
 from ..dynamics import FireConfig
 from ..errors import ConfigError
 from ..patterning import Pattern
-from ..stability import StabilityConfig, add_z_noise, crossing, flat_equilibrium, leading_eigenvalue, relax_batch
+from ..stability import (
+    StabilityConfig,
+    add_z_noise,
+    bisect_crossing,
+    crossing,
+    flat_equilibrium,
+    grid_bracket,
+    leading_eigenvalue,
+    relax_batch,
+)
 from ..tissue import EQUILIBRATED, RUNNING, Tissue, hex_sheet
 
 TYPES = ("outside", "patch")
@@ -79,6 +88,7 @@ class _Common:
     z_noise: float = 1e-2
     h_tol: float = 0.05
     n_bisect: int = 4
+    lambda_rtol: float = 1e-3
     seed: int = 0
     flat_force_tol: float = 1e-6
     force_tol: float = 1e-7
@@ -102,6 +112,8 @@ class _Common:
             raise ConfigError("stretches and bendings must be non-empty")
         if not (self.z_noise > 0 and self.h_tol > self.z_noise):
             raise ConfigError(f"need 0 < z_noise < h_tol, got z_noise={self.z_noise}, h_tol={self.h_tol}")
+        if not 0 <= self.lambda_rtol < 1:
+            raise ConfigError(f"lambda_rtol must lie in [0, 1), got {self.lambda_rtol}")
         if self.n_bisect < 0 or self.max_steps < 1 or self.relax_chunk < 1:
             raise ConfigError("n_bisect must be >= 0, max_steps and relax_chunk >= 1")
 
@@ -117,6 +129,8 @@ class CableConfig(_Common):
         z_noise: amplitude of the uniform z seed of the 3D relaxation.
         h_tol: patch height above which a tissue counts as buckled (must exceed z_noise).
         n_bisect: bisection steps refining the onset of h.
+        lambda_rtol: the λ_m crossing is bisected (all cases in one batch) until its bracket
+            is narrower than this fraction of its value (``crit_lambda_bisect``); 0: no bisection.
         seed: base seed; tissue ``i`` of the batch uses ``seed + i``.
         flat_force_tol, force_tol: FIRE force tolerances of the flat and 3D relaxations.
         max_steps: FIRE step cap per relaxation. relax_chunk: steps between compactions.
@@ -296,6 +310,11 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
             hi[live] = np.where(buckled_mid, hi[live], mid)
         say(f"bisection {step + 1}/{cfg.n_bisect}: brackets {np.round(np.c_[lo[live], hi[live]], 4).tolist()}")
     t_bisect = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lam_lo, lam_hi, n_lam = _bisect_lambda(cfg, cases, vals, lam, make_pattern, unstable_above)
+    if n_lam:
+        say(f"λ_m bisection: {n_lam} batched evaluations, brackets {np.round(np.c_[lam_lo, lam_hi], 5).tolist()}")
+    t_lam = time.perf_counter() - t0
 
     rows = []
     for i, (s, c) in enumerate(cases):
@@ -311,15 +330,36 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
         ch = 0.5 * (lo[i] + hi[i])
         crit_rows.append(dict(case=case_label(s, c), stretch=s, c=c, crit_lambda=cl, crit_h=ch, crit_h_lo=lo[i],
                               crit_h_hi=hi[i], spacing=spacing[i],
-                              agree=bool(np.isfinite(cl) and np.isfinite(ch) and abs(cl - ch) <= spacing[i])))
+                              agree=bool(np.isfinite(cl) and np.isfinite(ch) and abs(cl - ch) <= spacing[i]),
+                              crit_lambda_bisect=0.5 * (lam_lo[i] + lam_hi[i]), crit_lambda_lo=lam_lo[i],
+                              crit_lambda_hi=lam_hi[i]))
     critical = pd.DataFrame(crit_rows)
-    timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect)
+    timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect,
+                   lambda_bisection=t_lam)
     timings["total"] = time.perf_counter() - t_start
     result = BucklingResult(tissues, critical, timings, eq.flat, eq.buckled)
     if out_dir is not None:
         result.files = _write(result, name, column, cfg, Path(out_dir))
     say(f"done in {timings['total']:.1f}s")
     return result
+
+
+def _bisect_lambda(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndarray, lam: np.ndarray, make_pattern,
+                   unstable_above: bool) -> tuple[np.ndarray, np.ndarray, int]:
+    """Brackets ``[n_cases]`` of the λ_m crossing of every case, from the scan's grid bracket
+    bisected to ``cfg.lambda_rtol`` (:func:`~torchvertex.stability.bisect_crossing`)."""
+    brackets = np.array([grid_bracket(vals, lam[i], unstable_above) for i in range(len(cases))])
+    if cfg.lambda_rtol <= 0:
+        return brackets[:, 0], brackets[:, 1], 0
+
+    def lam_at(mid: np.ndarray, which: np.ndarray) -> np.ndarray:
+        t = Tissue.stack([_sheets(cfg, [cases[i]], 1, cfg.seed) for i in which])
+        p = Pattern.stack([make_pattern(float(m), cases[i][1]) for m, i in zip(mid, which)])
+        fire = FireConfig(force_tol=cfg.flat_force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+        flat = flat_equilibrium(t, p, fire, cfg.relax_chunk)
+        return leading_eigenvalue(flat, p, cfg.eig_method, "auto", config=StabilityConfig()).lambda_max.cpu().numpy()
+
+    return bisect_crossing(lam_at, brackets[:, 0], brackets[:, 1], unstable_above, cfg.lambda_rtol)
 
 
 def _sheet_height(tissue: Tissue) -> torch.Tensor:
