@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import torch
 
 import torchvertex as tv
@@ -215,3 +216,23 @@ def test_patch_crushed_in_the_plane_or_extruded_is_collapsed():
     assert classify(t.replace(x=x)) == COLLAPSED
     fs = torch.where(t.cell_type == 1, -1, t.face_start)  # every patch cell extruded
     assert classify(t.replace(face_start=fs)) == COLLAPSED
+
+
+def test_dead_cells_are_left_out_of_exports_and_renders(tmp_path):
+    from matplotlib.figure import Figure
+
+    from torchvertex.export import cell_quantities, tissue_mesh
+    from torchvertex.render import plot_tissue_3d, plot_top_view
+
+    t = triangle_sheet()
+    p = cable_on(t, CENTRE, 1.0)
+    after = topo.T1Pass("intercalate", threshold=0.01, t2_area=0.05)(t, p)
+    mesh = tissue_mesh(after, 0, p)
+    assert sum(len(block.data) for block in mesh.cells) == int(after.cell_alive.sum()) == after.n_cells - 1
+    assert CENTRE not in np.concatenate(mesh.cell_data["cell_id"])
+    q = cell_quantities(after, p)
+    assert float(q["energy"][0].sum()) == pytest.approx(float(tv.energy(after, p)[0]), rel=1e-12)
+    fig = Figure()
+    plot_tissue_3d(after, 0, p, ax=fig.add_subplot(1, 2, 1, projection="3d"), colorbar=False)
+    plot_top_view(after, 0, p, ax=fig.add_subplot(1, 2, 2))
+    fig.savefig(tmp_path / "after.png")

@@ -79,7 +79,7 @@ def cell_quantities(tissue: Tissue, source: Any = None) -> dict[str, torch.Tenso
         out["energy"], out["energy_density"] = nan, nan.clone()
         return out
     e = area_elasticity_energy(g.area, params.a, params.A0) + perimeter_elasticity_energy(g.perimeter, params.b)
-    e = e + (loop_tension(tissue, params.sigma) * g.edge_length).sum(-1)
+    e = e * tissue.cell_alive + (loop_tension(tissue, params.sigma) * g.edge_length).sum(-1)
     bend = bending_energy(g.normal, tissue, params.c)  # [B, E], zero on boundary edges
     faces = tissue.edge_faces.long().clamp_min(0)
     half = (0.5 * bend).unsqueeze(-1).expand_as(faces)
@@ -115,7 +115,7 @@ def tissue_mesh(tissue: Tissue, b: int = 0, source: Any = None) -> meshio.Mesh:
     polys = tissue.polygons(b)
     sides = np.array([len(p) for p in polys])
     blocks, data = [], {k: [] for k in ("cell_id", *q)}
-    for n in np.unique(sides):
+    for n in np.unique(sides[sides >= 3]):  # cells removed by a T2 have no sides and are left out
         ids = np.flatnonzero(sides == n)
         kind = {3: "triangle", 4: "quad"}.get(int(n), "polygon")
         blocks.append(meshio.CellBlock(kind, np.array([polys[i] for i in ids], dtype=np.int64)))

@@ -56,11 +56,17 @@ QUANTITY_CMAP = "viridis"
 
 # --------------------------------------------------------------- preparation
 def _polys(tissue: Tissue, b: int) -> list[np.ndarray]:
-    """Vertex positions of each cell of tissue ``b``: a list of ``(n_c, 3)`` arrays."""
+    """Vertex positions of each live cell of tissue ``b``: a list of ``(n_c, 3)`` arrays
+    (cells removed by a T2 are left out; :func:`_live` selects the matching colours)."""
     x = tissue.x[b].detach().cpu().numpy()
     loops = tissue.loops[b].cpu().numpy()
     sides = tissue.sides[b].cpu().numpy()
-    return [x[loop[:n]] for loop, n in zip(loops, sides, strict=True)]
+    return [x[loop[:n]] for loop, n in zip(loops, sides, strict=True) if n >= 3]
+
+
+def _live(tissue: Tissue, b: int, per_cell: np.ndarray) -> np.ndarray:
+    """The rows of a per-cell array ``(C, ...)`` that belong to live cells."""
+    return per_cell[tissue.cell_alive[b].cpu().numpy()]
 
 
 def _widen(lo: float, hi: float) -> tuple[float, float]:
@@ -199,6 +205,7 @@ def plot_tissue_3d(
         ax = fig.add_subplot(projection="3d")
     polys = _polys(tissue, b)
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
+    faces = _live(tissue, b, faces)
     segs, colours, edge_sm = (None, None, None) if edge_color is None else \
         _edges(tissue, b, source, tension, edge_color, tmin, tmax)
     if edge_sm is None:
@@ -251,6 +258,7 @@ def plot_top_view(
         _, ax = plt.subplots(figsize=(7, 6))
     polys = [p[:, :2] for p in _polys(tissue, b)]
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
+    faces = _live(tissue, b, faces)
     edges_drawn = edge_color is not None
     ax.add_collection(PolyCollection(polys, facecolors=faces, edgecolors="face" if edges_drawn else "k",
                                      linewidths=0.3))
