@@ -9,11 +9,13 @@ Each term is a small pure function returning per-cell (``[B, C]``) or per-edge
 from __future__ import annotations
 
 import math
+import time
 
 import torch
 
 from .geometry import Geometry, geometry
-from .params import Params, Value, loop_tension
+from .kernels import gather_rows, incidence, live_width, loop_slots_active, norm
+from .params import Params, Value, loop_tension, tension_weights
 from .tissue import Tissue
 
 
@@ -77,34 +79,104 @@ def _batched(v: Value, batch: int, n: int) -> Value:
     return v.expand(batch, n) if isinstance(v, torch.Tensor) else v
 
 
+_TOPOLOGY_CACHE: dict[str, tuple] = {}
+
+
+def _fitted_topology(tissue: Tissue) -> tuple[torch.Tensor, ...]:
+    """Loops cut to the live width and their incidence tables, cached per topology.
+
+    Returns loops ``[B, C, K']`` int64 (``K'`` the largest live number of sides), mask
+    ``[B, C, K']``, the vertex → loop-slot incidence ``[B, V, M]``, the cell → half-edge
+    incidence ``[B, C, K']`` (sentinel ``H``), the tension weights ``[B, C, K']`` and the edge
+    of each slot ``[B, C, K']``. The cache holds the last topology seen (a step without a
+    topology change reuses it; on CPU an equal copy is recognised by comparing the tables).
+    Off the CPU the width stays ``max_sides`` and the incidence tables are ``None`` (the
+    gathers keep their native scatter backward): both would need a host sync per change.
+    """
+    key = (tissue.loops, tissue.loop_he, tissue.face)
+    versions = tuple(t._version for t in key)
+    hit = _TOPOLOGY_CACHE.get("last")
+    cpu = tissue.device.type == "cpu"
+    if hit is not None and hit[2][4].dtype == tissue.dtype:
+        if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
+            return hit[2]
+        if cpu and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
+                       for a, b in zip(hit[0], key)):
+            _TOPOLOGY_CACHE["last"] = (key, versions, hit[2])
+            return hit[2]
+    mask = tissue.loop_mask
+    K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides  # host syncs: CPU only
+    B, C = tissue.batch_size, tissue.n_cells
+    mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
+    loops = tissue.loops[..., :K].long().contiguous()
+    vinc = finc = None
+    if cpu:
+        vinc = incidence(loops.view(B, C * K), loop_slots_active(mask).view(B, C * K), tissue.n_vertices)
+        finc = torch.where(mask, he, tissue.face.shape[1])
+    weights = tension_weights(tissue)[..., :K].contiguous()
+    value = (loops, mask, vinc, finc, weights, (he.clamp_min(0) >> 1))
+    _TOPOLOGY_CACHE["last"] = (key, versions, value)
+    return value
+
+
+def _even(n: int) -> int:
+    """``n`` rounded up to even: few distinct widths, so few compiled variants."""
+    return n + n % 2
+
+
 def _kernel_args(tissue: Tissue, params: Params) -> tuple:
     """The tensors the energy kernel needs, every batched one with the batch first."""
     B, C = tissue.batch_size, tissue.n_cells
+    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue)
+    sigma = params.sigma
+    if isinstance(sigma, torch.Tensor):
+        sig = sigma.to(tissue.dtype).expand(B, tissue.n_edges)
+        wsig = weights * sig.gather(1, edge.flatten(1)).view_as(edge)
+    else:
+        wsig = weights * sigma
     c = params.c if _has_bending(params.c) else None
-    faces = interior = None
+    hface = interior = None
     if c is not None:
         faces = tissue.edge_faces.long()
         interior = (faces >= 0).all(-1) & tissue.edge_alive
+        hface = faces.clamp_min(0).view(B, -1)
         c = _batched(c, B, tissue.n_edges)
         if not isinstance(c, torch.Tensor):
             c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
-    return (tissue.loops, tissue.loop_mask, loop_tension(tissue, params.sigma).expand(tissue.loops.shape),
-            _batched(params.a, B, C), _batched(params.b, B, C), _batched(params.A0, B, C), c, faces, interior)
+    return (loops, vinc, mask, wsig, _batched(params.a, B, C), _batched(params.b, B, C),
+            _batched(params.A0, B, C), c, hface, finc, interior)
 
 
-def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value,
-                      b: Value, A0: Value, c: torch.Tensor | None, faces: torch.Tensor | None,
+def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor, mask: torch.Tensor,
+                      wsig: torch.Tensor, a: Value, b: Value, A0: Value, c: torch.Tensor | None,
+                      hface: torch.Tensor | None, finc: torch.Tensor | None,
                       interior: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
-    as a by-product for the failure checks, the smallest cell area ``[B]``."""
-    g = geometry(x, loops, mask)
+    as a by-product for the failure checks, the smallest cell area ``[B]``.
+
+    ``x [B, V, 3]``; ``loops, mask, wsig [B, C, K]``; ``vinc [B, V, M]`` (see
+    :func:`_fitted_topology`); ``c, interior [B, E]``; ``hface [B, H]`` the cell of each
+    half-edge; ``finc [B, C, K]``. The vector area is taken about each loop's first vertex,
+    detached: the sum is origin-independent, so every derivative is unchanged.
+    """
+    B, C, K = loops.shape
+    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3)
+    xr = xl - xl[:, :, :1].detach()
+    xn = xr.roll(-1, 2)
+    (x0, y0, z0), (x1, y1, z1) = xr.unbind(-1), xn.unbind(-1)
+    va = 0.5 * torch.stack(((y0 * z1 - z0 * y1).sum(-1), (z0 * x1 - x0 * z1).sum(-1),
+                            (x0 * y1 - y0 * x1).sum(-1)), -1)
+    area = norm(va)
+    length = norm(xn - xr, mask)
     alive = mask[..., 0]  # a dead (extruded) cell has no real loop slot and no energy
-    cell = (area_elasticity_energy(g.area, a, A0) + perimeter_elasticity_energy(g.perimeter, b)) * alive
-    total = (cell + line_tension_energy(g.edge_length, wsig)).sum(-1)
+    cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(length.sum(-1), b)) * alive
+    total = (cell + line_tension_energy(length, wsig)).sum(-1)
     if c is not None:
-        total = total + _pair_bending(g.normal, faces, interior, c).sum(-1)
-    area = torch.where(alive, g.area.detach(), torch.full_like(g.area.detach(), math.inf))
-    return total, area.amin(-1)
+        normal = va / area.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
+        n = gather_rows(normal, hface, finc).view(B, -1, 2, 3)
+        total = total + (c * (1.0 - (n[:, :, 0] * n[:, :, 1]).sum(-1)) * interior).sum(-1)
+    area = area.detach()
+    return total, torch.where(alive, area, math.inf).amin(-1)
 
 
 def _kernel(x: torch.Tensor, *args: object) -> torch.Tensor:
@@ -112,20 +184,42 @@ def _kernel(x: torch.Tensor, *args: object) -> torch.Tensor:
 
 
 def _kernel_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return _forces_of(_kernel_with_area, x, args)
+
+
+def _forces_of(fn: object, x: torch.Tensor, args: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Energy ``[B]``, forces ``[B, V, 3]`` (one autograd call) and smallest area ``[B]`` of ``fn``."""
     x = x.detach().requires_grad_(True)
     with torch.enable_grad():
-        e, min_area = _kernel_with_area(x, *args)
+        e, min_area = fn(x, *args)
         (grad,) = torch.autograd.grad(e.sum(), x)
     return e.detach(), -grad, min_area
+
+
+def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_kernel_energy_and_forces` by ``torch.func.grad``: one graph holding the energy
+    and its backward, which ``torch.compile`` fuses as a whole."""
+
+    def total(x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        e, min_area = _kernel_with_area(x, *args)
+        return e.sum(), (e, min_area)
+
+    grad, (e, min_area) = torch.func.grad(total, has_aux=True)(x)
+    return e, -grad, min_area
 
 
 _COMPILED: dict[str, object] = {}
 
 
-def _compiled_kernel() -> object:
+def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_energy_grad` ``torch.compile``-d; the batch dimension is dynamic, so chunks of
+    another size and compacted batches reuse the compiled code."""
     if "kernel" not in _COMPILED:
-        _COMPILED["kernel"] = torch.compile(_kernel_energy_and_forces, dynamic=False)
-    return _COMPILED["kernel"]
+        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None)
+    for a in (x, *args):
+        if isinstance(a, torch.Tensor) and a.dim() >= 1:
+            torch._dynamo.maybe_mark_dynamic(a, 0)
+    return _COMPILED["kernel"](x.detach(), *args)
 
 
 def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
@@ -150,14 +244,63 @@ def energy_and_forces(
     Args:
         params: :class:`Params`, or a :class:`~torchvertex.Pattern` (resolved at the tissue's state).
         x: positions ``[B, V, 3]`` to evaluate at (default ``tissue.x``).
-        compile: evaluate with a ``torch.compile``-d kernel (same result to rounding; the
-            first call per shape compiles for tens of seconds).
-        chunk_size: evaluate the batch in chunks of this many tissues, which keeps the
-            intermediates in cache at large batch (one autograd call per chunk).
+        compile: allow a ``torch.compile``-d kernel (same result to rounding). It is used
+            only where a timing on this device, dtype and shape, made once after the first
+            compile (tens of seconds; a few more for each new loop width), found it faster
+            than eager (:func:`compile_decisions`).
+        chunk_size: evaluate the batch in chunks of this many tissues (one autograd call
+            per chunk); ``None`` picks a chunk whose loop arrays fit in cache (CPU) or in a
+            memory budget (GPU), see :func:`auto_chunk_size`.
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
     e, f, _ = energy_forces_min_area(tissue, params, x, compile, chunk_size)
     return e, f
+
+
+#: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk: about the L2 cache of one core
+#: (eager keeps a dozen such arrays alive, the compiled kernel a few), or a GPU memory budget.
+CHUNK_BYTES = {"eager": 1 << 19, "compiled": 3 << 19, "cuda": 1 << 28}
+
+
+def auto_chunk_size(batch: int, n_cells: int, width: int, dtype: torch.dtype, device: torch.device,
+                    compiled: bool = False) -> int:
+    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` fits :data:`CHUNK_BYTES`."""
+    kind = "cuda" if device.type != "cpu" else ("compiled" if compiled else "eager")
+    per_tissue = n_cells * width * 3 * torch.finfo(dtype).bits // 8
+    return max(1, min(batch, CHUNK_BYTES[kind] // max(per_tissue, 1)))
+
+
+_DECISIONS: dict[tuple, bool] = {}
+
+
+def compile_decisions() -> dict[tuple, bool]:
+    """The measured choices so far: ``(device, dtype, chunk, shapes) -> compiled is faster``."""
+    return dict(_DECISIONS)
+
+
+def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float:
+    sync = torch.cuda.synchronize if x.device.type == "cuda" else (lambda: None)
+    best = math.inf
+    for _ in range(reps):
+        sync()
+        t0 = time.perf_counter()
+        fn(x, *args)
+        sync()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> object:
+    """Eager, or the compiled kernel where a one-off timing on these shapes found it faster."""
+    if not compile:
+        return _kernel_energy_and_forces
+    key = (str(x.device), x.dtype, x.shape[0],
+           tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
+    if key not in _DECISIONS:
+        _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
+        compiled = _best_time(_compiled_energy_and_forces, x, args)
+        _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, args)
+    return _compiled_energy_and_forces if _DECISIONS[key] else _kernel_energy_and_forces
 
 
 def energy_forces_min_area(
@@ -168,15 +311,18 @@ def energy_forces_min_area(
     params = params.resolve(tissue)
     x = tissue.x if x is None else x
     args = _kernel_args(tissue, params)
-    fn = _compiled_kernel() if compile else _kernel_energy_and_forces
     B = x.shape[0]
-    if chunk_size is None or chunk_size >= B:
-        return fn(x, *args)
-    parts = []
+    if chunk_size is None:
+        chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2], x.dtype, x.device, compile)
+    if chunk_size >= B:
+        return _pick_kernel(compile, x, args)(x, *args)
+    e, f = x.new_empty(B), torch.empty_like(x)
+    min_area = x.new_empty(B)
     for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
         sl = slice(lo, lo + chunk_size)
-        parts.append(fn(x[sl], *(a[sl] if isinstance(a, torch.Tensor) else a for a in args)))
-    return tuple(torch.cat([p[k] for p in parts]) for k in range(3))
+        xs, a = x[sl], tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+        e[sl], f[sl], min_area[sl] = _pick_kernel(compile, xs, a)(xs, *a)
+    return e, f, min_area
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:

@@ -1,0 +1,125 @@
+"""Cheap primitives of the energy kernel: explicit cross products and norms, a row gather
+whose backward is a gather over an incidence table, and the loop width fitted to the sheet.
+
+The gather ``y[b, n] = x[b, index[b, n]]`` is the one custom autograd primitive: its
+adjoint ``g_x[b, r] = Σ_m g_y[b, inc[b, r, m]]`` sums the rows of ``g_y`` listed in the
+incidence table ``inc`` (``[B, R, M]``, padded with the sentinel ``N`` that points at a
+zero row) instead of scattering with atomics or a serial ``scatter_add``. The pair
+(:class:`IncidenceGather`, :class:`IncidenceSum`) are each other's adjoints, so any order
+of derivative (the Hessian of :mod:`torchvertex.stability`) stays available.
+
+The incidence may leave out rows ``n`` whose gradient is exactly zero by construction (the
+padded loop slots past a cell's closing slot): the sum is then still exact.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``[..., 3]`` cross product ``u × v`` written out (the generic ``linalg.cross`` is slow on CPU)."""
+    u0, u1, u2 = u.unbind(-1)
+    v0, v1, v2 = v.unbind(-1)
+    return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0), -1)
+
+
+def norm(v: torch.Tensor, positive: torch.Tensor | None = None) -> torch.Tensor:
+    """``[...]`` Euclidean norm over the last axis of ``[..., 3]``, with a zero (finite)
+    gradient where ``v == 0`` or where ``positive`` is false."""
+    sq = (v * v).sum(-1)
+    pos = sq > 0 if positive is None else positive
+    return torch.where(pos, sq.where(pos, 1.0).sqrt(), 0.0)
+
+
+def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``[B, N, D]`` rows ``src[b, index[b, n]]`` of ``src [B, R, D]``."""
+    return src.gather(1, index.unsqueeze(-1).expand(*index.shape, src.shape[-1]))
+
+
+def _sum_incident(g: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
+    """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc == N``: zero)."""
+    B, R, M = inc.shape
+    padded = torch.cat([g, g.new_zeros(B, 1, g.shape[-1])], 1)
+    return _gather_rows(padded, inc.reshape(B, R * M)).view(B, R, M, -1).sum(2)
+
+
+class IncidenceGather(torch.autograd.Function):
+    """``y = src[b, index]`` with the backward :class:`IncidenceSum` over ``inc``."""
+
+    @staticmethod
+    def forward(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
+        return _gather_rows(src, index)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        _, index, inc = inputs
+        ctx.save_for_backward(index, inc)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        index, inc = ctx.saved_tensors
+        return IncidenceSum.apply(g, index, inc), None, None
+
+
+class IncidenceSum(torch.autograd.Function):
+    """The adjoint of :class:`IncidenceGather`: ``g_src[b, r] = Σ_m g[b, inc[b, r, m]]``."""
+
+    @staticmethod
+    def forward(g: torch.Tensor, index: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
+        return _sum_incident(g, inc)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        _, index, inc = inputs
+        ctx.save_for_backward(index, inc)
+
+    @staticmethod
+    def backward(ctx, gg: torch.Tensor):
+        index, inc = ctx.saved_tensors
+        return IncidenceGather.apply(gg, index, inc), None, None
+
+
+def gather_rows(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor | None = None) -> torch.Tensor:
+    """``[B, N, D]`` rows of ``src [B, R, D]`` at ``index [B, N]``; with an incidence table
+    ``inc [B, R, M]`` (:func:`incidence`) the backward is a gather instead of a scatter-add."""
+    if inc is None:
+        return _gather_rows(src, index)
+    return IncidenceGather.apply(src, index, inc)
+
+
+def incidence(index: torch.Tensor, active: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """``[B, R, M]`` the positions ``n`` with ``index[b, n] == r`` and ``active[b, n]``, for
+    every row ``r < n_rows``, padded with ``N`` (``M`` the largest count rounded up to even;
+    a host sync).
+
+    Args:
+        index: ``[B, N]`` int64 row of each position.
+        active: ``[B, N]`` bool, positions whose gradient may be non-zero.
+    """
+    B, N = index.shape
+    key = torch.where(active, index, n_rows)
+    counts = torch.zeros(B, n_rows + 1, dtype=torch.long, device=index.device)
+    counts.scatter_add_(1, key, torch.ones_like(key))
+    M = int(counts[:, :n_rows].amax())
+    M = max(M + M % 2, 2)  # even: few distinct shapes for torch.compile
+    order = key.argsort(dim=1, stable=True)
+    skey = key.gather(1, order)
+    start = counts.cumsum(1) - counts
+    rank = torch.arange(N, device=index.device).expand(B, N) - start.gather(1, skey)
+    dest = torch.where(skey < n_rows, skey * M + rank, n_rows * M)
+    inc = torch.full((B, n_rows * M + 1), N, dtype=torch.long, device=index.device)
+    inc.scatter_(1, dest, order)
+    return inc[:, : n_rows * M].view(B, n_rows, M)
+
+
+def loop_slots_active(mask: torch.Tensor) -> torch.Tensor:
+    """``[B, C, K]`` loop slots whose position can carry a gradient: the real slots and the
+    first padded slot (it closes the loop: the last real edge ends there)."""
+    closing = torch.cat([torch.zeros_like(mask[..., :1]), mask[..., :-1]], -1)
+    return mask | closing
+
+
+def live_width(mask: torch.Tensor) -> int:
+    """The largest number of sides of a live cell in ``mask [B, C, K]`` (a host sync)."""
+    return max(int(mask.sum(-1).amax()), 1) if mask.numel() else 1
