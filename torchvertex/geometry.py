@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .kernels import cross, norm
 from .tissue import Tissue
 
 
@@ -54,9 +55,7 @@ def gather_loops(x: torch.Tensor, loops: torch.Tensor) -> torch.Tensor:
 
 def safe_norm(v: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Euclidean norm over the last axis with a finite (zero) gradient where ``v == 0``."""
-    sq = (v * v).sum(-1)
-    pos = sq > 0 if mask is None else mask
-    return torch.where(pos, torch.sqrt(torch.where(pos, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+    return norm(v, mask)
 
 
 def geometry(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor) -> Geometry:
@@ -71,7 +70,7 @@ def geometry(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor) -> Geomet
     first = xl[:, :, 0]
     xr = xl - first.unsqueeze(2)
     xn = torch.roll(xr, -1, dims=2)
-    vec_area = 0.5 * torch.linalg.cross(xr, xn).sum(2)
+    vec_area = 0.5 * cross(xr, xn).sum(2)
     area = safe_norm(vec_area)
     normal = vec_area / area.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
     edge_vec = xn - xr

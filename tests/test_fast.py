@@ -1,0 +1,126 @@
+"""The fast evaluation path (issue 12): primitives, fitted loops, chunks, compile."""
+
+import importlib
+
+import torch
+
+import torchvertex as tv
+from torchvertex.geometry import tissue_geometry
+from torchvertex.kernels import cross, gather_rows, incidence, live_width, loop_slots_active, norm
+from torchvertex.tissue import build_loops
+
+energy_module = importlib.import_module("torchvertex.energy")
+
+
+def _sheet(batch=2, seed=0):
+    t = tv.hex_sheet(4, 5, batch_size=batch)
+    g = torch.Generator().manual_seed(seed)
+    return t.replace(x=t.x + 0.1 * torch.randn(t.x.shape, generator=g, dtype=t.dtype))
+
+
+def test_cross_and_norm_match_torch():
+    g = torch.Generator().manual_seed(0)
+    u = torch.randn(5, 7, 3, generator=g, dtype=torch.float64)
+    v = torch.randn(5, 7, 3, generator=g, dtype=torch.float64)
+    assert torch.allclose(cross(u, v), torch.linalg.cross(u, v), atol=1e-15)
+    assert torch.allclose(norm(u), torch.linalg.vector_norm(u, dim=-1), atol=1e-15)
+    z = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    norm(z).sum().backward()
+    assert torch.equal(z.grad, torch.zeros_like(z))
+
+
+def test_incidence_gather_gradcheck_and_gradgradcheck():
+    g = torch.Generator().manual_seed(1)
+    B, R, N = 2, 5, 9
+    index = torch.randint(0, R, (B, N), generator=g)
+    inc = incidence(index, torch.ones(B, N, dtype=torch.bool), R)
+    src = torch.randn(B, R, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.equal(gather_rows(src, index, inc), gather_rows(src, index))
+
+    def fn(s):
+        return gather_rows(s, index, inc) ** 2
+
+    assert torch.autograd.gradcheck(fn, (src,))
+    assert torch.autograd.gradgradcheck(fn, (src,))
+
+
+def test_incidence_lists_every_active_slot_once():
+    index = torch.tensor([[0, 2, 2, 1, 2, 0]])
+    active = torch.tensor([[True, True, False, True, True, True]])
+    inc = incidence(index, active, 3)
+    rows = [sorted(int(n) for n in inc[0, r] if n < 6) for r in range(3)]
+    assert rows == [[0, 5], [3], [1, 4]]
+
+
+def test_fitted_loops_equal_full_width_energy_and_forces():
+    t = _sheet()
+    p = tv.Params(c=0.05)
+    loops, mask, vinc, *_ = energy_module._fitted_topology(t)
+    assert loops.shape[2] == 6 == live_width(t.loop_mask)
+    assert vinc.shape[2] >= 3
+    e, f = tv.energy_and_forces(t, p)
+    terms = tv.energy_terms(t, p)
+    assert torch.allclose(e, sum(terms.values()), rtol=1e-12)
+    x = t.x.detach().requires_grad_(True)
+    (g,) = torch.autograd.grad(sum(tv.energy_terms(t, p, x).values()).sum(), x)
+    assert torch.allclose(f, -g, atol=1e-12)
+
+
+def test_loop_slots_active_includes_the_closing_slot():
+    mask = torch.tensor([[[True, True, True, False, False]]])
+    assert loop_slots_active(mask).tolist() == [[[True, True, True, True, False]]]
+
+
+def test_chunks_equal_one_batch():
+    t = _sheet(batch=5, seed=3)
+    p = tv.Params(c=0.05)
+    e0, f0 = tv.energy_and_forces(t, p, chunk_size=5)
+    for chunk in (1, 2, None):
+        e1, f1 = tv.energy_and_forces(t, p, chunk_size=chunk)
+        assert torch.allclose(e0, e1, rtol=1e-13) and torch.allclose(f0, f1, atol=1e-13)
+
+
+def test_dead_cell_has_no_energy_and_no_smallest_area():
+    t = _sheet(batch=2)
+    p = tv.Params(c=0.05)
+    c = 7
+    fs = t.face_start.clone()
+    edges = (t.loop_he[0, c][t.loop_mask[0, c]] >> 1).long()
+    fs[0, c] = -1
+    loops, loop_he, _ = build_loops(t.origin, t.next, fs, t.max_sides)
+    alive_e = t.edge_alive.clone()
+    alive_e[0, edges] = False  # a T2 kills the extruded cell's edges
+    dead = t.replace(face_start=fs, loops=loops, loop_he=loop_he, edge_alive=alive_e)
+    assert not dead.loop_mask[0, c].any()
+    e, f, amin = energy_module.energy_forces_min_area(dead, p)
+    terms = tv.energy_terms(dead, p)
+    assert torch.allclose(e, sum(terms.values()), rtol=1e-12)
+    x = dead.x.detach().requires_grad_(True)
+    (g,) = torch.autograd.grad(sum(tv.energy_terms(dead, p, x).values()).sum(), x)
+    assert torch.allclose(f, -g, atol=1e-12)
+    areas = tissue_geometry(t).area
+    alive = torch.ones_like(areas, dtype=torch.bool)
+    alive[0, c] = False
+    assert torch.allclose(amin, torch.where(alive, areas, torch.inf).amin(1))
+
+
+def test_float32_agrees_with_float64_on_the_fast_path():
+    t = _sheet()
+    p = tv.Params(c=0.05)
+    e64, f64 = tv.energy_and_forces(t, p)
+    e32, f32 = tv.energy_and_forces(t.to(dtype=torch.float32), p)
+    assert e32.dtype == torch.float32
+    assert torch.allclose(e32.double(), e64, rtol=1e-5)
+    assert (f32.double() - f64).abs().max() < 1e-4 * max(1.0, float(f64.abs().max()))
+
+
+def test_compiled_kernel_equals_eager():
+    t = _sheet(batch=3, seed=5)
+    p = tv.Params(c=0.05)
+    args = energy_module._kernel_args(t, p)
+    e0, f0, a0 = energy_module._kernel_energy_and_forces(t.x, *args)
+    e1, f1, a1 = energy_module._compiled_energy_and_forces(t.x, *args)
+    assert torch.allclose(e0, e1, rtol=1e-12) and torch.allclose(f0, f1, atol=1e-12)
+    assert torch.allclose(a0, a1, rtol=1e-13)
+    e2, f2 = tv.energy_and_forces(t, p, compile=True)
+    assert torch.allclose(e0, e2, rtol=1e-12) and torch.allclose(f0, f2, atol=1e-12)
