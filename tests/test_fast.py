@@ -55,7 +55,7 @@ def test_incidence_lists_every_active_slot_once():
 def test_fitted_loops_equal_full_width_energy_and_forces():
     t = _sheet()
     p = tv.Params(c=0.05)
-    loops, mask, vinc, *_ = energy_module._fitted_topology(t)
+    loops, mask, vinc, *_ = energy_module._fitted_topology(t, with_incidence=True)
     assert loops.shape[2] == 6 == live_width(t.loop_mask)
     assert vinc.shape[2] >= 3
     e, f = tv.energy_and_forces(t, p)
@@ -117,7 +117,7 @@ def test_float32_agrees_with_float64_on_the_fast_path():
 def test_compiled_kernel_equals_eager():
     t = _sheet(batch=3, seed=5)
     p = tv.Params(c=0.05)
-    args = energy_module._kernel_args(t, p)
+    args = energy_module._kernel_args(t, p, with_incidence=True)
     e0, f0, a0 = energy_module._kernel_energy_and_forces(t.x, *args)
     e1, f1, a1 = energy_module._compiled_energy_and_forces(t.x, *args)
     assert torch.allclose(e0, e1, rtol=1e-12) and torch.allclose(f0, f1, atol=1e-12)

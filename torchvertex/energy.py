@@ -82,41 +82,43 @@ def _batched(v: Value, batch: int, n: int) -> Value:
 _TOPOLOGY_CACHE: dict[str, tuple] = {}
 
 
-def _fitted_topology(tissue: Tissue) -> tuple[torch.Tensor, ...]:
-    """Loops cut to the live width and their incidence tables, cached per topology.
+def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torch.Tensor | None, ...]:
+    """Loops cut to the live width (and, on request, their incidence tables), cached per topology.
 
-    Returns loops ``[B, C, K']`` int64 (``K'`` the largest live number of sides), mask
-    ``[B, C, K']``, the vertex → loop-slot incidence ``[B, V, M]``, the cell → half-edge
-    incidence ``[B, C, K']`` (sentinel ``H``), the tension weights ``[B, C, K']`` and the edge
-    of each slot ``[B, C, K']``. The cache holds the last topology seen (a step without a
-    topology change reuses it; on CPU an equal copy is recognised by comparing the tables).
-    Off the CPU the width stays ``max_sides`` and the incidence tables are ``None`` (the
-    gathers keep their native scatter backward): both would need a host sync per change.
+    Returns loops ``[B, C, K']`` int64 (``K'`` the largest live number of sides, rounded up
+    to even), mask ``[B, C, K']``, the vertex → loop-slot incidence ``[B, V, M]``, the cell →
+    half-edge incidence ``[B, C, K']`` (sentinel ``H``), the tension weights ``[B, C, K']``
+    and the edge of each slot ``[B, C, K']``. The cache holds the last topology seen (a step
+    without a topology change reuses it; on CPU an equal copy is recognised by comparing
+    the tables). The incidence tables are built only ``with_incidence`` and on CPU (``None``
+    otherwise: the gathers keep their native scatter backward); off the CPU the width stays
+    ``max_sides``: the width and ``M`` are host syncs.
     """
     key = (tissue.loops, tissue.loop_he, tissue.face)
     versions = tuple(t._version for t in key)
     hit = _TOPOLOGY_CACHE.get("last")
     cpu = tissue.device.type == "cpu"
-    if hit is not None and hit[2][4].dtype == tissue.dtype:
+    value = None
+    if hit is not None and hit[2]["weights"].dtype == tissue.dtype:
         if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
-            return hit[2]
-        if cpu and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
-                       for a, b in zip(hit[0], key)):
-            _TOPOLOGY_CACHE["last"] = (key, versions, hit[2])
-            return hit[2]
-    mask = tissue.loop_mask
-    K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides  # host syncs: CPU only
-    B, C = tissue.batch_size, tissue.n_cells
-    mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
-    loops = tissue.loops[..., :K].long().contiguous()
-    vinc = finc = None
-    if cpu:
-        vinc = incidence(loops.view(B, C * K), loop_slots_active(mask).view(B, C * K), tissue.n_vertices)
-        finc = torch.where(mask, he, tissue.face.shape[1])
-    weights = tension_weights(tissue)[..., :K].contiguous()
-    value = (loops, mask, vinc, finc, weights, (he.clamp_min(0) >> 1))
+            value = hit[2]
+        elif cpu and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
+                         for a, b in zip(hit[0], key)):
+            value = hit[2]
+    if value is None:
+        mask = tissue.loop_mask
+        K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides
+        mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
+        value = {"loops": tissue.loops[..., :K].long().contiguous(), "mask": mask, "he": he,
+                 "weights": tension_weights(tissue)[..., :K].contiguous(), "edge": he.clamp_min(0) >> 1}
     _TOPOLOGY_CACHE["last"] = (key, versions, value)
-    return value
+    if with_incidence and cpu and "vinc" not in value:
+        B, C, K = value["loops"].shape
+        value["vinc"] = incidence(value["loops"].view(B, C * K), loop_slots_active(value["mask"]).view(B, C * K),
+                                  tissue.n_vertices)
+        value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
+    inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
+    return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
 def _even(n: int) -> int:
@@ -124,10 +126,12 @@ def _even(n: int) -> int:
     return n + n % 2
 
 
-def _kernel_args(tissue: Tissue, params: Params) -> tuple:
-    """The tensors the energy kernel needs, every batched one with the batch first."""
+def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -> tuple:
+    """The tensors the energy kernel needs, every batched one with the batch first; the
+    incidence tables (``None`` without them) are for the compiled kernel, since eager on CPU
+    measured the native scatter backward faster (README, "Speed and memory")."""
     B, C = tissue.batch_size, tissue.n_cells
-    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue)
+    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue, with_incidence)
     sigma = params.sigma
     if isinstance(sigma, torch.Tensor):
         sig = sigma.to(tissue.dtype).expand(B, tissue.n_edges)
@@ -257,9 +261,11 @@ def energy_and_forces(
     return e, f
 
 
-#: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk: about the L2 cache of one core
-#: (eager keeps a dozen such arrays alive, the compiled kernel a few), or a GPU memory budget.
-CHUNK_BYTES = {"eager": 1 << 19, "compiled": 3 << 19, "cuda": 1 << 28}
+#: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk. Compiled: about the L2 cache of
+#: a core (measured best, 32 tissues of 304 cells); eager measured no gain from cache-sized
+#: chunks on this CPU (the op count grows with the number of chunks), so its chunks only
+#: bound the memory; GPU: a memory budget.
+CHUNK_BYTES = {"eager": 1 << 23, "compiled": 3 << 19, "cuda": 1 << 28}
 
 
 def auto_chunk_size(batch: int, n_cells: int, width: int, dtype: torch.dtype, device: torch.device,
@@ -290,17 +296,23 @@ def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float
     return best
 
 
-def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> object:
-    """Eager, or the compiled kernel where a one-off timing on these shapes found it faster."""
+def _without_incidence(args: tuple) -> tuple:
+    return args[:1] + (None,) + args[2:9] + (None,) + args[10:]
+
+
+def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, tuple]:
+    """Eager (native scatter backward), or the compiled kernel (incidence backward) where a
+    one-off timing on these shapes found it faster; returns the function and its arguments."""
+    eager = (_kernel_energy_and_forces, _without_incidence(args))
     if not compile:
-        return _kernel_energy_and_forces
+        return eager
     key = (str(x.device), x.dtype, x.shape[0],
            tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
     if key not in _DECISIONS:
         _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
         compiled = _best_time(_compiled_energy_and_forces, x, args)
-        _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, args)
-    return _compiled_energy_and_forces if _DECISIONS[key] else _kernel_energy_and_forces
+        _DECISIONS[key] = compiled < _best_time(eager[0], x, eager[1])
+    return (_compiled_energy_and_forces, args) if _DECISIONS[key] else eager
 
 
 def energy_forces_min_area(
@@ -310,18 +322,20 @@ def energy_forces_min_area(
     """:func:`energy_and_forces` plus the smallest cell area ``[B]`` of each tissue."""
     params = params.resolve(tissue)
     x = tissue.x if x is None else x
-    args = _kernel_args(tissue, params)
+    args = _kernel_args(tissue, params, with_incidence=compile)
     B = x.shape[0]
     if chunk_size is None:
         chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2], x.dtype, x.device, compile)
     if chunk_size >= B:
-        return _pick_kernel(compile, x, args)(x, *args)
+        fn, a = _pick_kernel(compile, x, args)
+        return fn(x, *a)
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
     for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
         sl = slice(lo, lo + chunk_size)
         xs, a = x[sl], tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
-        e[sl], f[sl], min_area[sl] = _pick_kernel(compile, xs, a)(xs, *a)
+        fn, a = _pick_kernel(compile, xs, a)
+        e[sl], f[sl], min_area[sl] = fn(xs, *a)
     return e, f, min_area
 
 
