@@ -80,7 +80,7 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def interleaved(fns: dict, device: str, blocks: int = 5, block_time: float = 0.3) -> dict[str, float]:
+def interleaved(fns: dict, device: str, blocks: int = 10, block_time: float = 0.15) -> dict[str, float]:
     """Seconds per call of each function: best of ``blocks`` blocks, the functions taking turns
     block by block so that all of them see the same machine load."""
     for fn in fns.values():
@@ -216,7 +216,7 @@ def main() -> None:
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--blocks", type=int, default=5, help="timing blocks per function (best of)")
+    ap.add_argument("--blocks", type=int, default=10, help="timing blocks per function (best of)")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--json", default=None, help="also write the rows to this JSON file")

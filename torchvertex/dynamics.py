@@ -134,8 +134,10 @@ def evaluate(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalF
     """Energy ``[B]``, masked force and velocity ``η (f + f_ext)`` ``[B, V, 3]`` at ``x``,
     and the smallest cell area ``[B]`` (a by-product of the same evaluation)."""
     e, f, min_area = energy_forces_min_area(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size)
-    f = (f + _external(ext, tissue)) * tissue.free
-    return e, f, cfg.mobility * f, min_area
+    if ext is not None:
+        f = f + _external(ext, tissue)
+    f = f.mul_(tissue.free)  # f is this evaluation's own tensor: masked in place
+    return e, f, f if cfg.mobility == 1.0 else cfg.mobility * f, min_area
 
 
 def velocity(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,

@@ -29,7 +29,10 @@ def norm(v: torch.Tensor, positive: torch.Tensor | None = None) -> torch.Tensor:
     gradient where ``v == 0`` or where ``positive`` is false."""
     sq = (v * v).sum(-1)
     pos = sq > 0 if positive is None else positive
-    return torch.where(pos, sq.where(pos, 1.0).sqrt(), 0.0)
+    safe = sq.where(pos, 1.0)
+    # sq · rsqrt(sq), not sqrt: aten's sqrt (like exp, pow) goes through MKL's vector math,
+    # whose own thread team stalls for milliseconds per call on a shared, busy CPU
+    return torch.where(pos, safe * safe.rsqrt(), 0.0)
 
 
 def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
