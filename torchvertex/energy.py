@@ -99,7 +99,7 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
     hit = _TOPOLOGY_CACHE.get("last")
     cpu = tissue.device.type == "cpu"
     value = None
-    if hit is not None and hit[2]["weights"].dtype == tissue.dtype:
+    if hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices:
         if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
             value = hit[2]
         elif cpu and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
@@ -110,7 +110,8 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
         K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides
         mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
         value = {"loops": tissue.loops[..., :K].long().contiguous(), "mask": mask, "he": he,
-                 "weights": tension_weights(tissue)[..., :K].contiguous(), "edge": he.clamp_min(0) >> 1}
+                 "weights": tension_weights(tissue)[..., :K].contiguous(), "edge": he.clamp_min(0) >> 1,
+                 "n_vertices": tissue.n_vertices}
     _TOPOLOGY_CACHE["last"] = (key, versions, value)
     if with_incidence and cpu and "vinc" not in value:
         B, C, K = value["loops"].shape
@@ -151,7 +152,7 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
             _batched(params.A0, B, C), c, hface, finc, interior)
 
 
-def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor, mask: torch.Tensor,
+def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor | None, mask: torch.Tensor,
                       wsig: torch.Tensor, a: Value, b: Value, A0: Value, c: torch.Tensor | None,
                       hface: torch.Tensor | None, finc: torch.Tensor | None,
                       interior: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
