@@ -165,14 +165,14 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     detached: the sum is origin-independent, so every derivative is unchanged.
     """
     B, C, K = loops.shape
-    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3)
-    xr = xl - xl[:, :, :1].detach()
-    xn = xr.roll(-1, 2)
-    (x0, y0, z0), (x1, y1, z1) = xr.unbind(-1), xn.unbind(-1)
+    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3).permute(0, 3, 1, 2).contiguous()
+    xr = xl - xl[..., :1].detach()  # [B, 3, C, K]: each coordinate contiguous for the elementwise ops
+    xn = xr.roll(-1, -1)
+    (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
     va = 0.5 * torch.stack(((y0 * z1 - z0 * y1).sum(-1), (z0 * x1 - x0 * z1).sum(-1),
                             (x0 * y1 - y0 * x1).sum(-1)), -1)
     area = norm(va)
-    length = norm(xn - xr, mask)
+    length = norm(xn - xr, mask, dim=1)
     alive = mask[..., 0]  # a dead (extruded) cell has no real loop slot and no energy
     cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(length.sum(-1), b)) * alive
     total = (cell + line_tension_energy(length, wsig)).sum(-1)

@@ -24,10 +24,10 @@ def cross(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.stack((u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0), -1)
 
 
-def norm(v: torch.Tensor, positive: torch.Tensor | None = None) -> torch.Tensor:
-    """``[...]`` Euclidean norm over the last axis of ``[..., 3]``, with a zero (finite)
-    gradient where ``v == 0`` or where ``positive`` is false."""
-    sq = (v * v).sum(-1)
+def norm(v: torch.Tensor, positive: torch.Tensor | None = None, dim: int = -1) -> torch.Tensor:
+    """Euclidean norm over the axis ``dim`` (of length 3), with a zero (finite) gradient
+    where ``v == 0`` or where ``positive`` is false."""
+    sq = (v * v).sum(dim)
     pos = sq > 0 if positive is None else positive
     safe = sq.where(pos, 1.0)
     # sq · rsqrt(sq), not sqrt: aten's sqrt (like exp, pow) goes through MKL's vector math,
