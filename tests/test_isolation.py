@@ -63,3 +63,16 @@ def test_normal_tissues_never_stall():
     budget = tv.simulate(tissue, pattern, tv.DynamicsConfig(**cfg, min_progress=1e-3, progress_window=50))
     assert budget.outcomes == plain.outcomes and STALLED not in budget.tissue.status.tolist()
     assert torch.equal(budget.tissue.x, plain.tissue.x)
+
+
+def test_a_non_finite_tissue_does_not_stop_the_eigensolver_for_the_others():
+    from torchvertex.stability import leading_eigenvalue
+
+    t = tv.hex_sheet(5, 5, batch_size=3)
+    x = t.x.clone()
+    x[1, 7, 0] = float("nan")
+    res = leading_eigenvalue(t.replace(x=x), tv.Params(), method="dense", block="z")
+    alone = leading_eigenvalue(t.select([0]), tv.Params(), method="dense", block="z")
+    assert torch.isnan(res.lambda_max[1]) and not bool(res.converged[1])
+    assert torch.isfinite(res.lambda_max[[0, 2]]).all() and bool(res.converged[[0, 2]].all())
+    assert float(res.lambda_max[0]) == pytest.approx(float(alone.lambda_max[0]), rel=1e-12)

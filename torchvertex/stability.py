@@ -399,6 +399,10 @@ def leading_eigenvalue(tissue: Tissue, source: ParamSource, method: str = "auto"
     fm = free.to(tissue.dtype)
     if method == "dense":
         H, _, _ = hessian(tissue, params, block, op)
+        # a tissue whose Hessian is not finite (a failed relaxation) gets λ_m = nan and does
+        # not stop the eigensolver for the others: its matrix is replaced by the identity
+        bad = ~torch.isfinite(H).flatten(1).all(1)
+        H = torch.where(bad.view(-1, 1, 1), torch.eye(n, dtype=H.dtype, device=H.device), H)
         # DOFs fixed in this tissue (but free in another) go to the top of the spectrum
         big = 1.0 + 2.0 * H.abs().sum(2).amax(1)
         H = H + torch.diag_embed((1.0 - fm) * big.unsqueeze(1))
@@ -411,9 +415,9 @@ def leading_eigenvalue(tissue: Tissue, source: ParamSource, method: str = "auto"
             else:  # eigenvalues only: several times cheaper than eigh
                 evals = torch.linalg.eigvalsh(H[s:s + chunk])
             mus.append(evals[:, 0])
-        mu = torch.cat(mus)
+        mu = torch.where(bad, torch.nan, torch.cat(mus))
         vec = torch.cat(vecs) if return_mode else None
-        converged = torch.ones(B, dtype=torch.bool, device=tissue.device)
+        converged = ~bad
     else:
         def matvec(v: torch.Tensor) -> torch.Tensor:
             full = torch.zeros(B, V * 3, dtype=v.dtype, device=v.device)
