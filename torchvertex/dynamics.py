@@ -32,9 +32,10 @@ falls below it; heun: a rejected step at ``dt_min``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import pandas as pd
@@ -43,7 +44,7 @@ import torch
 from .energy import energy_forces_min_area
 from .errors import ConfigError
 from .geometry import max_height, tissue_geometry
-from .params import Params
+from .params import Params, resolve_params
 from .tissue import (
     COLLAPSED,
     EQUILIBRATED,
@@ -123,15 +124,6 @@ class DynamicsConfig:
         for name in ("record_every", "check_every", "max_steps", "progress_window"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"dynamics.{name} must be >= 1, got {getattr(self, name)}")
-
-
-def resolve_params(source: ParamSource, tissue: Tissue) -> Params:
-    """Parameters of ``tissue`` now: a :class:`Params`, or anything with ``resolve``."""
-    if isinstance(source, Params):
-        return source
-    if hasattr(source, "resolve"):
-        return source.resolve(tissue)
-    return source(tissue)
 
 
 def _external(ext: ExternalForce, tissue: Tissue) -> torch.Tensor | float:
@@ -267,6 +259,114 @@ class SimResult:
         return [STATUS_NAMES[int(s)] for s in self.tissue.status.cpu()]
 
 
+@dataclass(frozen=True)
+class RunState:
+    """Everything the loop of :func:`integrate` carries from one step to the next.
+
+    The tissue and, beside it, the step controller's state (diffrax's ``controller_state``):
+    a run continued from a ``RunState`` (compacted with :meth:`select`, or read back from a
+    trajectory frame) takes exactly the steps the uninterrupted run takes.
+
+    Attributes:
+        tissue: the batch.
+        stiffness: ``[B]`` secant stiffness of the last smooth step (the euler/heun
+            stability cap, :func:`stiffness_estimate`); NaN before the first step.
+        t_mark: ``[B]`` each tissue's clock at the start of the current progress window.
+        stop_step: ``[B]`` int64 last step each tissue was running at (its stop step).
+        step: steps taken by the batch (a global counter: the record, check and progress
+            windows and the topology pass's call count follow it).
+    """
+
+    tissue: Tissue
+    stiffness: torch.Tensor
+    t_mark: torch.Tensor
+    stop_step: torch.Tensor
+    step: int = 0
+
+    @staticmethod
+    def start(tissue: Tissue, cfg: DynamicsConfig = DynamicsConfig()) -> RunState:
+        """The state before the first step (``cfg.dt0``, when set, replaces running tissues' ``dt``)."""
+        if cfg.dt0 is not None:
+            dt = torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt)
+            tissue = tissue.replace(dt=dt)
+        return RunState(tissue, torch.full_like(tissue.t, math.nan), tissue.t, torch.zeros_like(tissue.status))
+
+    @property
+    def controller(self) -> dict[str, torch.Tensor]:
+        """The controller state as named ``[B]`` tensors (what a trajectory frame stores)."""
+        return {"stiffness": self.stiffness, "t_mark": self.t_mark, "stop_step": self.stop_step}
+
+    @staticmethod
+    def restore(tissue: Tissue, step: int, controller: dict[str, torch.Tensor] | None = None) -> RunState:
+        """The state of a frame: ``tissue`` at ``step`` with the saved ``controller`` tensors
+        (:attr:`controller`; None: unknown, as at the start of a run)."""
+        if controller is None:
+            return dataclasses.replace(RunState.start(tissue), step=int(step))
+        return RunState(tissue, controller["stiffness"], controller["t_mark"], controller["stop_step"], int(step))
+
+    def select(self, index: torch.Tensor | Sequence[int]) -> RunState:
+        """The sub-batch ``index`` (compaction): the controller state goes along."""
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.stiffness.device)
+        return RunState(self.tissue.select(idx), self.stiffness[idx], self.t_mark[idx], self.stop_step[idx], self.step)
+
+    def replace(self, **changes: object) -> RunState:
+        """A copy with some fields replaced (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _sync_pass(topology: TopologyPass | None, step: int) -> None:
+    """Set a topology pass's call counter to the run's step (passes that keep one)."""
+    sync = getattr(topology, "sync", None)
+    if sync is not None:
+        sync(step)
+
+
+def integrate(state: RunState, source: ParamSource, cfg: DynamicsConfig = DynamicsConfig(),
+              ext: ExternalForce = None, topology: TopologyPass | None = None, until: int | None = None,
+              records: list[torch.Tensor] | None = None) -> RunState:
+    """Advance ``state`` step by step up to the global step ``until`` (default ``cfg.max_steps``).
+
+    No host sync: the caller checks, between calls, whether any tissue is still running.
+    Every ``cfg.record_every`` steps a ``[B, 9]`` time-series row per tissue (see
+    :func:`_record`) is appended to ``records`` when given. Returns the new state.
+    """
+    return _advance(state, source, cfg, ext, topology, until, records)[0]
+
+
+def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: ExternalForce,
+             topology: TopologyPass | None, until: int | None, records: list[torch.Tensor] | None
+             ) -> tuple[RunState, torch.Tensor, torch.Tensor]:
+    """:func:`integrate`, also returning the energy ``[B]`` and force ``[B, V, 3]`` at the end."""
+    tissue, stiffness, t_mark, stop_step = state.tissue, state.stiffness, state.t_mark, state.stop_step
+    params = resolve_params(source, tissue)
+    quiet = getattr(source, "quiet_after", None)
+    e, f, v, amin = evaluate(tissue, params, cfg, ext)
+    tissue = check_status(tissue, e, f, cfg, amin, quiet)
+    _sync_pass(topology, state.step)
+    n = state.step
+    for n in range(state.step + 1, min(cfg.max_steps if until is None else until, cfg.max_steps) + 1):
+        before = tissue.status == RUNNING
+        x_old, v_old = tissue.x, v
+        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v),
+                                      stiffness=torch.nan_to_num(stiffness, nan=0.0))
+        smooth = accept
+        if topology is not None:
+            stepped = tissue
+            tissue = topology(tissue, params)
+            smooth = accept & ~_topology_changed(stepped, tissue)
+        params = resolve_params(source, tissue)
+        e, f, v, amin = evaluate(tissue, params, cfg, ext)
+        lam = stiffness_estimate(x_old, v_old, tissue.x, v)
+        stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
+        tissue = check_status(tissue, e, f, cfg, amin, quiet)
+        if cfg.min_progress is not None and n % cfg.progress_window == 0:
+            tissue, t_mark = _check_progress(tissue, t_mark, cfg)
+        stop_step = torch.where(before, n, stop_step)
+        if records is not None and n % cfg.record_every == 0:
+            records.append(_record(tissue, e, f, before, stop_step))
+    return RunState(tissue, stiffness, t_mark, stop_step, n), e, f
+
+
 def simulate(
     tissue: Tissue,
     source: ParamSource,
@@ -275,6 +375,7 @@ def simulate(
     topology: TopologyPass | None = None,
     on_check: Callable[[Tissue, int], None] | None = None,
     progress: bool = False,
+    state: RunState | None = None,
 ) -> SimResult:
     """Run the batch until every tissue stopped (or ``cfg.max_steps``).
 
@@ -285,65 +386,56 @@ def simulate(
         ext: external forces ``[B, V, 3]`` or a callable of the tissue.
         topology: a pass applied after every step (e.g. T1 transitions).
         on_check: called every ``cfg.check_every`` steps (the only host syncs of the loop)
-            with the current tissue and step, e.g. to write finished tissues to disk.
+            with the current tissue and step, e.g. to write finished tissues to disk (hooks
+            with a true ``takes_controller`` attribute also get ``controller=``, see
+            :attr:`RunState.controller`).
         progress: show a tqdm progress bar of finished tissues.
+        state: continue this :class:`RunState` (e.g. read from a trajectory frame) instead
+            of starting ``tissue`` afresh (``tissue`` is then ignored).
     Returns:
         :class:`SimResult`; ``timeseries`` has one row per tissue and record with columns
-        ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2``.
+        ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2``; ``extra["state"]``
+        is the final :class:`RunState`.
     """
     t_start = time.perf_counter()
-    if cfg.dt0 is not None:
-        tissue = tissue.replace(dt=torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt))
+    run = RunState.start(tissue, cfg) if state is None else state
     records: list[torch.Tensor] = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=tissue.batch_size, desc="tissues", unit="tissue", leave=False)
-    params = resolve_params(source, tissue)
-    quiet = getattr(source, "quiet_after", None)
-    e, f, v, amin = evaluate(tissue, params, cfg, ext)
-    tissue = check_status(tissue, e, f, cfg, amin, quiet)
-    n = 0
-    stiffness = None
-    stop_step = torch.zeros_like(tissue.status)
-    t_mark = tissue.t
-    for n in range(1, cfg.max_steps + 1):
-        before = tissue.status == RUNNING
-        x_old, v_old = tissue.x, v
-        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v), stiffness=stiffness)
-        smooth = accept
-        if topology is not None:
-            stepped = tissue
-            tissue = topology(tissue, params)
-            smooth = accept & ~_topology_changed(stepped, tissue)
-        params = resolve_params(source, tissue)
-        e, f, v, amin = evaluate(tissue, params, cfg, ext)
-        lam = stiffness_estimate(x_old, v_old, tissue.x, v)
-        stiffness = lam if stiffness is None else torch.where(smooth, lam, stiffness)
-        tissue = check_status(tissue, e, f, cfg, amin, quiet)
-        if cfg.min_progress is not None and n % cfg.progress_window == 0:
-            tissue, t_mark = _check_progress(tissue, t_mark, cfg)
-        stop_step = torch.where(before, n, stop_step)
-        if n % cfg.record_every == 0:
-            records.append(_record(tissue, e, f, before, stop_step))
-        if n % cfg.check_every == 0:
-            if on_check is not None:
-                on_check(tissue, n)
-            n_done = int((tissue.status != RUNNING).sum())
-            if bar is not None:
-                bar.n = n_done
-                bar.set_postfix(t=f"{float(tissue.t.max()):.3g}", t1=int(tissue.n_t1.sum()))
-                bar.refresh()
-            if n_done == tissue.batch_size:
-                break
-    records.append(_record(tissue, e, f, torch.ones_like(tissue.status, dtype=torch.bool), stop_step))
+        bar = tqdm(total=run.tissue.batch_size, desc="tissues", unit="tissue", leave=False)
+    while True:
+        until = (run.step // cfg.check_every + 1) * cfg.check_every
+        run, e, f = _advance(run, source, cfg, ext, topology, until, records)
+        at_check = run.step % cfg.check_every == 0
+        if at_check and on_check is not None:
+            _call_hook(on_check, run)
+        n_done = int((run.tissue.status != RUNNING).sum())
+        if bar is not None:
+            bar.n = n_done
+            bar.set_postfix(t=f"{float(run.tissue.t.max()):.3g}", t1=int(run.tissue.n_t1.sum()))
+            bar.refresh()
+        if n_done == run.tissue.batch_size or run.step >= cfg.max_steps or not at_check:
+            break
+    done = torch.ones_like(run.tissue.status, dtype=torch.bool)
+    records.append(_record(run.tissue, e, f, done, run.stop_step))
     if bar is not None:
         bar.close()
     if on_check is not None:
-        on_check(tissue, n)
-    return SimResult(tissue=tissue, timeseries=_timeseries(records), steps=n,
-                     wall_time=time.perf_counter() - t_start)
+        _call_hook(on_check, run)
+    return SimResult(tissue=run.tissue, timeseries=_timeseries(records), steps=run.step,
+                     wall_time=time.perf_counter() - t_start, extra={"state": run})
+
+
+def _call_hook(hook: Callable[..., None], run: RunState) -> None:
+    """``hook(tissue, step)``; hooks with a true ``takes_controller`` attribute (a
+    :class:`~torchvertex.trajectory.TrajectoryWriter`) also get ``controller=`` the
+    controller state, so their frames resume exactly."""
+    if getattr(hook, "takes_controller", False):
+        hook(run.tissue, run.step, controller=run.controller)
+    else:
+        hook(run.tissue, run.step)
 
 
 def _check_progress(tissue: Tissue, t_mark: torch.Tensor, cfg: DynamicsConfig) -> tuple[Tissue, torch.Tensor]:

@@ -42,11 +42,10 @@ import meshio
 import numpy as np
 import torch
 
-from .dynamics import resolve_params
 from .energy import area_elasticity_energy, bending_energy, perimeter_elasticity_energy
 from .errors import FileFormatError
 from .geometry import edge_lengths, tissue_geometry
-from .params import Params, loop_tension
+from .params import Params, loop_tension, resolve_params
 from .tissue import STATUS_NAMES, Tissue
 from .trajectory import Trajectory, edge_tension
 

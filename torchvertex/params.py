@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -110,3 +111,13 @@ def loop_tension(tissue: Tissue, sigma: Value) -> torch.Tensor:
     sig = sigma.to(tissue.dtype).expand(tissue.batch_size, tissue.n_edges)
     edge = (tissue.loop_he.clamp_min(0) >> 1).long()
     return w * sig.gather(1, edge.flatten(1)).view_as(edge)
+
+
+def resolve_params(source: Any, tissue: Tissue) -> Params:
+    """Parameters of ``tissue`` now from ``source``: a :class:`Params`, anything with
+    ``resolve`` (a :class:`~torchvertex.Pattern`), or a callable of the tissue."""
+    if isinstance(source, Params):
+        return source
+    if hasattr(source, "resolve"):
+        return source.resolve(tissue)
+    return source(tissue)

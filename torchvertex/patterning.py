@@ -238,6 +238,20 @@ class Pattern:
         profiles = tuple(cat([p.profiles[i] for p in patterns], MidlineProfile) for i in range(len(ref.profiles)))
         return dataclasses.replace(out, ramps=ramps, profiles=profiles).validate()
 
+    def select(self, index: torch.Tensor | Sequence[int]) -> Pattern:
+        """The sub-batch ``index`` of a stacked pattern (tables, ramps and profiles); a
+        batch-1 pattern is shared by every tissue and returned as it is."""
+        if self.batch_size == 1:
+            return self
+        idx = torch.as_tensor(index, dtype=torch.long, device=self.a.device)
+
+        def sub(obj: object) -> object:
+            return dataclasses.replace(obj, **{f.name: getattr(obj, f.name)[idx] for f in dataclasses.fields(obj)
+                                               if isinstance(getattr(obj, f.name), torch.Tensor)})
+
+        return dataclasses.replace(sub(self), ramps=tuple(sub(r) for r in self.ramps),
+                                   profiles=tuple(sub(p) for p in self.profiles))
+
     def expand(self, batch_size: int) -> Pattern:
         """This batch-1 pattern repeated for ``batch_size`` tissues."""
         if self.batch_size == batch_size:

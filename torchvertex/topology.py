@@ -273,6 +273,26 @@ class T1Pass:
         self._codes: torch.Tensor | None = None
         self._refused: dict[str, torch.Tensor] = {}
 
+    # ------------------------------------------------------------ run state
+    def sync(self, step: int) -> None:
+        """Set the call counter to the run's ``step``: the pass runs once per step, so its
+        ``pinch.every`` schedule follows the run's steps, also after a resume or compaction."""
+        self._calls = int(step)
+
+    def take_events(self) -> pd.DataFrame:
+        """The event log so far (:meth:`events`; ``tissue`` is the row in the current batch),
+        which the pass then forgets."""
+        events = self.events()
+        self._chunks = []
+        return events
+
+    def select(self, index: Sequence[int]) -> None:
+        """Follow a compaction of the batch to the rows ``index``: log the pending events
+        first (:meth:`take_events`), keep the per-tissue policies of those rows."""
+        if len(self.policies) > 1:
+            self.policies = tuple(self.policies[int(i)] for i in index)
+        self._codes = None
+
     # ---------------------------------------------------------------- public
     def policy_codes(self, tissue: Tissue) -> torch.Tensor:
         """``[B]`` int64 policy index of each tissue."""

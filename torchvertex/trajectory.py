@@ -15,6 +15,9 @@ File layout (one HDF5 file may hold several runs, one top-level group each)::
                                 t, dt, status, reason), in the tensor's own dtype
     /<run>/frames/tension       [F, B, E] edge tension σ the parameters gave at the frame
                                 (only when the writer knows the parameter source)
+    /<run>/frames/controller_<name>  [F, B] the step controller's state at the frame
+                                (``RunState.controller``: stiffness, t_mark, stop_step;
+                                only when the run's writer was given it)
     /<run>/source               the parameter source: attrs kind = "pattern" | "params"
                                 | "opaque"; a Pattern's tables [B, T] / [B, T, T],
                                 ramps and profiles, or a Params' values
@@ -32,21 +35,19 @@ dataset and the frame, never different data. Version 1 files (no checksums, writ
 before ``Tissue.n_t2`` existed) are still read: their missing ``frames/n_t2`` reads as
 zeros; they cannot be appended to.
 
-Every dataclass field of :class:`~torchvertex.Tissue` is stored, so a frame read back
-with :meth:`Trajectory.tissue` continues exactly as the uninterrupted run would (with
-``integrator="euler"``; :func:`~torchvertex.simulate` restarts a heun run's step size at
-``cfg.dt0``). Recording and resuming::
+Every dataclass field of :class:`~torchvertex.Tissue` is stored, and with it the step
+controller's state (:class:`~torchvertex.dynamics.RunState`), so a frame read back
+continues bit for bit as the uninterrupted run would (:func:`torchvertex.runner.state_at`).
+Recording and resuming::
 
     rec = TrajectoryWriter(run_dir / "trajectory.h5", every=100, source=pattern)
     rec.write(tissue, 0)                                   # the initial state
-    result = simulate(tissue, pattern, cfg, on_check=rec)
+    result = simulate(tissue, pattern, cfg, on_check=rec)  # frames carry the controller
     rec.close()
 
     tr = Trajectory(run_dir / "trajectory.h5")
-    start, step = tr.tissue(3), int(tr.steps[3])           # any recorded frame
-    with TrajectoryWriter(tr.path, every=100, source=tr.source(), run="resumed",
-                          step_offset=step) as rec:
-        rest = simulate(start, tr.source(), cfg, on_check=rec)
+    state = state_at(tr, 3)                                # any recorded frame
+    rest = simulate(state.tissue, tr.source(), cfg, state=state)   # global step numbers
 """
 
 from __future__ import annotations
@@ -63,9 +64,8 @@ import h5py
 import numpy as np
 import torch
 
-from .dynamics import resolve_params
 from .errors import FileFormatError
-from .params import Params
+from .params import Params, resolve_params
 from .patterning import MidlineProfile, Pattern, Ramp
 from .tissue import RUNNING, Tissue
 
@@ -80,6 +80,7 @@ _OPTIONAL_FIELDS = {"n_t2": lambda batch: np.zeros(batch, dtype=np.int64)}
 _LIBVER = ("v108", "latest")
 #: Tensor fields of :class:`Tissue`, in declaration order; each is one dataset per frame.
 TISSUE_FIELDS = tuple(f.name for f in dataclasses.fields(Tissue) if f.name != "type_names")
+_CONTROLLER = "controller_"
 _SIZE_ATTRS = ("batch_size", "n_vertices", "n_edges", "n_cells", "max_sides")
 _PATTERN_TABLES = ("a", "b", "A0", "sigma", "boundary_sigma", "c", "noise")
 _PARAM_NAMES = ("a", "b", "sigma", "A0", "c")
@@ -269,8 +270,11 @@ class TrajectoryWriter:
             self._n_frames = 0 if self._group is None else int(self._group.attrs["n_frames"])
         return self._n_frames
 
+    #: :func:`~torchvertex.simulate` passes the controller state to hooks that say so.
+    takes_controller = True
+
     # --------------------------------------------------------------- schedule
-    def __call__(self, tissue: Tissue, step: int) -> None:
+    def __call__(self, tissue: Tissue, step: int, controller: Mapping[str, torch.Tensor] | None = None) -> None:
         """The ``on_check`` hook: write a frame if the schedule asks for one at ``step``."""
         step = self.step_offset + int(step)
         due = step >= self._next_step
@@ -286,10 +290,10 @@ class TrajectoryWriter:
             self._final_written = True
             due = True
         if due:
-            self.write(tissue, step - self.step_offset)
+            self.write(tissue, step - self.step_offset, controller)
 
     # ------------------------------------------------------------------ write
-    def _create(self, tissue: Tissue) -> h5py.Group:
+    def _create(self, tissue: Tissue, controller: Mapping[str, torch.Tensor] | None) -> h5py.Group:
         g = self._file.create_group(self.run)
         g.attrs["format"] = FORMAT
         g.attrs["version"] = VERSION
@@ -306,6 +310,7 @@ class TrajectoryWriter:
         fields = {name: getattr(tissue, name) for name in TISSUE_FIELDS}
         if self.source is not None:
             fields["tension"] = edge_tension(tissue, self.source)
+        fields.update({f"{_CONTROLLER}{k}": v for k, v in (controller or {}).items()})
         for name, v in fields.items():
             a = _numpy(v)
             frames.create_dataset(name, shape=(0, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype,
@@ -327,10 +332,13 @@ class TrajectoryWriter:
                              f"and types {json.loads(g.attrs['type_names'])}; this tissue has {want} and "
                              f"{list(tissue.type_names)}")
 
-    def write(self, tissue: Tissue, step: int) -> None:
+    def write(self, tissue: Tissue, step: int, controller: Mapping[str, torch.Tensor] | None = None) -> None:
         """Append the batch as a frame (``step`` before ``step_offset``) and flush.
 
-        A second frame at the same global step as the previous one is skipped.
+        ``controller``: the step controller's ``[B]`` tensors by name
+        (``RunState.controller``), stored with the frame; a run written with them once
+        needs them at every frame. A second frame at the same global step as the previous
+        one is skipped.
         """
         if self._file is None:
             raise ValueError(f"{self.path}: the trajectory writer is closed")
@@ -338,7 +346,7 @@ class TrajectoryWriter:
         if self._last_step == step:
             return
         if self._group is None:
-            self._group = self._create(tissue)
+            self._group = self._create(tissue, controller)
         else:
             self._check_sizes(tissue)
         if self._datasets is None:
@@ -348,6 +356,11 @@ class TrajectoryWriter:
         if "tension" in self._datasets:
             data["tension"] = _numpy(edge_tension(tissue, self.source)) if self.source is not None else \
                 np.full((tissue.batch_size, tissue.n_edges), np.nan)
+        data.update({f"{_CONTROLLER}{k}": _numpy(v) for k, v in (controller or {}).items()})
+        wanted = {k for k in self._datasets if k.startswith(_CONTROLLER)}
+        if wanted != {k for k in data if k.startswith(_CONTROLLER)}:
+            raise ValueError(f"{self.path}: run {self.run!r} stores the controller state "
+                             f"{sorted(k.removeprefix(_CONTROLLER) for k in wanted)}; give the same at every frame")
         data["step"] = np.int64(step)
         data["wall_time"] = np.float64(time.perf_counter() - self._t0)
         for name, v in data.items():
@@ -508,6 +521,17 @@ class Trajectory:
         if not self.has_tension:
             return None
         return torch.as_tensor(self._read("tension", self._frame_index(frame)))
+
+    def controller(self, frame: int = -1, device: torch.device | str | None = None
+                   ) -> dict[str, torch.Tensor] | None:
+        """The step controller's state ``{name: [B]}`` at ``frame``, or None when the run
+        stored none (the frame then resumes with the controller restarted)."""
+        i = self._frame_index(frame)
+        with _open(self.path) as f, self._guard(f"frame {i} of run {self.run!r}"):
+            names = [k for k in f[self.run]["frames"] if k.startswith(_CONTROLLER)]
+        if not names:
+            return None
+        return {k.removeprefix(_CONTROLLER): torch.as_tensor(self._read(k, i), device=device) for k in names}
 
     def source(self, device: torch.device | str | None = None) -> Pattern | Params | None:
         """The run's parameter source (:class:`Pattern` or :class:`Params`), or None if

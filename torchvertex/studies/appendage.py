@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -260,6 +261,19 @@ class CrushedCellStop:
     def events(self) -> pd.DataFrame:
         """The T1 event log (:meth:`~torchvertex.topology.T1Pass.events`)."""
         return self.t1.events()
+
+    def sync(self, step: int) -> None:
+        """Set the call counters (this hook's and the T1 pass's) to the run's ``step``."""
+        self._calls = int(step)
+        self.t1.sync(step)
+
+    def take_events(self) -> pd.DataFrame:
+        """The event log so far, then forgotten (:meth:`~torchvertex.topology.T1Pass.take_events`)."""
+        return self.t1.take_events()
+
+    def select(self, index: Sequence[int]) -> None:
+        """Follow a compaction of the batch (:meth:`~torchvertex.topology.T1Pass.select`)."""
+        self.t1.select(index)
 
 
 def topology_pass(config: Config) -> CrushedCellStop:

@@ -1,0 +1,162 @@
+"""Domain settings the studies share: the sheet, the topology pass and the float dtype.
+
+They configure the core (:func:`torchvertex.hex_sheet`, :class:`torchvertex.topology.T1Pass`)
+and live here, beside it, not in the app's :mod:`torchvertex.config`, which only registers
+them with Hydra as the ``tissue`` and ``topology`` config groups.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SheetConfig:
+    """A hexagonal sheet with a central patch (the ``tissue`` config group; DESIGN.md §4).
+
+    Attributes:
+        nx, ny: columns and rows of hexagons.
+        patch_radius: cells whose centres lie within this many cell spacings of the centre
+            form the patch (3.1 gives 34 cells, 2.1 gives 14).
+        z_noise: amplitude of the uniform initial z-perturbation of the free vertices.
+        stretch: scale of the fixed boundary relative to the equilibrium size.
+        max_sides: loop capacity per cell (T1s make cells with more sides).
+    """
+
+    nx: int = 20
+    ny: int = 23
+    patch_radius: float = 3.1
+    z_noise: float = 0.1
+    stretch: float = 1.0
+    max_sides: int = 10
+
+    def __post_init__(self) -> None:
+        import math
+
+        from .tissue import patch_cells
+
+        if self.nx < 2 or self.ny < 2:
+            raise ConfigError(f"tissue.nx and tissue.ny must be >= 2, got {self.nx} x {self.ny}")
+        for name in ("patch_radius", "z_noise"):
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ConfigError(f"tissue.{name} must be finite and >= 0, got {getattr(self, name)}")
+        if not 0 < self.stretch < math.inf:
+            raise ConfigError(f"tissue.stretch must be finite and > 0, got {self.stretch}")
+        if self.max_sides < 6:
+            raise ConfigError(f"tissue.max_sides must be >= 6 (the hexagons), got {self.max_sides}")
+        if patch_cells(self.nx, self.ny, self.patch_radius).all():
+            raise ConfigError(f"tissue.patch_radius = {self.patch_radius} makes every cell of the {self.nx} x "
+                              f"{self.ny} sheet patch; the cable needs outside cells around it")
+
+    def build(self, seeds: Sequence[int], side: float | None = None, dtype: Any = None, device: Any = None) -> Any:
+        """A batch of ``len(seeds)`` such sheets (:func:`torchvertex.hex_sheet`), one seed each."""
+        import torch
+
+        from .tissue import hex_sheet
+
+        return hex_sheet(self.nx, self.ny, side=side, patch_radius=self.patch_radius, stretch=self.stretch,
+                         z_noise=self.z_noise, batch_size=len(seeds), seed=list(seeds),
+                         max_sides=self.max_sides, dtype=dtype or torch.float64, device=device)
+
+
+@dataclass(frozen=True)
+class PinchConfig:
+    """Pinch-off and in-plane collapse detection (:class:`torchvertex.topology.PinchCriterion`).
+
+    Attributes:
+        enabled: detect them at all.
+        neck_fraction: pinched when the ring is shorter than this fraction of the perimeter
+            of a flat disc of the patch's area.
+        min_ring_edges: ... or when at most this many ring edges are left.
+        bud_aspect, one_side: a closed ring is a pinch-off only around a bud at least
+            ``bud_aspect`` neck radii tall with an overhang across the neck plane of at most
+            ``one_side`` of its height; otherwise it is ``closed_flat``.
+        collapse_fraction: collapsed when the mean patch area falls below this fraction of
+            A0 while the patch is flat (within ``flat_height``); 0 disables it.
+        every: test every this many steps.
+    The rules: :mod:`torchvertex.outcomes`.
+    """
+
+    enabled: bool = True
+    neck_fraction: float = 0.1
+    min_ring_edges: int = 2
+    bud_aspect: float = 2.0
+    one_side: float = 0.25
+    collapse_fraction: float = 0.1
+    flat_height: float = 0.05
+    every: int = 10
+
+
+@dataclass(frozen=True)
+class TopologyConfig:
+    """T1 policy and threshold (the ``topology`` config group; :class:`torchvertex.topology.T1Pass`).
+
+    Attributes:
+        policy: ``intercalate``, ``merge`` or ``stochastic`` (noisy resolution of stubborn
+            junctions, which breaks T1 storms on the cable).
+        threshold: a fixed T1 length, or ``None`` for ``threshold_factor · |σ| · η · Δt``.
+        threshold_factor: the 2 of ``2 σ η Δt``.
+        min_threshold: a floor under ``2 σ η Δt`` (0: none); it stops T1 storms from
+            driving the step and the edge lengths down together.
+        new_length_factor: new edge length over the old one.
+        window_steps, flip_probability, max_angle, length_spread: the stochastic
+            resolution (:class:`torchvertex.topology.StochasticResolution`).
+        max_events: T1 candidate slots per tissue and step (events that share a cell wait
+            a step).
+        t2_area: extrude a three-sided cell below this fraction of its A0 (or with all
+            three edges below the T1 threshold); ``null``: no T2 (:mod:`torchvertex.extrusion`).
+        pinch: pinch-off / collapse detection.
+    """
+
+    policy: str = "stochastic"
+    threshold: float | None = None
+    threshold_factor: float = 2.0
+    min_threshold: float = 0.0
+    new_length_factor: float = 2.2
+    window_steps: float = 20.0
+    flip_probability: float = 0.5
+    max_angle: float = 30.0
+    length_spread: float = 1.0
+    max_events: int = 8
+    t2_area: float | None = None
+    pinch: PinchConfig = field(default_factory=PinchConfig)
+
+    def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
+        """The :class:`torchvertex.topology.T1Pass` these settings describe."""
+        from .topology import PinchCriterion, StochasticResolution, T1Pass
+
+        p = self.pinch
+        pinch = PinchCriterion(patch=patch, neck_fraction=p.neck_fraction, min_ring_edges=p.min_ring_edges,
+                               bud_aspect=p.bud_aspect, one_side=p.one_side, collapse_fraction=p.collapse_fraction,
+                               flat_height=p.flat_height, every=p.every) if p.enabled else None
+        stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
+                                          max_angle=self.max_angle, length_spread=self.length_spread)
+        return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
+                      threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
+                      new_length_factor=self.new_length_factor,
+                      stochastic=stochastic, pattern=pattern, pinch=pinch, t2_area=self.t2_area,
+                      max_events=self.max_events)
+
+
+def torch_dtype(name: str, key: str = "experiment.dtype") -> Any:
+    """The torch floating dtype called ``name``: ``float64`` or ``float32`` only.
+
+    Raises:
+        ConfigError: any other name (``float16``, ``bfloat16``, ``int32``, a typo), naming ``key``.
+    """
+    import torch
+
+    from .tissue import SUPPORTED_DTYPES
+
+    dtype = getattr(torch, str(name), None)
+    if dtype not in SUPPORTED_DTYPES:
+        raise ConfigError(f"{key} = {name!r} is not supported; use float64 or float32 "
+                          "(float16 and bfloat16 are too coarse for the vertex model)")
+    return dtype
+
+
+__all__ = ["PinchConfig", "SheetConfig", "TopologyConfig", "torch_dtype"]
