@@ -146,10 +146,10 @@ def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
     assert {"tissue", "t", "energy", "force_norm", "height", "n_t1"} <= set(ts.columns) and len(ts) > 1
 
 
-def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
-    # tissue 0 (T = 0.5) relaxes to the flat state within a few hundred steps; tissue 1 (T = 2)
-    # buckles slowly and runs on until killed
-    args = ["tissue=tiny", "experiment.T=[0.5,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
+def test_killed_job_keeps_the_rows_and_events_of_finished_tissues(tmp_path):
+    # tissue 0 (T = 7) makes hundreds of T1s and closes its ring within ~1000 steps;
+    # tissue 1 (T = 2) buckles slowly and runs on until killed
+    args = ["tissue=tiny", "experiment.T=[7.0,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
             "experiment.dynamics.t_max=1e6",
             "experiment.dynamics.check_every=20", "threads=1", "progress=false", f"hydra.run.dir={tmp_path}"]
     env = {**os.environ, "CI": "true"}
@@ -157,7 +157,7 @@ def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     results = tmp_path / "results.parquet"
     try:
-        deadline = time.time() + 90
+        deadline = time.time() + 120
         rows = pd.DataFrame()
         while time.time() < deadline and proc.poll() is None:
             time.sleep(0.5)
@@ -171,9 +171,16 @@ def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
         proc.wait()
     rows = pd.read_parquet(results)
     assert list(rows["tissue"]) == [0]
-    assert rows["outcome"].iloc[0] == "equilibrated"
-    assert (tmp_path / "timeseries.parquet").is_file() and (tmp_path / "final_geometry.npz").is_file()
-    assert not (tmp_path / "final.h5").exists()
+    assert rows["outcome"].iloc[0] in ("pinched", "closed_flat", "collapsed")
+    events = pd.read_parquet(tmp_path / "events.parquet")
+    n_t1 = int(rows["n_t1"].iloc[0])
+    assert n_t1 > 50 and set(events["tissue"]) == {0}
+    assert (events["kind"] == "t1").sum() == n_t1 and (events["kind"] == "t2").sum() == rows["n_t2"].iloc[0]
+    ts = pd.read_parquet(tmp_path / "timeseries.parquet")
+    assert set(ts["tissue"]) == {0} and ts["step"].max() == rows["step_end"].iloc[0]
+    assert ts["n_t1"].iloc[-1] == n_t1
+    assert (tmp_path / "final_geometry.npz").is_file() and (tmp_path / "config.json").is_file()
+    assert not (tmp_path / "final.h5").exists() and not (tmp_path / "job_summary.json").exists()
 
 
 @pytest.mark.parametrize("launcher, threads", [("slurm", 4), ("local", 1), ("joblib", 1), ("basic", 16)])

@@ -299,10 +299,13 @@ class RunState:
     @staticmethod
     def restore(tissue: Tissue, step: int, controller: dict[str, torch.Tensor] | None = None) -> RunState:
         """The state of a frame: ``tissue`` at ``step`` with the saved ``controller`` tensors
-        (:attr:`controller`; None: unknown, as at the start of a run)."""
+        (:attr:`controller`; None or NaN entries: unknown, as at the start of a run)."""
         if controller is None:
             return dataclasses.replace(RunState.start(tissue), step=int(step))
-        return RunState(tissue, controller["stiffness"], controller["t_mark"], controller["stop_step"], int(step))
+        t_mark = controller["t_mark"].to(tissue.t)
+        t_mark = torch.where(torch.isnan(t_mark), tissue.t, t_mark)
+        stiffness = controller["stiffness"].to(tissue.t)
+        return RunState(tissue, stiffness, t_mark, controller["stop_step"].to(tissue.status).clamp_min(0), int(step))
 
     def select(self, index: torch.Tensor | Sequence[int]) -> RunState:
         """The sub-batch ``index`` (compaction): the controller state goes along."""

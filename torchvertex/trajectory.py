@@ -336,8 +336,8 @@ class TrajectoryWriter:
         """Append the batch as a frame (``step`` before ``step_offset``) and flush.
 
         ``controller``: the step controller's ``[B]`` tensors by name
-        (``RunState.controller``), stored with the frame; a run written with them once
-        needs them at every frame. A second frame at the same global step as the previous
+        (``RunState.controller``), stored with the frame (a frame written without them
+        stores "unknown": NaN, or -1 for integers). A second frame at the same global step as the previous
         one is skipped.
         """
         if self._file is None:
@@ -357,10 +357,7 @@ class TrajectoryWriter:
             data["tension"] = _numpy(edge_tension(tissue, self.source)) if self.source is not None else \
                 np.full((tissue.batch_size, tissue.n_edges), np.nan)
         data.update({f"{_CONTROLLER}{k}": _numpy(v) for k, v in (controller or {}).items()})
-        wanted = {k for k in self._datasets if k.startswith(_CONTROLLER)}
-        if wanted != {k for k in data if k.startswith(_CONTROLLER)}:
-            raise ValueError(f"{self.path}: run {self.run!r} stores the controller state "
-                             f"{sorted(k.removeprefix(_CONTROLLER) for k in wanted)}; give the same at every frame")
+        self._match_controller(data, n)
         data["step"] = np.int64(step)
         data["wall_time"] = np.float64(time.perf_counter() - self._t0)
         for name, v in data.items():
@@ -371,6 +368,20 @@ class TrajectoryWriter:
         self._n_frames = n + 1
         self._file.flush()
         self._last_step = step
+
+    def _match_controller(self, data: dict[str, np.ndarray], n: int) -> None:
+        """Controller datasets this frame brings are created (earlier frames: unknown), those
+        it lacks are filled with "unknown" (NaN; -1 for integers)."""
+        frames = self._group["frames"]
+        for name, a in data.items():
+            if name.startswith(_CONTROLLER) and name not in self._datasets:
+                fill = -1 if np.issubdtype(a.dtype, np.integer) else np.nan
+                self._datasets[name] = frames.create_dataset(
+                    name, shape=(n, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype, chunks=(1, *a.shape),
+                    compression=self.compression, fletcher32=True, fillvalue=fill)
+        for name, ds in self._datasets.items():
+            if name.startswith(_CONTROLLER) and name not in data:
+                data[name] = np.full(ds.shape[1:], -1 if np.issubdtype(ds.dtype, np.integer) else np.nan, ds.dtype)
 
     def close(self) -> None:
         """Flush and close the file (idempotent)."""
