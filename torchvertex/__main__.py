@@ -13,8 +13,11 @@ from omegaconf import DictConfig
 from .app import run_job
 from .config import register_configs
 
-#: The app's configs: ``conf/`` next to the package (an editable install keeps it there).
-CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+#: The app's configs: ``conf/`` at the top of a source checkout (editable install), else the
+#: copy a wheel or non-editable install carries inside the package (``torchvertex/conf``).
+_CHECKOUT_CONF = Path(__file__).resolve().parent.parent / "conf"
+CONFIG_DIR = str(_CHECKOUT_CONF if (_CHECKOUT_CONF / "config.yaml").is_file()
+                 else Path(__file__).resolve().parent / "conf")
 
 register_configs()
 
