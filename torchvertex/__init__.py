@@ -9,24 +9,30 @@ from .boundary import confine_to_plane, constrain, equilibrium_side, hexagon_cel
 from .dynamics import DynamicsConfig, FireConfig, SimResult, relax, simulate, step
 from .energy import energy, energy_and_forces, energy_terms, forces
 from .errors import ConfigError, FileFormatError, MeshError, ParameterError, TorchvertexError
-from .export import export_trajectory, read_mesh, write_vtu
 from .geometry import Geometry, cell_centroids, edge_lengths, edge_midpoints, geometry, max_height, tissue_geometry
 from .params import Params
 from .patterning import MidlineProfile, Pattern, Ramp, uniform_pattern
-from .stability import hessian, leading_eigenvalue, linear_stability
 from .tissue import STATUS_NAMES, Tissue, hex_sheet
 from .topology import PinchCriterion, StochasticResolution, T1Pass, check_topology, transition
-from .trajectory import Trajectory, TrajectoryWriter, read_tissue, write_tissue
 
 _RENDER = ("plot_tissue_3d", "plot_top_view", "plot_side_section", "plot_batch", "render_movie", "write_run_figures")
+#: Names loaded on first use, by module: ``import torchvertex`` loads neither matplotlib,
+#: h5py, meshio nor scipy.
+_LAZY = {
+    "render": _RENDER,
+    "trajectory": ("Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue"),
+    "export": ("export_trajectory", "read_mesh", "write_vtu"),
+    "stability": ("hessian", "leading_eigenvalue", "linear_stability"),
+}
 
 
 def __getattr__(name: str) -> object:
-    """Rendering functions load matplotlib only when first used."""
-    if name in _RENDER:
-        from . import render
+    """Rendering, trajectory, export and stability functions load their libraries on first use."""
+    import importlib
 
-        return getattr(render, name)
+    for module, names in _LAZY.items():
+        if name in names:
+            return getattr(importlib.import_module(f"{__name__}.{module}"), name)
     raise AttributeError(f"module 'torchvertex' has no attribute {name!r}")
 
 

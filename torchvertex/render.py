@@ -29,20 +29,17 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from matplotlib import animation  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
-from matplotlib.colors import Normalize  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
+import numpy as np
+import torch
+from matplotlib import animation
+from matplotlib.axes import Axes
+from matplotlib.cm import ScalarMappable
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
+from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from .errors import TorchvertexError  # noqa: E402
 from .export import cell_quantities, edge_quantities  # noqa: E402
@@ -102,7 +99,7 @@ def _cell_colours(tissue: Tissue, b: int, source: Any, color_by: str | torch.Ten
     lo = vmin if vmin is not None else (float(finite.min()) if finite.size else 0.0)
     hi = vmax if vmax is not None else (float(finite.max()) if finite.size else 1.0)
     lo, hi = _widen(lo, hi)
-    sm = plt.cm.ScalarMappable(norm=Normalize(lo, hi), cmap=cmap or QUANTITY_CMAP)
+    sm = ScalarMappable(norm=Normalize(lo, hi), cmap=cmap or QUANTITY_CMAP)
     colours = sm.to_rgba(np.where(np.isfinite(v), v, lo))
     colours[~np.isfinite(v)] = (0.8, 0.8, 0.8, 1.0)
     return colours, ("scalar", sm, label)
@@ -125,7 +122,7 @@ def _edges(tissue: Tissue, b: int, source: Any, tension: torch.Tensor | None, ed
     lo = tmin if tmin is not None else float(finite.min())
     hi = tmax if tmax is not None else float(finite.max())
     lo, hi = _widen(lo, hi)
-    sm = plt.cm.ScalarMappable(norm=Normalize(lo, hi), cmap=TENSION_CMAP)
+    sm = ScalarMappable(norm=Normalize(lo, hi), cmap=TENSION_CMAP)
     colours = sm.to_rgba(np.where(np.isfinite(t), t, lo))
     colours[~np.isfinite(t)] = (0, 0, 0, 1)
     return segs, colours, sm
@@ -195,7 +192,7 @@ def plot_tissue_3d(
         the axes.
     """
     if ax is None:
-        fig = plt.figure(figsize=(8, 6))
+        fig = Figure(figsize=(8, 6))
         ax = fig.add_subplot(projection="3d")
     polys = _polys(tissue, b)
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
@@ -248,7 +245,7 @@ def plot_top_view(
 ) -> Axes:
     """Draw tissue ``b`` seen from +z (xy-plane); arguments as :func:`plot_tissue_3d`."""
     if ax is None:
-        _, ax = plt.subplots(figsize=(7, 6))
+        ax = Figure(figsize=(7, 6)).subplots()
     polys = [p[:, :2] for p in _polys(tissue, b)]
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
     edges_drawn = edge_color is not None
@@ -319,7 +316,7 @@ def plot_side_section(
     """Draw the side section of tissue ``b`` (see :func:`section_segments`), z against
     ``axis``, each cell's piece in the cell's colour, on equal axes."""
     if ax is None:
-        _, ax = plt.subplots(figsize=(8, 3.5))
+        ax = Figure(figsize=(8, 3.5)).subplots()
     segs, cells = section_segments(tissue, b, axis, position)
     faces, spec = _cell_colours(tissue, b, source, color_by, vmin, vmax, cmap)
     if spec[0] == "types":
@@ -377,7 +374,7 @@ def plot_batch(
         raise IndexError(f"indices {idx} out of range for a batch of {tissue.batch_size}")
     ncols = max(1, min(ncols, len(idx)))
     nrows = math.ceil(len(idx) / ncols)
-    fig = plt.figure(figsize=(panel_size[0] * ncols, panel_size[1] * nrows), layout="constrained")
+    fig = Figure(figsize=(panel_size[0] * ncols, panel_size[1] * nrows), layout="constrained")
     lim = _limits(tissue, idx)
     tens = None
     if edge_color == "tension" and view != "side":
@@ -404,11 +401,10 @@ def plot_batch(
 
 
 def save_figure(fig: Figure, path: Path | str, dpi: int = 100) -> Path:
-    """Save ``fig`` (PNG, or the format of the suffix) to ``path``, creating its folder, and close it."""
+    """Save ``fig`` (PNG, or the format of the suffix) to ``path``, creating its folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi)
-    plt.close(fig)
     return path
 
 
@@ -478,7 +474,7 @@ def render_movie(
         writer = animation.FFMpegWriter(fps=fps, codec="libx264", extra_args=["-pix_fmt", "yuv420p"])
     else:
         raise ValueError(f"{path}: movie format must be .mp4 or .gif")
-    fig = plt.figure(figsize=figsize)
+    fig = Figure(figsize=figsize)
     with writer.saving(fig, str(path), dpi):
         for n, state in enumerate(states):
             fig.clear()
@@ -495,7 +491,6 @@ def render_movie(
                                   f"{STATUS_NAMES[int(state.status[b])]}  T1s: {int(state.n_t1[b])}",
                                   fontsize="medium")
             writer.grab_frame()
-    plt.close(fig)
     return path
 
 

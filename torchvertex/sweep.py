@@ -321,21 +321,17 @@ def plot_phase_diagram(tcrit: pd.DataFrame, path: Path | str, x: str = "c", line
                        closure: pd.DataFrame | None = None) -> Path:
     """Save ``T_crit`` against ``x`` with one line per ``line`` value and the 95 % intervals;
     with ``closure`` (a :func:`tcrit_table` of :data:`CLOSURE`) a second panel shows it."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     path = Path(path)
     panels = [(tcrit, "budding: onset of pinch-off", "no pinch-off up to")]
     if closure is not None and len(closure):
         panels.append((closure, "onset of ring closure (pinched or collapsed)", "no closure up to"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), constrained_layout=True,
-                             squeeze=False, sharey=True)
+    fig = Figure(figsize=(5.5 * len(panels), 4), layout="constrained")
+    axes = fig.subplots(1, len(panels), squeeze=False, sharey=True)
     for ax, (table, title, none) in zip(axes[0], panels, strict=True):
         _phase_panel(ax, table, x, line, title, none)
     fig.savefig(path, dpi=130)
-    plt.close(fig)
     return path
 
 
@@ -364,10 +360,7 @@ def _phase_panel(ax: Any, tcrit: pd.DataFrame, x: str, line: str, title: str, no
 def plot_outcomes(results: pd.DataFrame, path: Path | str, x: str = "c", y: str = "f", tension: str = "T") -> Path:
     """Save a grid of panels (rows ``y``, columns ``x``), each the fraction of 3D tissues
     per outcome against ``tension`` (stacked bars over the seeds)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     df = results[results["dim"] == 3] if "dim" in results else results
     xs = sorted(df[x].unique()) if x in df else [None]
@@ -375,8 +368,8 @@ def plot_outcomes(results: pd.DataFrame, path: Path | str, x: str = "c", y: str 
     levels = np.unique(df[tension].to_numpy(float))
     names = [o for o in OUTCOME_COLOURS if (df["outcome"] == o).any()]
     names += sorted(set(df["outcome"]) - set(names))
-    fig, axes = plt.subplots(len(ys), len(xs), figsize=(2.2 * len(xs) + 1, 1.6 * len(ys) + 0.8), sharex=True,
-                             sharey=True, squeeze=False, constrained_layout=True)
+    fig = Figure(figsize=(2.2 * len(xs) + 1, 1.6 * len(ys) + 0.8), layout="constrained")
+    axes = fig.subplots(len(ys), len(xs), sharex=True, sharey=True, squeeze=False)
     pos = np.arange(len(levels))
     for r, yv in enumerate(ys):
         for col, xv in enumerate(xs):
@@ -400,7 +393,6 @@ def plot_outcomes(results: pd.DataFrame, path: Path | str, x: str = "c", y: str 
     fig.legend(handles, labels, loc="outside upper center", ncol=len(names), fontsize=8)
     path = Path(path)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

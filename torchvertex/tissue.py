@@ -609,7 +609,7 @@ def hex_sheet(
             of the free vertices, drawn from each tissue's own seed.
     """
     if side is None:
-        from .boundary import equilibrium_side
+        from .hexagon import equilibrium_side
 
         side = equilibrium_side(1.0, 0.1, 1.0, 1.5 * np.sqrt(3.0))
     if not stretch > 0 or not math.isfinite(stretch):

@@ -346,10 +346,7 @@ def run_stiffness(config: StiffnessConfig = StiffnessConfig(), out_dir: str | Pa
 
 # ------------------------------------------------------------------- output
 def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
     files = []
@@ -360,7 +357,8 @@ def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Pa
             files.append(p)
     label = {"T": "cable tension T", "f": "stiffness factor f"}[column]
     for quantity, ylabel, fname in (("h", "patch height h", "height"), ("lambda_m", "λ_m of J = −ηH", "lambda")):
-        fig, ax = plt.subplots(figsize=(6, 4.2), dpi=110)
+        fig = Figure(figsize=(6, 4.2), dpi=110)
+        ax = fig.subplots()
         for (case, df), (colour, ls, marker) in zip(result.tissues.groupby("case", sort=False), CASE_STYLES):
             ax.plot(df[column], df[quantity], color=colour, ls=ls, marker=marker, ms=4, label=case)
             crit = result.critical.set_index("case").loc[case]
@@ -378,7 +376,6 @@ def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Pa
         fig.tight_layout()
         p = out / f"{name}_{fname}.png"
         fig.savefig(p)
-        plt.close(fig)
         files.append(p)
     if cfg.render:
         hs = result.tissues["h"].to_numpy()
@@ -396,8 +393,6 @@ def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> P
     The energy is even in z, so a patch that buckled downwards is mirrored to point up
     (the title says so); axes have equal scale.
     """
-    import matplotlib.pyplot as plt
-
     from ..render import plot_tissue_3d
 
     one = tissue.select([b])
@@ -412,7 +407,6 @@ def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> P
     fig = ax.figure
     fig.set_size_inches(7, 5.5)
     fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
     return Path(path)
 
 

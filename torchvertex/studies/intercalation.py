@@ -178,14 +178,12 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
 
 def plot(result: Result, out_dir: str | Path) -> dict[str, Path]:
     """Write the four-panel energy/force figure and the energy overlay; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out = Path(out_dir)
     ts, summary = result.timeseries, result.summary.set_index("case")
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    fig = Figure(figsize=(10, 7))
+    axes = fig.subplots(2, 2, sharex=True)
     for ax, case in zip(axes.flat, CASES, strict=True):
         d = ts[ts["case"] == case]
         ax.plot(d["t"], d["excess_energy"], color="C0")
@@ -203,8 +201,8 @@ def plot(result: Result, out_dir: str | Path) -> dict[str, Path]:
     fig.tight_layout()
     panels = out / "intercalation_cases.png"
     fig.savefig(panels, dpi=120)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     for case in CASES:
         d = ts[ts["case"] == case]
         ax.plot(d["t"], d["excess_energy"], label=case)
@@ -214,7 +212,6 @@ def plot(result: Result, out_dir: str | Path) -> dict[str, Path]:
     fig.tight_layout()
     overlay = out / "intercalation_energy.png"
     fig.savefig(overlay, dpi=120)
-    plt.close(fig)
     return {"cases": panels, "overlay": overlay}
 
 
