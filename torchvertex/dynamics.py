@@ -275,6 +275,9 @@ class RunState:
         stop_step: ``[B]`` int64 last step each tissue was running at (its stop step).
         step: steps taken by the batch (a global counter: the record, check and progress
             windows and the topology pass's call count follow it).
+        cache: the evaluation ``(params, energy, force, velocity)`` at ``tissue``, kept by
+            :func:`integrate` so that the next call need not repeat it (not saved; any
+            new tissue drops it).
     """
 
     tissue: Tissue
@@ -282,6 +285,7 @@ class RunState:
     t_mark: torch.Tensor
     stop_step: torch.Tensor
     step: int = 0
+    cache: tuple | None = field(default=None, repr=False, compare=False)
 
     @staticmethod
     def start(tissue: Tissue, cfg: DynamicsConfig = DynamicsConfig()) -> RunState:
@@ -313,7 +317,9 @@ class RunState:
         return RunState(self.tissue.select(idx), self.stiffness[idx], self.t_mark[idx], self.stop_step[idx], self.step)
 
     def replace(self, **changes: object) -> RunState:
-        """A copy with some fields replaced (``dataclasses.replace``)."""
+        """A copy with some fields replaced (``dataclasses.replace``; a new tissue drops the cache)."""
+        if "tissue" in changes:
+            changes.setdefault("cache", None)
         return dataclasses.replace(self, **changes)
 
 
@@ -341,10 +347,13 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
              ) -> tuple[RunState, torch.Tensor, torch.Tensor]:
     """:func:`integrate`, also returning the energy ``[B]`` and force ``[B, V, 3]`` at the end."""
     tissue, stiffness, t_mark, stop_step = state.tissue, state.stiffness, state.t_mark, state.stop_step
-    params = resolve_params(source, tissue)
     quiet = getattr(source, "quiet_after", None)
-    e, f, v, amin = evaluate(tissue, params, cfg, ext)
-    tissue = check_status(tissue, e, f, cfg, amin, quiet)
+    if state.cache is not None and state.cache[0] is source:
+        params, e, f, v = state.cache[1:]
+    else:
+        params = resolve_params(source, tissue)
+        e, f, v, amin = evaluate(tissue, params, cfg, ext)
+        tissue = check_status(tissue, e, f, cfg, amin, quiet)
     _sync_pass(topology, state.step)
     n = state.step
     for n in range(state.step + 1, min(cfg.max_steps if until is None else until, cfg.max_steps) + 1):
@@ -367,7 +376,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
         stop_step = torch.where(before, n, stop_step)
         if records is not None and n % cfg.record_every == 0:
             records.append(_record(tissue, e, f, before, stop_step))
-    return RunState(tissue, stiffness, t_mark, stop_step, n), e, f
+    return RunState(tissue, stiffness, t_mark, stop_step, n, (source, params, e, f, v)), e, f
 
 
 def simulate(
