@@ -190,3 +190,17 @@ def test_launcher_configs_compose_and_set_the_threads(launcher, threads):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose("config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True)
     assert job_threads(0, cfg.hydra.launcher, cpu_count=16) == threads
+
+
+def test_a_joblib_multirun_runs_two_studies_side_by_side(tmp_path):
+    small = ["experiment.nx=6", "experiment.ny=7", "experiment.patch_radius=1.1", "experiment.stretches=[1.0]",
+             "experiment.bendings=[0.0]", "experiment.n_bisect=0", "experiment.render=false",
+             "experiment.max_steps=3000"]
+    out = _app(["-m", "experiment=cable_buckling,stiffness_buckling", *small, "hydra/launcher=joblib",
+                "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={tmp_path}", "threads=1", "progress=false"],
+               timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "0" / "cable_tissues.csv").is_file() and (tmp_path / "1" / "stiffness_tissues.csv").is_file()
+    cable = pd.read_csv(tmp_path / "0" / "cable_tissues.csv")
+    stiffness = pd.read_csv(tmp_path / "1" / "stiffness_tissues.csv")
+    assert "T" in cable and "f" in stiffness and len(cable) > 2 and len(stiffness) > 2

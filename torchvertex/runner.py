@@ -85,6 +85,8 @@ class Ensemble:
         topology: the pass run after every step (None: no topology changes).
         ext: external forces ``[B, V, 3]`` (a tensor, so that it can be compacted).
         measures: the study's own result columns of finished tissues, ``[n]`` arrays by name.
+        observe: called at every check with the current (compacted) state and the
+            ensemble ids of its rows, e.g. to sample a study's own time series.
     """
 
     tissue: Tissue
@@ -93,6 +95,7 @@ class Ensemble:
     topology: TopologyPass | None = None
     ext: torch.Tensor | None = None
     measures: Callable[[Finished], dict[str, np.ndarray]] | None = None
+    observe: Callable[[RunState, np.ndarray], None] | None = None
 
 
 @dataclass
@@ -339,6 +342,8 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
             state = state.replace(tissue=state.tissue.replace(status=torch.where(left, MAX_STEPS,
                                                                                  state.tissue.status)))
         job.collect(state, ids, records)
+        if ensemble.observe is not None:
+            ensemble.observe(state, ids)
         stopped = (state.tissue.status != RUNNING).cpu().numpy()
         job.finish(state, ids, source, np.flatnonzero(stopped & ~job.done[ids]))
         full = _scatter(full, ids, state)

@@ -470,8 +470,18 @@ def _resolve(
     T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
     reason "loop overflow").
     """
-    B, E, C, K = tissue.batch_size, tissue.n_edges, tissue.n_cells, tissue.max_sides
-    dev, dt_ = tissue.device, tissue.dtype
+    j = _junctions(tissue, short, policy, stoch, max_events, max_valence)
+    _choose(tissue, j, lengths, stoch, rounds)
+    x_new = _new_positions(tissue, j, length_factor, stoch)
+    new = _rewire(tissue, j, x_new)
+    return new, _event_rows(tissue, j), j["no_room"].sum(1)
+
+
+def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch: StochasticResolution,
+               max_events: int, max_valence: int) -> dict[str, torch.Tensor]:
+    """The first ``max_events`` short edges of each tissue ``[B, M]`` and their
+    neighbourhoods: half-edges, vertices, the four cells, which may change and how."""
+    B, E, K = tissue.batch_size, tissue.n_edges, tissue.max_sides
     nxt, org, face = tissue.next.long(), tissue.origin.long(), tissue.face.long()
     M = min(max_events, E)
     e, cand = compact(short, M)
@@ -502,28 +512,39 @@ def _resolve(
     basic = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc)
     ok = basic & (is_merge | (three_i & three_j & distinct & roomy))
     no_room = basic & ~is_merge & three_i & three_j & distinct & ~roomy
+    return dict(e=e, h=h, t=t, hn=hn, tn=tn, hp=hp, tp=tp, i=i, j=j, A=A, Bc=Bc, Cc=Cc, D=D, out_j=out_j,
+                cells=torch.cat([faces_i, faces_j], -1), four=four, pol=pol, now=now, recent=recent,
+                is_merge=is_merge, ok=ok, no_room=no_room, nxt=nxt, org=org, face=face)
 
-    # conflicts: a candidate touches every cell around its two vertices
-    cells = torch.cat([faces_i, faces_j], -1)
-    length = gather_at(lengths, e)
-    order = torch.argsort(torch.where(ok, length, math.inf), dim=1, stable=True)
-    key = torch.empty_like(order).scatter_(1, order, torch.arange(M, device=dev).expand(B, M))
-    ev = select_disjoint(cells, ok, key, C, rounds)
 
-    # stochastic resolution of stubborn junctions
-    stubborn = ev & recent & ~is_merge
-    u = rng.uniform(tissue.seed, tissue.rng_counter, (M, 4), dt_)
+def _choose(tissue: Tissue, j: dict[str, torch.Tensor], lengths: torch.Tensor, stoch: StochasticResolution,
+            rounds: int) -> None:
+    """Add to ``j`` the events of this pass: a non-conflicting set (a candidate touches every
+    cell around its two vertices; shortest first), split into T1s, kept and merges, with
+    the stochastic resolution's draws ``u [B, M, 4]``."""
+    B, M = j["e"].shape
+    length = gather_at(lengths, j["e"])
+    order = torch.argsort(torch.where(j["ok"], length, math.inf), dim=1, stable=True)
+    key = torch.empty_like(order).scatter_(1, order, torch.arange(M, device=tissue.device).expand(B, M))
+    ev = select_disjoint(j["cells"], j["ok"], key, tissue.n_cells, rounds)
+    stubborn = ev & j["recent"] & ~j["is_merge"]
+    u = rng.uniform(tissue.seed, tissue.rng_counter, (M, 4), tissue.dtype)
     flip = ~stubborn | (u[..., 0] < stoch.flip_probability)
-    t1 = ev & ~is_merge & flip
-    kept = ev & ~is_merge & ~flip
-    merge = ev & is_merge
-    moved = t1 | kept
+    j.update(length=length, ev=ev, stubborn=stubborn, u=u, t1=ev & ~j["is_merge"] & flip,
+             kept=ev & ~j["is_merge"] & ~flip, merge=ev & j["is_merge"])
 
-    # new positions of the two vertices
-    x = tissue.x
-    xi, xj = x.gather(1, i.unsqueeze(-1).expand(B, M, 3)), x.gather(1, j.unsqueeze(-1).expand(B, M, 3))
+
+def _new_positions(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: float,
+                   stoch: StochasticResolution) -> torch.Tensor:
+    """``[B, V, 3]`` positions after the events: the new edge keeps the old midpoint, points
+    along ``centroid(A) − centroid(B)`` (T1) or ``centroid(C) − centroid(D)`` (kept), possibly
+    rotated and stretched (stochastic); a merge puts both vertices at the midpoint."""
+    x, i, jj, t1, stubborn, u = tissue.x, j["i"], j["j"], j["t1"], j["stubborn"], j["u"]
+    B, M = i.shape
+    moved = t1 | j["kept"]
+    xi, xj = x.gather(1, i.unsqueeze(-1).expand(B, M, 3)), x.gather(1, jj.unsqueeze(-1).expand(B, M, 3))
     mid = 0.5 * (xi + xj)
-    cen, varea = sub_geometry(tissue, four)
+    cen, varea = sub_geometry(tissue, j["four"])
     d_t1 = normalize(cen[..., 0, :] - cen[..., 1, :])
     d_kept = normalize(cen[..., 2, :] - cen[..., 3, :])
     d = torch.where(t1.unsqueeze(-1), d_t1, d_kept)
@@ -531,76 +552,83 @@ def _resolve(
     angle = torch.where(stubborn, math.radians(stoch.max_angle) * (2 * u[..., 1] - 1), 0.0)
     d = normalize(rotate(d, axis, angle))
     factor = length_factor * torch.where(stubborn, 1 + stoch.length_spread * u[..., 2], 1.0)
-    half = (0.5 * factor * length).unsqueeze(-1) * d
+    half = (0.5 * factor * j["length"]).unsqueeze(-1) * d
     pi = torch.where(moved.unsqueeze(-1), mid + half, mid)
     pj = torch.where(moved.unsqueeze(-1), mid - half, mid)
     fr_i = tissue.free.gather(1, i.unsqueeze(-1).expand(B, M, 3))
-    fr_j = tissue.free.gather(1, j.unsqueeze(-1).expand(B, M, 3))
+    fr_j = tissue.free.gather(1, jj.unsqueeze(-1).expand(B, M, 3))
     pi, pj = torch.where(fr_i, pi, xi), torch.where(fr_j, pj, xj)
-    x_new = scatter_at(x, torch.stack([i, j], -1), torch.stack([pi, pj], -2), ev.unsqueeze(-1).expand(B, M, 2))
+    return scatter_at(x, torch.stack([i, jj], -1), torch.stack([pi, pj], -2), j["ev"].unsqueeze(-1).expand(B, M, 2))
 
-    # rewiring: T1 and merge slots, one batch of scatters each array
+
+def _rewire(tissue: Tissue, j: dict[str, torch.Tensor], x_new: torch.Tensor) -> Tissue:
+    """The new tissue: T1 and merge slots rewired (one batch of scatters per array), loops
+    of the touched cells rebuilt, junction bookkeeping and counters updated."""
+    h, t, hn, tn, hp, tp, i, A, Bc = (j[k] for k in ("h", "t", "hn", "tn", "hp", "tp", "i", "A", "Bc"))
+    t1, merge, ev, e, u, cells = j["t1"], j["merge"], j["ev"], j["e"], j["u"], j["cells"]
+    B, M = h.shape
+    K = tissue.max_sides
     m1, mm = t1.unsqueeze(-1), merge.unsqueeze(-1)
     next_idx = torch.stack([hp, tp, hn ^ 1, h, tn ^ 1, t], -1)
     next_val_t1 = torch.stack([hn, tn, h, tp ^ 1, t, hp ^ 1], -1)
     next_val_mg = torch.stack([hn, tn, hn ^ 1, h, tn ^ 1, t], -1)
-    slot = torch.arange(6, device=dev)
+    slot = torch.arange(6, device=tissue.device)
     keep_mg = (slot != 2) & (slot != 4)  # a merge writes next[hp], next[tp], next[h], next[t]
     next_val = torch.where(m1, next_val_t1, next_val_mg)
     # merged edges point to themselves (dead): next[h] = h, next[t] = t
     next_val = torch.where(mm & (slot == 3), h.unsqueeze(-1), next_val)
     next_val = torch.where(mm & (slot == 5), t.unsqueeze(-1), next_val)
     next_ok = m1.expand(B, M, 6) | (mm & keep_mg)
-    nxt_new = scatter_at(nxt, next_idx, next_val, next_ok)
-
+    nxt_new = scatter_at(j["nxt"], next_idx, next_val, next_ok)
     # origins: T1 moves hn to i and tn to j; a merge moves every half-edge leaving j to i
+    out_j = j["out_j"]
     org_idx = torch.cat([torch.stack([hn, tn], -1), out_j], -1)
-    org_val = torch.cat([torch.stack([i, j], -1), i.unsqueeze(-1).expand_as(out_j)], -1)
+    org_val = torch.cat([torch.stack([i, j["j"]], -1), i.unsqueeze(-1).expand_as(out_j)], -1)
     org_ok = torch.cat([m1.expand(B, M, 2), mm & (out_j >= 0)], -1)
-    org_new = scatter_at(org, org_idx, org_val, org_ok)
-
-    face_new = scatter_at(face, torch.stack([h, t], -1), torch.stack([D, Cc], -1), m1.expand(B, M, 2))
+    org_new = scatter_at(j["org"], org_idx, org_val, org_ok)
+    face_new = scatter_at(j["face"], torch.stack([h, t], -1), torch.stack([j["D"], j["Cc"]], -1), m1.expand(B, M, 2))
     fs = tissue.face_start.long()
     fs_a = torch.where(gather_at(fs, A) == h, hn, gather_at(fs, A))
     fs_b = torch.where(gather_at(fs, Bc) == t, tn, gather_at(fs, Bc))
     fs_new = scatter_at(fs, torch.stack([A, Bc], -1), torch.stack([fs_a, fs_b], -1),
-                      (t1 | merge).unsqueeze(-1).expand(B, M, 2))
-
+                        (t1 | merge).unsqueeze(-1).expand(B, M, 2))
     # loops of the touched cells only
     changed = (t1 | merge).unsqueeze(-1) & (cells >= 0)
     touched = torch.where(changed, cells, 0).view(B, -1)
     loops, loop_he, overflow = build_loops(org_new, nxt_new, gather_at(fs_new, touched), K)
     loops_new = scatter_at(tissue.loops, touched, loops, changed.view(B, -1))
     loop_he_new = scatter_at(tissue.loop_he, touched, loop_he, changed.view(B, -1))
-    overflow = (overflow | no_room.any(1)) & (tissue.status == RUNNING)
-
+    overflow = (overflow | j["no_room"].any(1)) & (tissue.status == RUNNING)
     # bookkeeping
     count = gather_at(tissue.edge_t1_count.long(), e) + 1
-    edge_count = scatter_at(tissue.edge_t1_count, e, count, ev)
-    edge_time = scatter_at(tissue.edge_t1_time, e, now.expand(B, M), ev)
-    edge_noise = scatter_at(tissue.edge_noise, e, 2 * u[..., 3] - 1, t1)
-    edge_alive = scatter_at(tissue.edge_alive, e, torch.zeros_like(merge), merge)
-    vertex_alive = scatter_at(tissue.vertex_alive, j, torch.zeros_like(merge), merge)
-    drew = ev.any(1)
-    new = tissue.replace(
+    j["count"] = count
+    return tissue.replace(
         x=x_new, origin=org_new.to(torch.int32), next=nxt_new.to(torch.int32), face=face_new.to(torch.int32),
         face_start=fs_new.to(torch.int32), loops=loops_new, loop_he=loop_he_new,
-        vertex_alive=vertex_alive, edge_alive=edge_alive, edge_noise=edge_noise,
-        edge_t1_count=edge_count, edge_t1_time=edge_time, n_t1=tissue.n_t1 + t1.sum(1),
-        rng_counter=tissue.rng_counter + drew,
+        vertex_alive=scatter_at(tissue.vertex_alive, j["j"], torch.zeros_like(merge), merge),
+        edge_alive=scatter_at(tissue.edge_alive, e, torch.zeros_like(merge), merge),
+        edge_noise=scatter_at(tissue.edge_noise, e, 2 * u[..., 3] - 1, t1),
+        edge_t1_count=scatter_at(tissue.edge_t1_count, e, count, ev),
+        edge_t1_time=scatter_at(tissue.edge_t1_time, e, j["now"].expand(B, M), ev),
+        n_t1=tissue.n_t1 + t1.sum(1), rng_counter=tissue.rng_counter + ev.any(1),
         status=torch.where(overflow, FAILED, tissue.status),
         reason=torch.where(overflow, REASON_OVERFLOW, tissue.reason),
     )
 
+
+def _event_rows(tissue: Tissue, j: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[B * M, 16]`` event-log rows of the pass (the last column flags real events)."""
+    t1, kept, merge, A, Bc = j["t1"], j["kept"], j["merge"], j["A"], j["Bc"]
+    B, M = t1.shape
     kind = torch.where(t1, KIND_T1, torch.where(kept, KIND_KEPT, KIND_MERGE))
     none = torch.full_like(A, -1)
     cols = [
-        torch.arange(B, device=dev).unsqueeze(1).expand(B, M), now.expand(B, M), e,
+        torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), j["now"].expand(B, M), j["e"],
         torch.where(t1 | merge, A, none), torch.where(t1 | merge, Bc, none),
-        torch.where(t1, Cc, none), torch.where(t1, D, none), pol, kind, count, none, none, none, none, none, ev,
+        torch.where(t1, j["Cc"], none), torch.where(t1, j["D"], none), j["pol"], kind, j["count"], none, none, none,
+        none, none, j["ev"],
     ]
-    rows = torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))
-    return new, rows, no_room.sum(1)
+    return torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))
 
 
 # ----------------------------------------------------------- forced changes

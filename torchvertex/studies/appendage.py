@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,13 +36,15 @@ from matplotlib import colormaps
 from matplotlib.figure import Figure
 
 from .. import stats
-from ..dynamics import DynamicsConfig, SimResult, simulate
+from ..dynamics import DynamicsConfig, RunState
 from ..energy import energy
 from ..errors import ConfigError
-from ..geometry import max_height, tissue_geometry
+from ..geometry import tissue_geometry
 from ..params import Params
 from ..patterning import Pattern
-from ..tissue import COLLAPSED, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue, hex_sheet
+from ..results import write_parquet
+from ..runner import Ensemble, Finished, run_ensemble
+from ..tissue import COLLAPSED, RUNNING, Tissue, hex_sheet
 from ..topology import StochasticResolution, T1Pass
 
 TYPES = ("surrounding", "floor", "appendage")
@@ -315,101 +317,109 @@ def contacts(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # ---------------------------------------------------------------------- run
-def results_table(config: Config, start: Tissue, sim: SimResult, events: pd.DataFrame,
-                  e_start: torch.Tensor) -> pd.DataFrame:
-    """One row per replica (columns :data:`RESULT_COLUMNS`), deterministic given the seeds.
+def measures(config: Config, e_start: np.ndarray) -> Callable[[Finished], dict[str, np.ndarray]]:
+    """The study's result columns of finished replicas (see :func:`ensemble_of`)."""
 
-    ``tissue``/``replica`` index in the batch; ``seed``; the parameters ``z_noise`` and
-    ``cable_amp``; ``outcome`` and ``reason`` (status and failure reason names); ``t_end``;
-    ``energy`` and ``energy_start`` (final and initial energy); ``height`` (largest |z| of the
-    sheet) and ``appendage_height`` (of an appendage-cell vertex), both above the plane of
-    the fixed boundary; ``n_t1`` (neighbour exchanges); ``n_t2`` (cells extruded); ``n_attempts`` (logged topology
-    events: T1s and stochastic attempts that kept the neighbours); ``first_t1`` (time of the
-    first T1, NaN when none); ``appendage_floor_edges`` and ``appendage_off_floor`` (live
-    cable edges, appendage cells without floor contact, at the end).
+    def measure(done: Finished) -> dict[str, np.ndarray]:
+        ev = done.events
+        t1 = ev[ev["kind"] == "t1"]
+        first = t1.groupby("tissue")["time"].min()
+        attempts = ev[ev["kind"].isin(["t1", "kept"])].groupby("tissue").size()
+        n_cable, off = contacts(done.tissue)
+        return {"energy_start": e_start[done.ids],
+                "appendage_height": appendage_height(done.tissue).detach().cpu().double().numpy(),
+                "n_attempts": attempts.reindex(done.ids).fillna(0).to_numpy(dtype=np.int64),
+                "first_t1": first.reindex(done.ids).to_numpy(dtype=float),
+                "appendage_floor_edges": n_cable.cpu().numpy().astype(np.int64),
+                "appendage_off_floor": off.cpu().numpy().astype(np.int64)}
+
+    return measure
+
+
+class HeightSamples:
+    """Observer: the appendage height of every replica at every check (``tissue, step, t,
+    appendage_height``)."""
+
+    def __init__(self) -> None:
+        self.samples: list[pd.DataFrame] = []
+
+    def __call__(self, state: RunState, ids: np.ndarray) -> None:
+        t = state.tissue
+        self.samples.append(pd.DataFrame({"tissue": ids, "step": state.step, "t": t.t.detach().cpu().double().numpy(),
+                                          "appendage_height": appendage_height(t).detach().cpu().double().numpy()}))
+
+    def table(self) -> pd.DataFrame:
+        """The samples, one row per replica and distinct time."""
+        df = pd.concat(self.samples, ignore_index=True).sort_values(["step", "tissue"], kind="stable")
+        return df.drop_duplicates(["tissue", "t"]).reset_index(drop=True)
+
+
+def ensemble_of(config: Config) -> tuple[Ensemble, HeightSamples]:
+    """The job for :func:`torchvertex.runner.run_ensemble` and its height observer.
+
+    Results (:data:`RESULT_COLUMNS`, deterministic given the seeds): ``tissue``/``replica``
+    index in the batch; ``seed``; the parameters ``z_noise`` and ``cable_amp``; the runner's
+    ``outcome, reason, t_end, energy, height, n_t1, n_t2``; ``energy_start``;
+    ``appendage_height`` (largest |z| of an appendage-cell vertex above the plane of the
+    fixed boundary); ``n_attempts`` (logged T1s and stochastic attempts that kept the
+    neighbours); ``first_t1`` (time of the first T1, NaN when none);
+    ``appendage_floor_edges`` and ``appendage_off_floor`` (live cable edges, appendage
+    cells without floor contact, at the end).
     """
-    end = sim.tissue
-    ts = sim.timeseries
-    last = ts.groupby("tissue").tail(1).set_index("tissue")
-    t1 = events[events["kind"] == "t1"] if len(events) else events
-    first = t1.groupby("tissue")["time"].min() if len(t1) else pd.Series(dtype=float)
-    moves = events[events["kind"].isin(["t1", "kept"])] if len(events) else events
-    attempts = moves.groupby("tissue").size() if len(moves) else pd.Series(dtype=int)
-    n_cable, off = contacts(end)
-    B = end.batch_size
-    return pd.DataFrame({
-        "tissue": np.arange(B),
-        "replica": np.arange(B),
-        "seed": start.seed.cpu().numpy().astype(np.int64),
-        "z_noise": config.z_noise,
-        "cable_amp": config.cable_amp,
-        "outcome": [STATUS_NAMES[int(s)] for s in end.status.cpu()],
-        "reason": [REASON_NAMES[int(r)] for r in end.reason.cpu()],
-        "t_end": end.t.detach().cpu().double().numpy(),
-        "energy": last["energy"].reindex(range(B)).to_numpy(dtype=float),
-        "energy_start": e_start.detach().cpu().double().numpy(),
-        "height": max_height(end).detach().cpu().double().numpy(),
-        "appendage_height": appendage_height(end).detach().cpu().double().numpy(),
-        "n_t1": end.n_t1.cpu().numpy().astype(np.int64),
-        "n_t2": end.n_t2.cpu().numpy().astype(np.int64),
-        "n_attempts": attempts.reindex(range(B)).fillna(0).to_numpy(dtype=np.int64),
-        "first_t1": first.reindex(range(B)).to_numpy(dtype=float),
-        "appendage_floor_edges": n_cable.cpu().numpy().astype(np.int64),
-        "appendage_off_floor": off.cpu().numpy().astype(np.int64),
-    })[RESULT_COLUMNS]
+    tissue, pat = build(config)
+    e_start = energy(tissue, pat.resolve(tissue)).detach().cpu().double().numpy()
+    B = tissue.batch_size
+    table = pd.DataFrame({"tissue": np.arange(B), "replica": np.arange(B),
+                          "seed": tissue.seed.cpu().numpy().astype(np.int64), "z_noise": config.z_noise,
+                          "cable_amp": config.cable_amp})
+    heights = HeightSamples()
+    ens = Ensemble(tissue, pat, table, topology=topology_pass(config), measures=measures(config, e_start),
+                   observe=heights)
+    return ens, heights
 
 
 def run(config: Config = Config(), out_dir: str | Path | None = None, progress: bool = False) -> dict[str, Any]:
-    """Run the ensemble in one batch; write its tables and figures into ``out_dir``.
+    """Run the ensemble in one batch through :func:`torchvertex.runner.run_ensemble`; write
+    its tables and figures into ``out_dir``.
 
     Returns ``{"results", "timeseries", "events", "appendage_height", "stats", "figures",
     "tissue", "pattern", "steps", "wall_time"}``. ``results`` has one row per replica
-    (:data:`RESULT_COLUMNS`); ``timeseries`` the columns of :func:`~torchvertex.simulate`
-    plus ``energy_change`` (E − E(0)); ``appendage_height`` is ``tissue, step, t,
-    appendage_height`` sampled every ``record_every`` steps; ``stats`` the tables of
-    :func:`torchvertex.stats.ensemble_report`; ``figures`` the
-    ``energy_profiles``, ``final_3d`` (close-up of the most raised replica) and
-    ``final_3d_all`` (every replica) figures. Files in ``out_dir``: ``results.parquet``,
-    ``timeseries.parquet``, ``events.parquet``, ``appendage_height.parquet``,
-    ``appendage_config.json``, ``stats/`` and ``<figure>.png``. ``wall_time`` (seconds) is
-    kept out of the results table so that the table is reproducible bit for bit.
+    (:data:`RESULT_COLUMNS`); ``timeseries`` the runner's columns plus ``energy_change``
+    (E − E(0)); ``appendage_height`` is ``tissue, step, t, appendage_height`` sampled every
+    ``record_every`` steps; ``stats`` the tables of :func:`torchvertex.stats.ensemble_report`;
+    ``figures`` the ``energy_profiles``, ``final_3d`` (close-up of the most raised replica)
+    and ``final_3d_all`` (every replica) figures. Files in ``out_dir``: the runner's
+    standard outputs, ``appendage_height.parquet``, ``appendage_config.json``, ``stats/``
+    and ``<figure>.png``. ``wall_time`` (seconds) is kept out of the results table so that
+    the table is reproducible bit for bit.
     """
     t0 = time.perf_counter()
-    tissue, pat = build(config)
-    topo = topology_pass(config)
-    e_start = energy(tissue, pat.resolve(tissue))
-    heights: list[tuple[int, np.ndarray, np.ndarray]] = []
-
-    def on_check(t: Tissue, step: int) -> None:
-        heights.append((step, t.t.detach().cpu().double().numpy(),
-                        appendage_height(t).detach().cpu().double().numpy()))
-
-    sim = simulate(tissue, pat, dynamics(config), topology=topo, on_check=on_check, progress=progress)
-    events = topo.events()
-    ts = sim.timeseries.copy()
-    ts["energy_change"] = ts["energy"] - ts["tissue"].map(dict(enumerate(e_start.cpu().double().numpy())))
-    results = results_table(config, tissue, sim, events, e_start)
-    hz = pd.DataFrame([(b, s, tt[b], h[b]) for s, tt, h in heights for b in range(len(h))],
-                      columns=["tissue", "step", "t", "appendage_height"]).drop_duplicates(["tissue", "t"])
-    report = stats.ensemble_report(results, events, ts, by=(), rng=config.seed)
+    ens, heights = ensemble_of(config)
+    sol = run_ensemble(ens, dynamics(config), out_dir, save_geometry=False, config=config, progress=progress)
+    results = sol.results[RESULT_COLUMNS]
+    e_start = dict(zip(results["tissue"], results["energy_start"], strict=True))
+    ts = sol.timeseries.copy()
+    ts["energy_change"] = ts["energy"] - ts["tissue"].map(e_start)
+    hz = heights.table()[["tissue", "step", "t", "appendage_height"]]
+    report = stats.ensemble_report(results, sol.events, ts, by=(), rng=config.seed)
     tables = {k: v for k, v in report.items() if isinstance(v, pd.DataFrame)}
     top = int(results["appendage_height"].to_numpy().argmax())
-    figures = {"energy_profiles": plot_energy_profiles(ts, events),
-               "final_3d": plot_close_up(sim.tissue, pat, top), "final_3d_all": plot_final(sim.tissue, pat)}
+    pat = ens.source
+    figures = {"energy_profiles": plot_energy_profiles(ts, sol.events),
+               "final_3d": plot_close_up(sol.tissue, pat, top), "final_3d_all": plot_final(sol.tissue, pat)}
     wall = time.perf_counter() - t0
     if out_dir is not None:
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
         (out / "appendage_config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
-        results.to_parquet(out / "results.parquet", index=False)
-        ts.to_parquet(out / "timeseries.parquet", index=False)
-        events.to_parquet(out / "events.parquet", index=False)
-        hz.to_parquet(out / "appendage_height.parquet", index=False)
+        write_parquet(results, out / "results.parquet")
+        write_parquet(ts, out / "timeseries.parquet")
+        write_parquet(hz, out / "appendage_height.parquet")
         stats.write_outputs(report, out / "stats")
         for name, fig in figures.items():
             fig.savefig(out / f"{name}.png", dpi=120)
-    return {"results": results, "timeseries": ts, "events": events, "appendage_height": hz, "stats": tables,
-            "figures": figures, "tissue": sim.tissue, "pattern": pat, "steps": sim.steps, "wall_time": wall}
+    return {"results": results, "timeseries": ts, "events": sol.events, "appendage_height": hz, "stats": tables,
+            "figures": figures, "tissue": sol.tissue, "pattern": pat, "steps": sol.summary["steps"],
+            "wall_time": wall}
 
 
 # ------------------------------------------------------------------ figures
@@ -493,31 +503,7 @@ def plot_final(tissue: Tissue, pat: Pattern, indices: list[int] | None = None) -
     return plot_batch(tissue, pat, indices=idx, view="3d", ncols=4, z_scale=3.0)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m torchvertex.studies.appendage [OUT_DIR] [--replicas N] [--t-max T] [--seed S]``:
-    run the ensemble, write it to OUT_DIR and print the wall time and T1 counts."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m torchvertex.studies.appendage", description=main.__doc__)
-    parser.add_argument("out_dir", nargs="?", default="appendage_out")
-    parser.add_argument("--replicas", type=int, default=Config.replicas)
-    parser.add_argument("--t-max", type=float, default=Config.t_max)
-    parser.add_argument("--seed", type=int, default=Config.seed)
-    parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    res = run(Config(replicas=args.replicas, t_max=args.t_max, seed=args.seed), out_dir=args.out_dir)
-    cols = ["replica", "seed", "outcome", "t_end", "n_t1", "n_attempts", "first_t1", "appendage_height"]
-    print(res["results"][cols].to_string(index=False))
-    print(f"appendage ensemble: {args.replicas} replicas in one batch, {res['steps']} steps, "
-          f"{res['wall_time']:.1f} s wall ({torch.get_num_threads()} thread(s)); written to {args.out_dir}")
-    return 0
-
-
 __all__ = ["Config", "CrushedCellStop", "RESULT_COLUMNS", "TYPES", "appendage_height", "build", "cell_types",
-           "contacts", "dynamics", "plot_close_up", "plot_energy_profiles", "plot_final", "results_table", "run",
-           "t1_pass", "topology_pass"]
+           "contacts", "dynamics", "ensemble_of", "measures", "plot_close_up", "plot_energy_profiles", "plot_final",
+           "run", "t1_pass", "topology_pass"]
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
