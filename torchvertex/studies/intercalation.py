@@ -26,6 +26,7 @@ highlighted edge; a four-panel energy/force figure and an overlay of the four en
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,13 +35,16 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ..dynamics import DynamicsConfig, simulate
+from ..dynamics import DynamicsConfig
 from ..energy import energy
 from ..errors import ConfigError
 from ..geometry import edge_midpoints
 from ..patterning import Pattern, uniform_pattern
+from ..runner import Ensemble, run_ensemble
 from ..tissue import STATUS_NAMES, Tissue, hex_sheet
 from ..topology import T1Pass
+
+log = logging.getLogger(__name__)
 
 CASES = ("A", "B", "C", "D")
 TYPES = ("cell", "pair")
@@ -142,13 +146,15 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     dyn = DynamicsConfig(integrator="euler", dt0=config.dt, dt_min=config.dt, dt_max=config.dt,
                          t_max=config.t_max, force_tol=config.force_tol, record_every=config.record_every,
                          max_steps=int(round(config.t_max / config.dt)) + 10)
-    sim = simulate(sheet, pattern, dyn, topology=t1_pass, progress=progress)
+    table = pd.DataFrame({"tissue": np.arange(len(CASES)), "case": list(CASES), "policy": list(t1_pass.policies)})
+    sol = run_ensemble(Ensemble(sheet, pattern, table, topology=t1_pass), dyn, out_dir, save_geometry=False,
+                       config=config, progress=progress)
     names = np.asarray(CASES)
-    ts = sim.timeseries.copy()
+    ts = sol.timeseries.copy()
     ts.insert(0, "case", names[ts["tissue"].to_numpy()])
     ts["excess_energy"] = ts["energy"] - e_uniform
     ts = ts[["case", "tissue", "step", "t", "energy", "excess_energy", "force_norm", "n_t1"]]
-    events = t1_pass.events()
+    events = sol.events
     events.insert(0, "case", names[events["tissue"].to_numpy()])
     rows = []
     for b, case in enumerate(CASES):
@@ -157,13 +163,13 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
         last = ts[ts["tissue"] == b].iloc[-1]
         rows.append({
             "case": case, "policy": t1_pass.policies[b], "t1_time": float(mine["time"].min()) if len(mine) else np.nan,
-            "edge_t1s": len(mine), "n_t1": int(sim.tissue.n_t1[b]), "merges": int((ev["kind"] == "merge").sum()),
+            "edge_t1s": len(mine), "n_t1": int(sol.tissue.n_t1[b]), "merges": int((ev["kind"] == "merge").sum()),
             "final_time": float(last["t"]), "final_excess_energy": float(last["excess_energy"]),
-            "status": STATUS_NAMES[int(sim.tissue.status[b])],
+            "status": STATUS_NAMES[int(sol.tissue.status[b])],
         })
     summary = pd.DataFrame(rows)
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, sim.tissue, wall, cpu)
+    result = Result(ts.reset_index(drop=True), events, summary, edge, e_uniform, sol.tissue, wall, cpu)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -172,7 +178,8 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
             out / "intercalation_events.csv", index=False)
         summary.to_csv(out / "intercalation_summary.csv", index=False)
         result.figures = plot(result, out)
-    print(f"single intercalation: {len(CASES)} cases, {sim.steps} steps, wall time {wall:.1f} s (CPU {cpu:.1f} s)")
+    log.info("single intercalation: %d cases, %d steps, wall time %.1f s (CPU %.1f s)", len(CASES),
+             sol.summary["steps"], wall, cpu)
     return result
 
 
