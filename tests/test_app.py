@@ -137,8 +137,9 @@ def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
     out = _app([*QUICK, f"hydra.run.dir={tmp_path}"])
     assert out.returncode == 0, out.stderr
     for name in ("results.parquet", "timeseries.parquet", "events.parquet", "final_geometry.npz", "final.h5",
-                 ".hydra/config.yaml"):
+                 "config.json", "job_summary.json", "summary.png", ".hydra/config.yaml"):
         assert (tmp_path / name).is_file(), name
+    assert "tissues per outcome" in out.stdout and "max_time" in out.stdout and str(tmp_path) in out.stdout
     results = pd.read_parquet(tmp_path / "results.parquet")
     assert len(results) == 1
     assert {"T", "seed", "c", "f", "outcome", "t_end", "energy", "height", "n_t1"} <= set(results.columns)

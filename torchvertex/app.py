@@ -6,11 +6,13 @@
 1. sets torch's thread count for this job (:func:`job_threads`), so jobs that a parallel
    launcher runs side by side do not oversubscribe the cores;
 2. builds the study's frozen ``Config`` from ``cfg.experiment`` (:func:`study_config`);
-3. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``.
+3. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``;
+4. prints the study's ``summarize(result)`` (when it has one) and where the files are.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import sys
@@ -102,7 +104,11 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     out = Path(out_dir) if out_dir is not None else output_dir()
     out.mkdir(parents=True, exist_ok=True)
     log.info("experiment %s, %d torch thread(s), output %s", cfg.experiment.name, threads, out)
-    return study.run(config, out_dir=out, progress=show_progress(cfg.progress))
+    result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
+    summarize = getattr(importlib.import_module(study.module), "summarize", None)
+    if summarize is not None:
+        print(f"{summarize(result)}\nfiles: {out}")
+    return result
 
 
 __all__ = ["job_threads", "output_dir", "run_job", "show_progress", "study_config"]

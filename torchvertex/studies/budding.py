@@ -222,8 +222,52 @@ def run(config: Config = Config(), out_dir: Path | str | None = None, progress: 
     sol = run_ensemble(ens, config.dynamics, out_dir, compact_every=config.compact_every,
                        save_geometry=config.save_geometry, config=config, progress=progress)
     results = sol.results[RESULT_COLUMNS]
+    if out_dir is not None:
+        plot_summary(results, sol.tissue, ens.source).savefig(Path(out_dir) / "summary.png", dpi=100)
     return {"results": results, "timeseries": sol.timeseries, "events": sol.events, "tissue": sol.tissue,
             **sol.summary}
 
 
-__all__ = ["Config", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "measures", "pattern", "run"]
+def outcome_table(results: pd.DataFrame) -> pd.DataFrame:
+    """Tissues per outcome (columns) for each ``dim`` and cable tension ``T`` (rows)."""
+    table = pd.crosstab([results["dim"], results["T"]], results["outcome"])
+    return table.sort_index(ascending=[False, True])
+
+
+def summarize(result: dict[str, Any]) -> str:
+    """The short text the main job ends with: outcomes per cable tension."""
+    table = outcome_table(result["results"])
+    return (f"budding: {len(result['results'])} tissues, {result['steps']} steps, {result['wall_time']:.1f} s\n"
+            f"tissues per outcome (rows: dim, cable tension T):\n{table.to_string()}")
+
+
+def plot_summary(results: pd.DataFrame, tissue: Tissue, source: Pattern, per_row: int = 4) -> Any:
+    """One figure of the job: the final 3D shape of the first seed at up to ``per_row``
+    cable tensions (top) and the outcome of every tissue per T (bottom, 3D and 2D)."""
+    from matplotlib.figure import Figure
+
+    from ..render import plot_tissue_3d
+    from ..sweep import OUTCOME_COLOURS
+
+    shown = results[results["dim"] == 3].drop_duplicates("T").head(per_row)
+    fig = Figure(figsize=(3.6 * max(len(shown), 2), 7.0), layout="constrained")
+    grid = fig.add_gridspec(2, max(len(shown), 1), height_ratios=(1.3, 1.0))
+    for k, (_, row) in enumerate(shown.iterrows()):
+        ax = fig.add_subplot(grid[0, k], projection="3d")
+        plot_tissue_3d(tissue, int(row["tissue"]), source, color_by="type", edge_color=None, ax=ax, colorbar=False,
+                       title=f"T = {row['T']:g}: {row['outcome']}")
+    ax = fig.add_subplot(grid[1, :])
+    table = outcome_table(results)
+    labels = [f"{'3D' if d == 3 else '2D'} T={T:g}" for d, T in table.index]
+    bottom = np.zeros(len(table))
+    for name in table.columns:
+        ax.bar(labels, table[name].to_numpy(), bottom=bottom, label=name, color=OUTCOME_COLOURS.get(name, "#999999"))
+        bottom += table[name].to_numpy()
+    ax.set_ylabel("tissues")
+    ax.set_title("outcome per cable tension")
+    ax.legend(fontsize="small", ncols=min(len(table.columns), 4))
+    return fig
+
+
+__all__ = ["Config", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "measures", "outcome_table",
+           "pattern", "plot_summary", "run", "summarize"]
