@@ -99,10 +99,8 @@ class Config:
     ``max_angle`` degrees and a random length up to ``(1 + length_spread)`` × 2.2 × the old
     length (:class:`~torchvertex.topology.StochasticResolution`); with ``merge_after = n``
     a stubborn junction that has made ``n`` attempts is merged into a 4-fold vertex
-    instead (off by default: with ``merge_after = 10`` the floor cell is still crushed in
-    11 of 12 replicas, and one replica's Euler step fell to ``dt_min`` near t = 23.6 and
-    stalled there). ``max_events`` caps the
-    candidate T1s per tissue and step (further short edges wait a step).
+    instead (off by default; experiments/appendage/README.md says why). ``max_events``
+    caps the candidate T1s per tissue and step (further short edges wait a step).
 
     Crushing: the cable converges on the midline and squeezes the floor cell there (after
     the central appendage cell has left the floor, that floor cell has two cable edges
