@@ -27,12 +27,11 @@ the step, and at ``T ≳ 6`` with ``Δt = 0.02`` it fires cable T1s before the p
 buckle) and a threshold floor ``topology.min_threshold = 0.05``: without it a T1 storm
 drives the step, the threshold and the new edges down together until the step underflows.
 
-Files in ``out_dir`` (each rewritten atomically as tissues finish, so a killed job keeps
-every finished tissue): ``results.parquet`` (one row per tissue), ``timeseries.parquet``
-(per tissue ``t, energy, force_norm, height, n_t1``; sampled every ``check_every`` steps
-while running, replaced by the full record at ``record_every`` when the job ends),
-``events.parquet`` (the T1 log), ``final_geometry.npz`` (positions and loops of finished
-tissues) and, at the end, ``final.h5`` (the final batch, :mod:`torchvertex.trajectory`).
+Files in ``out_dir``: the standard outputs of :func:`torchvertex.runner.run_ensemble`
+(``results.parquet``, ``timeseries.parquet``, ``events.parquet``, ``final_geometry.npz``,
+``config.json``, ``final.h5``, ``job_summary.json``; each finished tissue's row, time
+series and events are on disk from the check at which it stopped), ``budding_config.json``
+and ``summary.png`` (:func:`plot_summary`).
 """
 
 from __future__ import annotations
