@@ -194,14 +194,19 @@ def test_launcher_configs_compose_and_set_the_threads(launcher, threads):
 
 
 def test_a_joblib_multirun_runs_two_studies_side_by_side(tmp_path):
-    small = ["experiment.nx=6", "experiment.ny=7", "experiment.patch_radius=1.1", "experiment.stretches=[1.0]",
-             "experiment.bendings=[0.0]", "experiment.n_bisect=0", "experiment.render=false",
-             "experiment.max_steps=3000"]
-    out = _app(["-m", "experiment=cable_buckling,stiffness_buckling", *small, "hydra/launcher=joblib",
-                "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={tmp_path}", "threads=1", "progress=false"],
-               timeout=300)
+    # two small buckling scans as extra experiment options (a sweep's overrides must fit
+    # every study of the sweep, so each option carries its own sizes)
+    small = ("nx: 6\nny: 7\npatch_radius: 1.1\nstretches: [1.0]\nbendings: [0.0]\nn_bisect: 0\nrender: false\n"
+             "max_steps: 3000\n")
+    extra = tmp_path / "conf" / "experiment"
+    extra.mkdir(parents=True)
+    for study in ("cable_buckling", "stiffness_buckling"):
+        (extra / f"small_{study}.yaml").write_text(f"defaults:\n  - {study}_schema\n  - _self_\n{small}")
+    out = _app(["-m", f"--config-dir={tmp_path / 'conf'}", "experiment=small_cable_buckling,small_stiffness_buckling",
+                "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={tmp_path / 'sweep'}",
+                "threads=1", "progress=false"], timeout=300)
     assert out.returncode == 0, out.stderr
-    assert (tmp_path / "0" / "cable_tissues.csv").is_file() and (tmp_path / "1" / "stiffness_tissues.csv").is_file()
-    cable = pd.read_csv(tmp_path / "0" / "cable_tissues.csv")
-    stiffness = pd.read_csv(tmp_path / "1" / "stiffness_tissues.csv")
+    cable = pd.read_csv(tmp_path / "sweep" / "0" / "cable_tissues.csv")
+    stiffness = pd.read_csv(tmp_path / "sweep" / "1" / "stiffness_tissues.csv")
     assert "T" in cable and "f" in stiffness and len(cable) > 2 and len(stiffness) > 2
+    assert "joblib" in (tmp_path / "sweep" / "multirun.yaml").read_text()
