@@ -20,7 +20,8 @@ runner owns the rest:
   resumable ``trajectory.h5`` of the whole ensemble.
 
 A job killed at any moment therefore leaves readable files holding every tissue that had
-finished by the last check, with its row, time series and events.
+finished by the last check, with its row, time series and events; the row is written
+last, so a row on disk always comes with all its events and its time series.
 """
 
 from __future__ import annotations
@@ -211,12 +212,12 @@ class _Job:
         self.written.append(series[TIMESERIES_COLUMNS])
         self.series = [s[~s["tissue"].isin(gid)] for s in self.series]
         self.done[gid] = True
-        if self.files is not None:
-            self.files["results"].append(rows)
-            self.files["timeseries"].append(series[TIMESERIES_COLUMNS])
+        if self.files is not None:  # the row last: a row on disk means its events and series are too
             self.files["events"].append(events)
+            self.files["timeseries"].append(series[TIMESERIES_COLUMNS])
             if self.save_geometry:
                 self._save_geometry(sub, gid)
+            self.files["results"].append(rows)
 
     def _save_geometry(self, sub: Tissue, ids: np.ndarray) -> None:
         if self.geometry is None:
