@@ -102,6 +102,14 @@ def test_group_unknown_to_a_study_is_rejected():
         _compose(["experiment=intercalation", "tissue=small"])
 
 
+def test_dynamics_and_device_groups_apply_to_the_appendage():
+    pytest.importorskip(STUDIES["appendage"].module)
+    cfg = _compose(["experiment=appendage", "dynamics=heun", "device=cpu32"])
+    _, config = study_config(cfg)
+    assert config.dynamics.integrator == "heun" and config.dynamics.t_max == 60.0
+    assert (config.device, config.dtype) == ("cpu", "float32")
+
+
 def test_cfg_job_prints_the_resolved_config():
     out = _app(["--cfg", "job", "tissue=small"])
     assert out.returncode == 0, out.stderr

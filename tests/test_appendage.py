@@ -7,6 +7,7 @@ out-of-plane growth of the appendage, is marked slow (``pytest -m slow``).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import time
@@ -24,7 +25,7 @@ from torchvertex.studies import appendage as ap
 
 torch.set_num_threads(1)
 
-SHORT = ap.Config(replicas=3, t_max=3.0)
+SHORT = ap.Config(replicas=3, dynamics=dataclasses.replace(ap.Config().dynamics, t_max=3.0))
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def short_again(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def other_seeds():
-    return ap.run(ap.Config(replicas=3, t_max=3.0, seed=100))
+    return ap.run(dataclasses.replace(SHORT, seed=100))
 
 
 def _intervals_overlap(a: pd.DataFrame, b: pd.DataFrame, outcomes: list[str]) -> bool:
@@ -116,7 +117,7 @@ def test_every_replica_intercalates(short_run):
     assert sorted(t1["tissue"].unique()) == list(range(SHORT.replicas))
     # the first T1 removes the central appendage cell from the floor
     assert (results["appendage_off_floor"] >= 1).all()
-    assert results["first_t1"].between(0.0, SHORT.t_max).all()
+    assert results["first_t1"].between(0.0, SHORT.dynamics.t_max).all()
 
 
 def test_profiles_differ_but_share_main_features(short_run):
@@ -171,7 +172,7 @@ def test_same_seed_twice_is_bit_identical(short_run, short_again):
 
 
 def test_replica_in_the_batch_equals_its_single_run(short_run):
-    single = ap.run(ap.Config(replicas=1, t_max=SHORT.t_max, seed=SHORT.seed + 2))
+    single = ap.run(dataclasses.replace(SHORT, replicas=1, seed=SHORT.seed + 2))
     in_batch = short_run[0]["results"].iloc[[2]].drop(columns=["tissue", "replica"]).reset_index(drop=True)
     alone = single["results"].drop(columns=["tissue", "replica"]).reset_index(drop=True)
     pd.testing.assert_frame_equal(in_batch, alone, check_exact=True)

@@ -25,7 +25,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from ..params import Params
 from ..patterning import Pattern
 from ..results import write_parquet
 from ..runner import Ensemble, Finished, run_ensemble
+from ..settings import torch_dtype
 from ..tissue import COLLAPSED, RUNNING, Tissue, hex_sheet
 from ..topology import StochasticResolution, T1Pass
 
@@ -53,6 +54,11 @@ SURROUNDING, FLOOR, APPENDAGE = 0, 1, 2
 RESULT_COLUMNS = ["tissue", "replica", "seed", "z_noise", "cable_amp", "outcome", "reason", "t_end", "energy",
                   "energy_start", "height", "appendage_height", "n_t1", "n_t2", "n_attempts", "first_t1",
                   "appendage_floor_edges", "appendage_off_floor"]
+
+
+def _default_dynamics() -> DynamicsConfig:
+    return DynamicsConfig(integrator="euler", dt0=0.01, dt_max=0.01, max_step=0.01, t_max=60.0, force_tol=1e-5,
+                          record_every=5, check_every=5)
 
 
 @dataclass(frozen=True)
@@ -111,9 +117,11 @@ class Config:
     any cell's area falls below ``crush_fraction · A0`` (checked every ``crush_every``
     topology passes), the behaviour of the study before T2s existed.
 
-    Dynamics: displacement-limited explicit Euler (no vertex moves more than ``max_step``
-    per step, ``dt ≤ dt_max``) up to ``t_max``, or until the largest force is below
-    ``force_tol``.
+    Dynamics (``dynamics``, the app's ``dynamics`` group applies: ``dynamics=heun``):
+    by default displacement-limited explicit Euler (no vertex moves more than ``max_step``
+    per step, ``dt ≤ dt_max``, first step ``dt_max``) up to ``t_max = 60``, or until the
+    largest force is below ``force_tol``, checked and recorded every 5 steps. ``device``
+    and ``dtype`` (the ``device`` group) say where and in which precision it runs.
     """
 
     nx: int = 13
@@ -147,11 +155,8 @@ class Config:
     t2_area: float | None = 0.05
     crush_fraction: float = 0.0
     crush_every: int = 5
-    t_max: float = 60.0
-    dt_max: float = 0.01
-    max_step: float = 0.01
-    force_tol: float = 1e-5
-    record_every: int = 5
+    dynamics: DynamicsConfig = field(default_factory=_default_dynamics)
+    device: str = "cpu"
     dtype: str = "float64"
 
     def __post_init__(self) -> None:
@@ -172,14 +177,12 @@ class Config:
                               f"surrounding cells around both), got {self.appendage_row}")
         if self.replicas < 1:
             raise ConfigError(f"appendage.replicas must be >= 1, got {self.replicas}")
-        for name in ("t_max", "dt_max", "max_step", "force_tol", "cable_width"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"appendage.{name} must be positive, got {getattr(self, name)}")
+        if not self.cable_width > 0:
+            raise ConfigError(f"appendage.cable_width must be positive, got {self.cable_width}")
         if self.z_noise < 0:
             raise ConfigError(f"appendage.z_noise must be >= 0, got {self.z_noise}")
-        if self.dtype not in ("float32", "float64"):
-            raise ConfigError(f"appendage.dtype must be 'float32' or 'float64', got {self.dtype!r}")
-        for name in ("record_every", "max_events", "crush_every"):
+        torch_dtype(self.dtype)
+        for name in ("max_events", "crush_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"appendage.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.crush_fraction < 1:
@@ -208,10 +211,11 @@ def cell_types(config: Config) -> np.ndarray:
 
 def build(config: Config) -> tuple[Tissue, Pattern]:
     """The batch of ``config.replicas`` sheets (one seed each, z-noise drawn) and its pattern."""
-    dtype = getattr(torch, config.dtype)
+    dtype = torch_dtype(config.dtype)
     tissue = hex_sheet(config.nx, config.ny, z_noise=config.z_noise, batch_size=config.replicas, seed=config.seeds,
+                       device=config.device,
                        type_names=TYPES, dtype=dtype)
-    types = torch.as_tensor(cell_types(config)).expand(config.replicas, -1).clone()
+    types = torch.as_tensor(cell_types(config), device=tissue.device).expand(config.replicas, -1).clone()
     tissue = tissue.replace(cell_type=types)
     s, f, a = TYPES
     pat = Pattern.build(
@@ -224,7 +228,7 @@ def build(config: Config) -> tuple[Tissue, Pattern]:
                  (a, f): config.cable_base},
         profiles=[{"pair": (a, f), "base": config.cable_base, "amp": config.cable_amp,
                    "width": config.cable_width}],
-        dtype=dtype,
+        dtype=dtype, device=config.device,
     )
     pat = pat.expand(config.replicas).with_centre_from(tissue, a)
     return tissue, pat
@@ -282,10 +286,8 @@ def topology_pass(config: Config) -> CrushedCellStop:
 
 
 def dynamics(config: Config) -> DynamicsConfig:
-    """The integrator settings of the study."""
-    return DynamicsConfig(integrator="euler", dt0=config.dt_max, dt_max=config.dt_max, max_step=config.max_step,
-                          t_max=config.t_max, force_tol=config.force_tol, record_every=config.record_every,
-                          check_every=config.record_every)
+    """The integrator settings of the study (``config.dynamics``)."""
+    return config.dynamics
 
 
 # ------------------------------------------------------------------ measures
