@@ -217,8 +217,9 @@ class TrajectoryWriter:
         mode: ``"w"`` replace the file; ``"a"`` add the run to an existing file, or append
             frames to it if the group already exists (resuming; sizes must agree).
         step_offset: added to the step numbers passed to the hook (default: 0 for a new
-            run, the last recorded step when appending). A run resumed from an earlier
-            frame should pass that frame's step.
+            run, the last recorded step when appending). A run continued from a frame's
+            ``RunState`` (``simulate(..., state=...)``) counts global steps: pass 0; a run
+            restarted at step 0 from a frame's tissue passes that frame's step.
         metadata: JSON-serialisable mapping stored with the run (e.g. the config).
         compression: h5py compression filter for the frame data (None, "lzf", "gzip").
     """
