@@ -159,7 +159,9 @@ class _Job:
         self.start = time.perf_counter()
         self.files = None
         if out is not None:
-            self.files = {name: TableFile(out / f"{name}.parquet") for name in ("results", "timeseries", "events")}
+            columns = {"results": list(ensemble.table.columns) + STANDARD_COLUMNS, "timeseries": TIMESERIES_COLUMNS,
+                       "events": list(_empty_events(ensemble.topology).columns)}
+            self.files = {name: TableFile(out / f"{name}.parquet", cols) for name, cols in columns.items()}
             for t in self.files.values():
                 t.touch()
 
