@@ -102,6 +102,14 @@ def test_group_unknown_to_a_study_is_rejected():
         _compose(["experiment=intercalation", "tissue=small"])
 
 
+def test_dynamics_and_device_groups_apply_to_the_appendage():
+    pytest.importorskip(STUDIES["appendage"].module)
+    cfg = _compose(["experiment=appendage", "dynamics=heun", "device=cpu32"])
+    _, config = study_config(cfg)
+    assert config.dynamics.integrator == "heun" and config.dynamics.t_max == 60.0
+    assert (config.device, config.dtype) == ("cpu", "float32")
+
+
 def test_cfg_job_prints_the_resolved_config():
     out = _app(["--cfg", "job", "tissue=small"])
     assert out.returncode == 0, out.stderr
@@ -137,8 +145,9 @@ def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
     out = _app([*QUICK, f"hydra.run.dir={tmp_path}"])
     assert out.returncode == 0, out.stderr
     for name in ("results.parquet", "timeseries.parquet", "events.parquet", "final_geometry.npz", "final.h5",
-                 ".hydra/config.yaml"):
+                 "config.json", "job_summary.json", "summary.png", ".hydra/config.yaml"):
         assert (tmp_path / name).is_file(), name
+    assert "tissues per outcome" in out.stdout and "max_time" in out.stdout and str(tmp_path) in out.stdout
     results = pd.read_parquet(tmp_path / "results.parquet")
     assert len(results) == 1
     assert {"T", "seed", "c", "f", "outcome", "t_end", "energy", "height", "n_t1"} <= set(results.columns)
@@ -146,10 +155,10 @@ def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
     assert {"tissue", "t", "energy", "force_norm", "height", "n_t1"} <= set(ts.columns) and len(ts) > 1
 
 
-def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
-    # tissue 0 (T = 0.5) relaxes to the flat state within a few hundred steps; tissue 1 (T = 2)
-    # buckles slowly and runs on until killed
-    args = ["tissue=tiny", "experiment.T=[0.5,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
+def test_killed_job_keeps_the_rows_and_events_of_finished_tissues(tmp_path):
+    # tissue 0 (T = 7) makes hundreds of T1s and closes its ring within ~1000 steps;
+    # tissue 1 (T = 2) buckles slowly and runs on until killed
+    args = ["tissue=tiny", "experiment.T=[7.0,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
             "experiment.dynamics.t_max=1e6",
             "experiment.dynamics.check_every=20", "threads=1", "progress=false", f"hydra.run.dir={tmp_path}"]
     env = {**os.environ, "CI": "true"}
@@ -157,7 +166,7 @@ def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     results = tmp_path / "results.parquet"
     try:
-        deadline = time.time() + 90
+        deadline = time.time() + 120
         rows = pd.DataFrame()
         while time.time() < deadline and proc.poll() is None:
             time.sleep(0.5)
@@ -171,9 +180,16 @@ def test_killed_job_keeps_the_rows_of_finished_tissues(tmp_path):
         proc.wait()
     rows = pd.read_parquet(results)
     assert list(rows["tissue"]) == [0]
-    assert rows["outcome"].iloc[0] == "equilibrated"
-    assert (tmp_path / "timeseries.parquet").is_file() and (tmp_path / "final_geometry.npz").is_file()
-    assert not (tmp_path / "final.h5").exists()
+    assert rows["outcome"].iloc[0] in ("pinched", "closed_flat", "collapsed")
+    events = pd.read_parquet(tmp_path / "events.parquet")
+    n_t1 = int(rows["n_t1"].iloc[0])
+    assert n_t1 > 50 and set(events["tissue"]) == {0}
+    assert (events["kind"] == "t1").sum() == n_t1 and (events["kind"] == "t2").sum() == rows["n_t2"].iloc[0]
+    ts = pd.read_parquet(tmp_path / "timeseries.parquet")
+    assert set(ts["tissue"]) == {0} and ts["step"].max() == rows["step_end"].iloc[0]
+    assert ts["n_t1"].iloc[-1] == n_t1
+    assert (tmp_path / "final_geometry.npz").is_file() and (tmp_path / "config.json").is_file()
+    assert not (tmp_path / "final.h5").exists() and not (tmp_path / "job_summary.json").exists()
 
 
 @pytest.mark.parametrize("launcher, threads", [("slurm", 4), ("local", 1), ("joblib", 1), ("basic", 16)])
@@ -183,3 +199,22 @@ def test_launcher_configs_compose_and_set_the_threads(launcher, threads):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose("config", overrides=[f"hydra/launcher={launcher}"], return_hydra_config=True)
     assert job_threads(0, cfg.hydra.launcher, cpu_count=16) == threads
+
+
+def test_a_joblib_multirun_runs_two_studies_side_by_side(tmp_path):
+    # two small buckling scans as extra experiment options (a sweep's overrides must fit
+    # every study of the sweep, so each option carries its own sizes)
+    small = ("nx: 6\nny: 7\npatch_radius: 1.1\nstretches: [1.0]\nbendings: [0.0]\nn_bisect: 0\nrender: false\n"
+             "max_steps: 3000\n")
+    extra = tmp_path / "conf" / "experiment"
+    extra.mkdir(parents=True)
+    for study in ("cable_buckling", "stiffness_buckling"):
+        (extra / f"small_{study}.yaml").write_text(f"defaults:\n  - {study}_schema\n  - _self_\n{small}")
+    out = _app(["-m", f"--config-dir={tmp_path / 'conf'}", "experiment=small_cable_buckling,small_stiffness_buckling",
+                "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={tmp_path / 'sweep'}",
+                "threads=1", "progress=false"], timeout=300)
+    assert out.returncode == 0, out.stderr
+    cable = pd.read_csv(tmp_path / "sweep" / "0" / "cable_tissues.csv")
+    stiffness = pd.read_csv(tmp_path / "sweep" / "1" / "stiffness_tissues.csv")
+    assert "T" in cable and "f" in stiffness and len(cable) > 2 and len(stiffness) > 2
+    assert "joblib" in (tmp_path / "sweep" / "multirun.yaml").read_text()
