@@ -280,17 +280,8 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
     buck_ok = (eq.buckled.status == EQUILIBRATED).view(len(cases), n).cpu().numpy()
     h_sheet = _sheet_height(eq.buckled).view(len(cases), n).cpu().numpy()
 
-    # onset of h: first grid point from the stable side above h_tol, bracketed by its predecessor
     vals = np.asarray(values)
-    order = np.arange(n) if unstable_above else np.arange(n)[::-1]
-    lo = np.full(len(cases), math.nan)
-    hi = np.full(len(cases), math.nan)
-    for i in range(len(cases)):  # per case bookkeeping on a few numbers, not a hot loop
-        above = [k for k in order if h[i, k] > cfg.h_tol]
-        if above and above[0] != order[0]:
-            k = above[0]
-            prev = order[list(order).index(k) - 1]
-            lo[i], hi[i] = sorted((vals[prev], vals[k]))
+    lo, hi = _height_brackets(cfg, vals, h, unstable_above)
     spacing = hi - lo
     t0 = time.perf_counter()
     live = np.flatnonzero(np.isfinite(lo))
@@ -342,6 +333,23 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
         result.files = _write(result, name, column, cfg, Path(out_dir))
     say(f"done in {timings['total']:.1f}s")
     return result
+
+
+def _height_brackets(cfg: _Common, vals: np.ndarray, h: np.ndarray, unstable_above: bool
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per case (rows of ``h``), the grid interval of the onset of ``h > h_tol``: the first
+    grid point from the stable side above the tolerance and its predecessor (nan: none)."""
+    n = len(vals)
+    order = np.arange(n) if unstable_above else np.arange(n)[::-1]
+    lo = np.full(h.shape[0], math.nan)
+    hi = np.full(h.shape[0], math.nan)
+    for i in range(h.shape[0]):  # per case bookkeeping on a few numbers, not a hot loop
+        above = [k for k in order if h[i, k] > cfg.h_tol]
+        if above and above[0] != order[0]:
+            k = above[0]
+            prev = order[list(order).index(k) - 1]
+            lo[i], hi[i] = sorted((vals[prev], vals[k]))
+    return lo, hi
 
 
 def _bisect_lambda(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndarray, lam: np.ndarray, make_pattern,

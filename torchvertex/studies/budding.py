@@ -93,6 +93,8 @@ class Config:
         topology: T1 policy and threshold (:mod:`torchvertex.topology`).
         device, dtype: where and in which precision to run.
         save_geometry: write ``final_geometry.npz`` and ``final.h5``.
+        trajectory_every: steps between frames of a resumable ``trajectory.h5`` (a multiple
+            of ``dynamics.check_every``; 0: none).
         compact_every: steps per round; stopped tissues leave the batch between rounds
             (0: one round, the batch keeps its size).
     """
@@ -111,6 +113,7 @@ class Config:
     dtype: str = "float64"
     save_geometry: bool = True
     compact_every: int = 200
+    trajectory_every: int = 0
 
     def __post_init__(self) -> None:
         if not self.T:
@@ -219,7 +222,8 @@ def run(config: Config = Config(), out_dir: Path | str | None = None, progress: 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "budding_config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     sol = run_ensemble(ens, config.dynamics, out_dir, compact_every=config.compact_every,
-                       save_geometry=config.save_geometry, config=config, progress=progress)
+                       trajectory_every=config.trajectory_every, save_geometry=config.save_geometry, config=config,
+                       progress=progress)
     results = sol.results[RESULT_COLUMNS]
     if out_dir is not None:
         plot_summary(results, sol.tissue, ens.source).savefig(Path(out_dir) / "summary.png", dpi=100)
