@@ -5,7 +5,10 @@
 OUT_DIR (default: this directory): ``fig6_results.csv`` (one row per tissue),
 ``fig6_energy.png`` (E(t) of every tissue, one colour per c, 3D solid and 2D dashed: Fig. 6E),
 ``fig6_sections.png`` (side sections of the final 3D states: Fig. 6D) and
-``fig6_3d_vs_2d.csv`` (final energy of each 3D tissue against its 2D twin).
+``fig6_3d_vs_2d.csv`` (final energy of each 3D tissue against its 2D twin) and
+``fig6_t1_storms.csv`` (per tissue: T1s, stochastic attempts that kept the neighbours,
+distinct junctions, the fraction of attempts that re-form a junction seen before, the
+largest number of attempts of one junction, T2s).
 """
 
 from __future__ import annotations
@@ -25,6 +28,22 @@ COLUMNS = ["c", "dim", "seed", "outcome", "t_end", "energy", "height", "bud_heig
 
 def jobs(sweep: Path) -> list[Path]:
     return sorted((p for p in sweep.iterdir() if (p / "results.parquet").exists()), key=lambda p: int(p.name))
+
+
+def storms(sweep: Path) -> pd.DataFrame:
+    """T1-storm statistics of every tissue of the sweep (one row each)."""
+    rows = []
+    for job in jobs(sweep):
+        res, ev = pd.read_parquet(job / "results.parquet"), pd.read_parquet(job / "events.parquet")
+        for t in res.itertuples():
+            mine = ev[ev["tissue"] == t.tissue]
+            moves = mine[mine["kind"].isin(["t1", "kept"])]
+            per = moves.groupby("edge").size()
+            rows.append(dict(c=t.c, dim=t.dim, seed=t.seed, outcome=t.outcome, n_t1=int((mine["kind"] == "t1").sum()),
+                             kept=int((mine["kind"] == "kept").sum()), junctions=len(per),
+                             repeat_fraction=1 - len(per) / max(len(moves), 1),
+                             max_attempts=int(per.max()) if len(per) else 0, n_t2=int((mine["kind"] == "t2").sum())))
+    return pd.DataFrame(rows).sort_values(["c", "dim", "seed"])
 
 
 def main(sweep: Path, out: Path) -> None:
@@ -63,6 +82,7 @@ def main(sweep: Path, out: Path) -> None:
     pair = pair.assign(difference=pair["energy_3d"] - pair["energy_2d"])
     pair[["c", "seed", "outcome_3d", "t_end_3d", "energy_3d", "energy_2d", "difference"]].to_csv(
         out / "fig6_3d_vs_2d.csv", index=False)
+    storms(sweep).to_csv(out / "fig6_t1_storms.csv", index=False)
     print(res[COLUMNS].to_string(index=False))
 
 
