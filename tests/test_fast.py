@@ -124,3 +124,19 @@ def test_compiled_kernel_equals_eager():
     assert torch.allclose(a0, a1, rtol=1e-13)
     e2, f2 = tv.energy_and_forces(t, p, compile=True)
     assert torch.allclose(e0, e2, rtol=1e-12) and torch.allclose(f0, f2, atol=1e-12)
+
+
+def test_forces_do_not_depend_on_the_widest_cell_of_the_batch():
+    """The loops are cut to the batch's widest live cell; a tissue's energy and forces must
+    be the same bits alone and beside a tissue with a 7-sided cell (wider loops)."""
+    from torchvertex import topology as topo
+
+    t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
+    for k in (40, 10, 10, 10):
+        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
+        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    assert t.sides[0].max() < t.sides[1].max()
+    for c in (0.0, 0.1):
+        e_b, f_b = tv.energy_and_forces(t, tv.Params(c=c))
+        e_1, f_1 = tv.energy_and_forces(t.select([0]), tv.Params(c=c))
+        assert torch.equal(e_b[0], e_1[0]) and torch.equal(f_b[0], f_1[0])

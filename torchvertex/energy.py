@@ -152,6 +152,21 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
             _batched(params.A0, B, C), c, hface, finc, interior)
 
 
+def slot_sum(v: torch.Tensor) -> torch.Tensor:
+    """``[..., K] -> [...]``: the sum over loop slots, added in slot order.
+
+    The loops are cut to the widest live cell of the batch, so a tissue's loops carry as
+    many trailing padding slots (exact zeros) as the widest cell of its batch asks for. A
+    vectorised reduction would add them in a width-dependent order and change the last
+    bit; added one slot after the other, trailing zeros change nothing, so a tissue's
+    energy and forces are the same bits whatever batch it is in.
+    """
+    out = v[..., 0]
+    for k in range(1, v.shape[-1]):  # a loop over polygon slots (K <= max_sides), not over cells or tissues
+        out = out + v[..., k]
+    return out
+
+
 def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor | None, mask: torch.Tensor,
                       wsig: torch.Tensor, a: Value, b: Value, A0: Value, c: torch.Tensor | None,
                       hface: torch.Tensor | None, finc: torch.Tensor | None,
@@ -169,13 +184,13 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     xr = xl - xl[..., :1].detach()  # [B, 3, C, K]: each coordinate contiguous for the elementwise ops
     xn = xr.roll(-1, -1)
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
-    va = 0.5 * torch.stack(((y0 * z1 - z0 * y1).sum(-1), (z0 * x1 - x0 * z1).sum(-1),
-                            (x0 * y1 - y0 * x1).sum(-1)), -1)
+    va = 0.5 * torch.stack((slot_sum(y0 * z1 - z0 * y1), slot_sum(z0 * x1 - x0 * z1),
+                            slot_sum(x0 * y1 - y0 * x1)), -1)
     area = norm(va)
     length = norm(xn - xr, mask, dim=1)
     alive = mask[..., 0]  # a dead (extruded) cell has no real loop slot and no energy
-    cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(length.sum(-1), b)) * alive
-    total = (cell + line_tension_energy(length, wsig)).sum(-1)
+    cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(slot_sum(length), b)) * alive
+    total = (cell + slot_sum(wsig * length)).sum(-1)
     if c is not None:
         normal = va / area.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
         n = gather_rows(normal, hface, finc).view(B, -1, 2, 3)
