@@ -236,3 +236,17 @@ def test_dead_cells_are_left_out_of_exports_and_renders(tmp_path):
     plot_tissue_3d(after, 0, p, ax=fig.add_subplot(1, 2, 1, projection="3d"), colorbar=False)
     plot_top_view(after, 0, p, ax=fig.add_subplot(1, 2, 2))
     fig.savefig(tmp_path / "after.png")
+
+
+def test_the_pinch_config_group_describes_the_criterion_with_its_defaults():
+    """``PinchConfig`` (the app's settings) and ``PinchCriterion`` (the rules) name the same
+    fields with the same defaults, so the config builds exactly the criterion it describes."""
+    import dataclasses
+
+    from torchvertex.settings import PinchConfig, TopologyConfig
+
+    config = {f.name: f.default for f in dataclasses.fields(PinchConfig) if f.name != "enabled"}
+    rules = {f.name: f.default for f in dataclasses.fields(PinchCriterion) if f.name != "patch"}
+    assert config == rules
+    built = TopologyConfig(pinch=PinchConfig(one_side=0.5)).build(patch="patch").pinch
+    assert built == PinchCriterion(one_side=0.5)

@@ -7,6 +7,7 @@ them with Hydra as the ``tissue`` and ``topology`` config groups.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -129,10 +130,8 @@ class TopologyConfig:
         """The :class:`torchvertex.topology.T1Pass` these settings describe."""
         from .topology import PinchCriterion, StochasticResolution, T1Pass
 
-        p = self.pinch
-        pinch = PinchCriterion(patch=patch, neck_fraction=p.neck_fraction, min_ring_edges=p.min_ring_edges,
-                               bud_aspect=p.bud_aspect, one_side=p.one_side, collapse_fraction=p.collapse_fraction,
-                               flat_height=p.flat_height, every=p.every) if p.enabled else None
+        rules = {k: v for k, v in dataclasses.asdict(self.pinch).items() if k != "enabled"}
+        pinch = PinchCriterion(patch=patch, **rules) if self.pinch.enabled else None
         stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
                                           max_angle=self.max_angle, length_spread=self.length_spread)
         return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
