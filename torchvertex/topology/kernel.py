@@ -1,0 +1,279 @@
+"""The T1 kernel: which edges may change and the batched resolution of the short ones.
+
+:func:`resolve` runs steps 2–5 of the pass (see :mod:`torchvertex.topology`) on all
+tissues at once: candidates, the non-conflicting set, the new positions and the rewiring,
+with the event-log rows. It holds no state; :class:`~torchvertex.topology.T1Pass` calls it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .. import rng
+from ..errors import ConfigError
+from ..halfedge import (
+    compact,
+    gather_at,
+    normalize,
+    prev_half_edge,
+    rotate,
+    scatter_at,
+    select_disjoint,
+    sides_of,
+    sub_geometry,
+    walk_vertex,
+)
+from ..tissue import FAILED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
+
+POLICIES = ("intercalate", "merge", "stochastic")
+INTERCALATE, MERGE, STOCHASTIC = 0, 1, 2
+#: Event kinds of the log: a T1, a stochastic attempt that kept the neighbours, a merge,
+#: a T2 extrusion.
+KINDS = ("t1", "kept", "merge", "t2")
+KIND_T1, KIND_KEPT, KIND_MERGE, KIND_T2 = 0, 1, 2, 3
+
+# ---------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class StochasticResolution:
+    """Noisy resolution of stubborn junctions (policy ``"stochastic"``).
+
+    A junction (an edge id) is *stubborn* when it is short again within a window of its own
+    last topology change: ``t − edge_t1_time ≤ max(window_time, window_steps · Δt)``.
+    Such a junction is resolved with four uniform numbers ``u0..u3`` in [0, 1) drawn from
+    the tissue's own counter-based stream (:mod:`torchvertex.rng`):
+
+    * ``u0 < flip_probability``: the T1 is carried out (the neighbours are exchanged);
+      otherwise the current neighbours are kept and the edge is re-extended across the same
+      pair of cells (logged as kind ``"kept"``);
+    * the new edge's direction (the deterministic one: ``centroid(A) − centroid(B)`` for a
+      T1, ``centroid(C) − centroid(D)`` when kept) is rotated about the junction's normal
+      (the unit sum of the vector areas of A, B, C, D) by the angle
+      ``max_angle · (2 u1 − 1)`` degrees;
+    * its length is ``new_length_factor · (1 + length_spread · u2)`` times the old length;
+    * ``u3`` is the edge's new tension noise (``edge_noise = 2 u3 − 1``) after a T1 (the
+      same draw serves every T1, stubborn or not).
+
+    Every stubborn resolution counts as one attempt of the junction (``edge_t1_count``).
+    A junction that is not stubborn is resolved deterministically, as ``"intercalate"``.
+    When both configurations of a junction shrink (a stable 4-fold vertex, e.g. all four
+    cells under high tension) no resolution ends its cycle; with ``merge_after = n`` a
+    stubborn junction that has made ``n`` attempts is merged instead (kept as a 4-fold
+    vertex, as the ``"merge"`` policy does), which ends it.
+    """
+
+    window_time: float = 0.0
+    window_steps: float = 20.0
+    flip_probability: float = 0.5
+    max_angle: float = 30.0
+    length_spread: float = 1.0
+    merge_after: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.window_time < 0 or self.window_steps < 0:
+            raise ConfigError("stochastic windows must be >= 0")
+        if not 0.0 <= self.flip_probability <= 1.0:
+            raise ConfigError(f"flip_probability must lie in [0, 1], got {self.flip_probability}")
+        if not 0.0 <= self.max_angle <= 180.0:
+            raise ConfigError(f"max_angle must lie in [0, 180] degrees, got {self.max_angle}")
+        if self.length_spread < 0:
+            raise ConfigError(f"length_spread must be >= 0, got {self.length_spread}")
+        if self.merge_after is not None and self.merge_after < 1:
+            raise ConfigError(f"merge_after must be >= 1 or None, got {self.merge_after}")
+
+
+# --------------------------------------------------------------- the kernel
+def eligible_edges(tissue: Tissue) -> torch.Tensor:
+    """``[B, E]`` bool, live edges that may take part in a T1 or a merge at all.
+
+    Both cells of the edge have at least 4 sides and both vertices are free and interior.
+    Short edges are filtered by this before they compete for the ``max_events`` candidate
+    slots, so a short edge that can never be resolved (a side of a triangle, an edge at
+    the fixed boundary) does not hold a slot for ever and block the others.
+    """
+    B = tissue.batch_size
+    face, origin = tissue.face.long(), tissue.origin.long()
+    ok_v = tissue.free.any(-1) & ~tissue.boundary_vertex
+    ok_h = (face >= 0) & (tissue.sides.gather(1, face.clamp_min(0)) >= 4) & ok_v.gather(1, origin)
+    return tissue.edge_alive & ok_h.view(B, -1, 2).all(-1)
+
+
+def resolve(
+    tissue: Tissue,
+    short: torch.Tensor,
+    lengths: torch.Tensor,
+    policy: torch.Tensor,
+    length_factor: float,
+    stoch: StochasticResolution,
+    max_events: int,
+    rounds: int,
+    max_valence: int,
+) -> tuple[Tissue, torch.Tensor]:
+    """Resolve the short edges ``short`` ``[B, E]`` (lengths ``[B, E]``) of every tissue.
+
+    ``policy`` ``[B]`` holds each tissue's policy code. Returns the new tissue, the
+    event-log rows ``[B * M, 16]`` (the last column flags the real events) and ``[B]`` the
+    T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
+    reason "loop overflow").
+    """
+    j = _junctions(tissue, short, policy, stoch, max_events, max_valence)
+    _choose(tissue, j, lengths, stoch, rounds)
+    x_new = _new_positions(tissue, j, length_factor, stoch)
+    new = _rewire(tissue, j, x_new)
+    return new, _event_rows(tissue, j), j["no_room"].sum(1)
+
+
+def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch: StochasticResolution,
+               max_events: int, max_valence: int) -> dict[str, torch.Tensor]:
+    """The first ``max_events`` short edges of each tissue ``[B, M]`` and their
+    neighbourhoods: half-edges, vertices, the four cells, which may change and how."""
+    B, E, K = tissue.batch_size, tissue.n_edges, tissue.max_sides
+    nxt, org, face = tissue.next.long(), tissue.origin.long(), tissue.face.long()
+    M = min(max_events, E)
+    e, cand = compact(short, M)
+    h = 2 * e.clamp_min(0)
+    t = h + 1
+    hn, tn = gather_at(nxt, h), gather_at(nxt, t)
+    hp, tp = prev_half_edge(nxt, h, K + 1), prev_half_edge(nxt, t, K + 1)
+    i, j = gather_at(org, h), gather_at(org, t)
+    A, Bc = gather_at(face, h), gather_at(face, t)
+    Cc, D = gather_at(face, tn ^ 1), gather_at(face, hn ^ 1)
+    out_i, faces_i, closed_i, inner_i = walk_vertex(nxt, face, h, max_valence)
+    out_j, faces_j, closed_j, inner_j = walk_vertex(nxt, face, t, max_valence)
+    three_i = closed_i & (out_i[..., 3:] < 0).all(-1) & (out_i[..., 2] >= 0)
+    three_j = closed_j & (out_j[..., 3:] < 0).all(-1) & (out_j[..., 2] >= 0)
+    free = tissue.free.any(-1)
+    movable = gather_at(free, i) & gather_at(free, j) & closed_i & closed_j & inner_i & inner_j
+    four = torch.stack([A, Bc, Cc, D], -1)
+    sides = sides_of(tissue, four)
+    distinct = (A != Bc) & (A != Cc) & (A != D) & (Bc != Cc) & (Bc != D) & (Cc != D)
+    pol = policy.unsqueeze(1).expand(B, M)
+    now = tissue.t.unsqueeze(1)
+    window = torch.clamp_min(stoch.window_steps * tissue.dt, stoch.window_time).unsqueeze(1)
+    recent = (pol == STOCHASTIC) & (now - gather_at(tissue.edge_t1_time, e) <= window)
+    is_merge = pol == MERGE
+    if stoch.merge_after is not None:
+        is_merge = is_merge | (recent & (gather_at(tissue.edge_t1_count, e) >= stoch.merge_after))
+    roomy = (sides[..., 2] < K) & (sides[..., 3] < K)
+    basic = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc)
+    ok = basic & (is_merge | (three_i & three_j & distinct & roomy))
+    no_room = basic & ~is_merge & three_i & three_j & distinct & ~roomy
+    return dict(e=e, h=h, t=t, hn=hn, tn=tn, hp=hp, tp=tp, i=i, j=j, A=A, Bc=Bc, Cc=Cc, D=D, out_j=out_j,
+                cells=torch.cat([faces_i, faces_j], -1), four=four, pol=pol, now=now, recent=recent,
+                is_merge=is_merge, ok=ok, no_room=no_room, nxt=nxt, org=org, face=face)
+
+
+def _choose(tissue: Tissue, j: dict[str, torch.Tensor], lengths: torch.Tensor, stoch: StochasticResolution,
+            rounds: int) -> None:
+    """Add to ``j`` the events of this pass: a non-conflicting set (a candidate touches every
+    cell around its two vertices; shortest first), split into T1s, kept and merges, with
+    the stochastic resolution's draws ``u [B, M, 4]``."""
+    B, M = j["e"].shape
+    length = gather_at(lengths, j["e"])
+    order = torch.argsort(torch.where(j["ok"], length, math.inf), dim=1, stable=True)
+    key = torch.empty_like(order).scatter_(1, order, torch.arange(M, device=tissue.device).expand(B, M))
+    ev = select_disjoint(j["cells"], j["ok"], key, tissue.n_cells, rounds)
+    stubborn = ev & j["recent"] & ~j["is_merge"]
+    u = rng.uniform(tissue.seed, tissue.rng_counter, (M, 4), tissue.dtype)
+    flip = ~stubborn | (u[..., 0] < stoch.flip_probability)
+    j.update(length=length, ev=ev, stubborn=stubborn, u=u, t1=ev & ~j["is_merge"] & flip,
+             kept=ev & ~j["is_merge"] & ~flip, merge=ev & j["is_merge"])
+
+
+def _new_positions(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: float,
+                   stoch: StochasticResolution) -> torch.Tensor:
+    """``[B, V, 3]`` positions after the events: the new edge keeps the old midpoint, points
+    along ``centroid(A) − centroid(B)`` (T1) or ``centroid(C) − centroid(D)`` (kept), possibly
+    rotated and stretched (stochastic); a merge puts both vertices at the midpoint."""
+    x, i, jj, t1, stubborn, u = tissue.x, j["i"], j["j"], j["t1"], j["stubborn"], j["u"]
+    B, M = i.shape
+    moved = t1 | j["kept"]
+    xi, xj = x.gather(1, i.unsqueeze(-1).expand(B, M, 3)), x.gather(1, jj.unsqueeze(-1).expand(B, M, 3))
+    mid = 0.5 * (xi + xj)
+    cen, varea = sub_geometry(tissue, j["four"])
+    d_t1 = normalize(cen[..., 0, :] - cen[..., 1, :])
+    d_kept = normalize(cen[..., 2, :] - cen[..., 3, :])
+    d = torch.where(t1.unsqueeze(-1), d_t1, d_kept)
+    axis = normalize(varea.sum(-2))
+    angle = torch.where(stubborn, math.radians(stoch.max_angle) * (2 * u[..., 1] - 1), 0.0)
+    d = normalize(rotate(d, axis, angle))
+    factor = length_factor * torch.where(stubborn, 1 + stoch.length_spread * u[..., 2], 1.0)
+    half = (0.5 * factor * j["length"]).unsqueeze(-1) * d
+    pi = torch.where(moved.unsqueeze(-1), mid + half, mid)
+    pj = torch.where(moved.unsqueeze(-1), mid - half, mid)
+    fr_i = tissue.free.gather(1, i.unsqueeze(-1).expand(B, M, 3))
+    fr_j = tissue.free.gather(1, jj.unsqueeze(-1).expand(B, M, 3))
+    pi, pj = torch.where(fr_i, pi, xi), torch.where(fr_j, pj, xj)
+    return scatter_at(x, torch.stack([i, jj], -1), torch.stack([pi, pj], -2), j["ev"].unsqueeze(-1).expand(B, M, 2))
+
+
+def _rewire(tissue: Tissue, j: dict[str, torch.Tensor], x_new: torch.Tensor) -> Tissue:
+    """The new tissue: T1 and merge slots rewired (one batch of scatters per array), loops
+    of the touched cells rebuilt, junction bookkeeping and counters updated."""
+    h, t, hn, tn, hp, tp, i, A, Bc = (j[k] for k in ("h", "t", "hn", "tn", "hp", "tp", "i", "A", "Bc"))
+    t1, merge, ev, e, u, cells = j["t1"], j["merge"], j["ev"], j["e"], j["u"], j["cells"]
+    B, M = h.shape
+    K = tissue.max_sides
+    m1, mm = t1.unsqueeze(-1), merge.unsqueeze(-1)
+    next_idx = torch.stack([hp, tp, hn ^ 1, h, tn ^ 1, t], -1)
+    next_val_t1 = torch.stack([hn, tn, h, tp ^ 1, t, hp ^ 1], -1)
+    next_val_mg = torch.stack([hn, tn, hn ^ 1, h, tn ^ 1, t], -1)
+    slot = torch.arange(6, device=tissue.device)
+    keep_mg = (slot != 2) & (slot != 4)  # a merge writes next[hp], next[tp], next[h], next[t]
+    next_val = torch.where(m1, next_val_t1, next_val_mg)
+    # merged edges point to themselves (dead): next[h] = h, next[t] = t
+    next_val = torch.where(mm & (slot == 3), h.unsqueeze(-1), next_val)
+    next_val = torch.where(mm & (slot == 5), t.unsqueeze(-1), next_val)
+    next_ok = m1.expand(B, M, 6) | (mm & keep_mg)
+    nxt_new = scatter_at(j["nxt"], next_idx, next_val, next_ok)
+    # origins: T1 moves hn to i and tn to j; a merge moves every half-edge leaving j to i
+    out_j = j["out_j"]
+    org_idx = torch.cat([torch.stack([hn, tn], -1), out_j], -1)
+    org_val = torch.cat([torch.stack([i, j["j"]], -1), i.unsqueeze(-1).expand_as(out_j)], -1)
+    org_ok = torch.cat([m1.expand(B, M, 2), mm & (out_j >= 0)], -1)
+    org_new = scatter_at(j["org"], org_idx, org_val, org_ok)
+    face_new = scatter_at(j["face"], torch.stack([h, t], -1), torch.stack([j["D"], j["Cc"]], -1), m1.expand(B, M, 2))
+    fs = tissue.face_start.long()
+    fs_a = torch.where(gather_at(fs, A) == h, hn, gather_at(fs, A))
+    fs_b = torch.where(gather_at(fs, Bc) == t, tn, gather_at(fs, Bc))
+    fs_new = scatter_at(fs, torch.stack([A, Bc], -1), torch.stack([fs_a, fs_b], -1),
+                        (t1 | merge).unsqueeze(-1).expand(B, M, 2))
+    # loops of the touched cells only
+    changed = (t1 | merge).unsqueeze(-1) & (cells >= 0)
+    touched = torch.where(changed, cells, 0).view(B, -1)
+    loops, loop_he, overflow = build_loops(org_new, nxt_new, gather_at(fs_new, touched), K)
+    loops_new = scatter_at(tissue.loops, touched, loops, changed.view(B, -1))
+    loop_he_new = scatter_at(tissue.loop_he, touched, loop_he, changed.view(B, -1))
+    overflow = (overflow | j["no_room"].any(1)) & (tissue.status == RUNNING)
+    # bookkeeping
+    count = gather_at(tissue.edge_t1_count.long(), e) + 1
+    j["count"] = count
+    return tissue.replace(
+        x=x_new, origin=org_new.to(torch.int32), next=nxt_new.to(torch.int32), face=face_new.to(torch.int32),
+        face_start=fs_new.to(torch.int32), loops=loops_new, loop_he=loop_he_new,
+        vertex_alive=scatter_at(tissue.vertex_alive, j["j"], torch.zeros_like(merge), merge),
+        edge_alive=scatter_at(tissue.edge_alive, e, torch.zeros_like(merge), merge),
+        edge_noise=scatter_at(tissue.edge_noise, e, 2 * u[..., 3] - 1, t1),
+        edge_t1_count=scatter_at(tissue.edge_t1_count, e, count, ev),
+        edge_t1_time=scatter_at(tissue.edge_t1_time, e, j["now"].expand(B, M), ev),
+        n_t1=tissue.n_t1 + t1.sum(1), rng_counter=tissue.rng_counter + ev.any(1),
+        status=torch.where(overflow, FAILED, tissue.status),
+        reason=torch.where(overflow, REASON_OVERFLOW, tissue.reason),
+    )
+
+
+def _event_rows(tissue: Tissue, j: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[B * M, 16]`` event-log rows of the pass (the last column flags real events)."""
+    t1, kept, merge, A, Bc = j["t1"], j["kept"], j["merge"], j["A"], j["Bc"]
+    B, M = t1.shape
+    kind = torch.where(t1, KIND_T1, torch.where(kept, KIND_KEPT, KIND_MERGE))
+    none = torch.full_like(A, -1)
+    cols = [
+        torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), j["now"].expand(B, M), j["e"],
+        torch.where(t1 | merge, A, none), torch.where(t1 | merge, Bc, none),
+        torch.where(t1, j["Cc"], none), torch.where(t1, j["D"], none), j["pol"], kind, j["count"], none, none, none,
+        none, none, j["ev"],
+    ]
+    return torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))

@@ -1,0 +1,347 @@
+"""The T1 pass: the per-step callable of :func:`torchvertex.simulate` (detection, the
+kernel, T2 extrusion, pinch-off detection, the on-device event log) and forced changes."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ..errors import ConfigError, MeshError
+from ..extrusion import crushed_triangles, extrude
+from ..geometry import edge_lengths
+from ..outcomes import NoPatchError, PinchCriterion
+from ..params import Params
+from ..patterning import Pattern
+from ..tissue import RUNNING, Tissue
+from .invariants import check_topology, euler_characteristic
+from .kernel import KIND_T2, KINDS, POLICIES, StochasticResolution, eligible_edges, resolve
+
+_LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
+                "cell", "cell_type", "nb_a", "nb_b", "nb_c")
+
+
+class ThresholdError(ConfigError):
+    """A T1 threshold (or a factor of it) is not a positive number."""
+
+
+class UnknownPolicyError(ConfigError):
+    """A topology policy name is not one of :data:`POLICIES`."""
+
+
+
+# ------------------------------------------------------------------- the pass
+def _policy_codes(policy: str | Sequence[str]) -> tuple[str, ...]:
+    names = (policy,) if isinstance(policy, str) else tuple(policy)
+    if not names:
+        raise UnknownPolicyError("policy must be a name or a non-empty sequence of names")
+    for p in names:
+        if p not in POLICIES:
+            raise UnknownPolicyError(f"unknown topology policy {p!r}; choose one of {POLICIES}")
+    return names
+
+
+class T1Pass:
+    """Batched T1 transitions / merges and pinch-off detection, run after every step.
+
+    Use it as ``simulate(tissue, pattern, cfg, topology=T1Pass(...))``; afterwards
+    :meth:`events` gives the event log.
+
+    Args:
+        policy: ``"intercalate"``, ``"merge"`` or ``"stochastic"``, or one name per tissue.
+        threshold: a fixed T1 length; ``None`` (default) uses
+            ``threshold_factor · |σ_ij| · mobility · Δt`` per edge and tissue.
+        mobility: ``η`` of the dynamics (for the default threshold).
+        threshold_factor: the 2 of ``2 σ η Δt``.
+        min_threshold: a floor under the default threshold (0: none). ``2 σ η Δt`` shrinks
+            with the step, and so do the new edges (2.2 × an edge shorter than it); the
+            stiffness of an edge under tension grows like ``σ / length``, which shrinks the
+            step further: a floor breaks that loop (a T1 storm at ever smaller lengths).
+        new_length_factor: length of the new edge over the old one (2.2).
+        stochastic: settings of the ``"stochastic"`` policy (default
+            :class:`StochasticResolution()`).
+        pattern: the run's pattern; only used to check, at construction, that the pinch
+            criterion's patch type exists.
+        pinch: a :class:`PinchCriterion`, or None for no pinch-off / collapse detection.
+        t2_area: extrude crushed triangles (:mod:`torchvertex.extrusion`): a three-sided
+            cell whose area is below ``t2_area · A0`` or whose three edges are all below
+            their T1 threshold; ``None`` (default) makes no T2s.
+        max_events: candidate slots per tissue and step (more short edges wait a step).
+        rounds: rounds of the conflict resolution.
+        max_valence: largest vertex valence followed around a vertex (rosettes).
+        debug: check every invariant (:func:`check_topology`) after every call (host syncs).
+        skip_idle: return at once when no edge is short. Deciding that converts a tensor
+            to a Python bool, which on CPU costs nothing (CPU tensors are synchronous) but
+            on an accelerator would stall its queue; the default (None) skips on CPU only,
+            so on a GPU the pass runs its fixed-shape kernel every step without a sync.
+        log_capacity: rows of the on-device event buffer between flushes.
+        flush_every: calls between flushes of the event buffer to the host (the pass's only
+            host sync; overflowing rows are counted and reported with a warning).
+    Raises:
+        ThresholdError, UnknownPolicyError, NoPatchError, ConfigError: bad settings.
+    """
+
+    def __init__(
+        self,
+        policy: str | Sequence[str] = "intercalate",
+        threshold: float | None = None,
+        *,
+        mobility: float = 1.0,
+        threshold_factor: float = 2.0,
+        min_threshold: float = 0.0,
+        new_length_factor: float = 2.2,
+        stochastic: StochasticResolution | None = None,
+        pattern: Pattern | None = None,
+        pinch: PinchCriterion | None = None,
+        t2_area: float | None = None,
+        max_events: int = 16,
+        rounds: int = 3,
+        max_valence: int = 8,
+        debug: bool = False,
+        skip_idle: bool | None = None,
+        log_capacity: int = 1 << 16,
+        flush_every: int = 100,
+    ) -> None:
+        self.policies = _policy_codes(policy)
+        for name, v in (("threshold_factor", threshold_factor), ("mobility", mobility),
+                        ("new_length_factor", new_length_factor)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ThresholdError(f"{name} must be a positive number, got {v!r}")
+        if threshold is not None and not (isinstance(threshold, int | float) and math.isfinite(threshold)
+                                          and threshold > 0):
+            raise ThresholdError(f"T1 threshold must be a positive length, got {threshold!r}; "
+                                 "use None for the default 2·σ·η·Δt")
+        if not (isinstance(min_threshold, int | float) and math.isfinite(min_threshold) and min_threshold >= 0):
+            raise ThresholdError(f"min_threshold must be a length >= 0, got {min_threshold!r}")
+        if t2_area is not None and not (isinstance(t2_area, int | float) and math.isfinite(t2_area)
+                                        and 0 < t2_area < 1):
+            raise ConfigError(f"t2_area must lie in (0, 1) (a fraction of A0) or be None, got {t2_area!r}")
+        if max_events < 1 or rounds < 1 or max_valence < 3 or log_capacity < 1 or flush_every < 1:
+            raise ConfigError("max_events, rounds, log_capacity and flush_every must be >= 1, max_valence >= 3")
+        if pinch is not None and pattern is not None and pinch.patch not in pattern.type_names:
+            raise NoPatchError(f"pinch criterion needs cells of type {pinch.patch!r}, but the pattern's types are "
+                               f"{pattern.type_names}")
+        self.threshold = threshold
+        self.mobility = float(mobility)
+        self.threshold_factor = float(threshold_factor)
+        self.min_threshold = float(min_threshold)
+        self.new_length_factor = float(new_length_factor)
+        self.stochastic = stochastic if stochastic is not None else StochasticResolution()
+        self.pinch = pinch
+        self.t2_area = None if t2_area is None else float(t2_area)
+        self.max_events = max_events
+        self.rounds = rounds
+        self.max_valence = max_valence
+        self.debug = debug
+        self.skip_idle = skip_idle
+        self.log_capacity = log_capacity
+        self.flush_every = flush_every
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the event log and the call counter (to reuse the pass for a new run)."""
+        self._calls = 0
+        self._buffer: torch.Tensor | None = None
+        self._count: torch.Tensor | None = None
+        self._chunks: list[np.ndarray] = []
+        self._dropped = 0
+        self._validated: tuple | None = None
+        self._euler: torch.Tensor | None = None
+        self._codes: torch.Tensor | None = None
+        self._refused: dict[str, torch.Tensor] = {}
+
+    # ------------------------------------------------------------ run state
+    def sync(self, step: int) -> None:
+        """Set the call counter to the run's ``step``: the pass runs once per step, so its
+        ``pinch.every`` schedule follows the run's steps, also after a resume or compaction."""
+        self._calls = int(step)
+
+    def take_events(self) -> pd.DataFrame:
+        """The event log so far (:meth:`events`; ``tissue`` is the row in the current batch),
+        which the pass then forgets."""
+        events = self.events()
+        self._chunks = []
+        return events
+
+    def select(self, index: Sequence[int]) -> None:
+        """Follow a compaction of the batch to the rows ``index``: log the pending events
+        first (:meth:`take_events`), keep the per-tissue policies of those rows."""
+        if len(self.policies) > 1:
+            self.policies = tuple(self.policies[int(i)] for i in index)
+        self._codes = None
+
+    # ---------------------------------------------------------------- public
+    def policy_codes(self, tissue: Tissue) -> torch.Tensor:
+        """``[B]`` int64 policy index of each tissue."""
+        codes = [POLICIES.index(p) for p in self.policies]
+        if len(codes) not in (1, tissue.batch_size):
+            raise ConfigError(f"{len(codes)} policies given for a batch of {tissue.batch_size} tissues")
+        cached = self._codes
+        if cached is None or cached.device != tissue.device or cached.shape[0] != tissue.batch_size:
+            self._codes = torch.tensor(codes, device=tissue.device).expand(tissue.batch_size)
+        return self._codes
+
+    def validate(self, tissue: Tissue) -> None:
+        """Check the pass against a tissue (policies per tissue, patch for the criterion)."""
+        self.policy_codes(tissue)
+        if self.pinch is not None:
+            self.pinch.validate(tissue)
+
+    def thresholds(self, tissue: Tissue, params: Params) -> torch.Tensor:
+        """``[B, E]`` T1 length threshold of every edge."""
+        B, E = tissue.batch_size, tissue.n_edges
+        if self.threshold is not None:
+            return torch.full((B, E), float(self.threshold), dtype=tissue.dtype, device=tissue.device)
+        sigma = torch.as_tensor(params.sigma, dtype=tissue.dtype, device=tissue.device).abs().expand(B, E)
+        return (self.threshold_factor * self.mobility * sigma * tissue.dt.unsqueeze(1)).clamp_min(self.min_threshold)
+
+    def __call__(self, tissue: Tissue, params: Params) -> Tissue:
+        """Detect and resolve the topology changes of every tissue; returns the new batch."""
+        signature = (tissue.batch_size, tissue.n_edges, tissue.type_names, str(tissue.device))
+        if self._validated != signature:
+            self.validate(tissue)
+            self._validated = signature
+            if self.debug:
+                self._euler = euler_characteristic(tissue)
+        length = edge_lengths(tissue)
+        threshold = self.thresholds(tissue, params)
+        short = (length < threshold) & eligible_edges(tissue)
+        short = short & (tissue.status == RUNNING).unsqueeze(1)
+        skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
+        if not (skip and not bool(short.any())):
+            tissue, log, capacity = resolve(tissue, short, length, self.policy_codes(tissue), self.new_length_factor,
+                                             self.stochastic, self.max_events, self.rounds, self.max_valence)
+            self._log(log)
+            self._count_refusals("t1_capacity", capacity)
+            length = None  # the T1s moved vertices
+        if self.t2_area is not None:
+            tissue = self._extrude(tissue, params, threshold, length, skip)
+        self._calls += 1
+        if self.pinch is not None and self._calls % self.pinch.every == 0:
+            tissue = self.pinch.apply(tissue, params.A0)
+        if self.debug:
+            check_topology(tissue, euler=self._euler)
+        if self._calls % self.flush_every == 0:
+            self.flush()
+        return tissue
+
+    def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, length: torch.Tensor | None,
+                 skip: bool) -> Tissue:
+        """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
+        the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
+        if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
+            return tissue
+        short = (edge_lengths(tissue) if length is None else length) < threshold
+        crushed, blocked = crushed_triangles(tissue, short, params.A0, self.t2_area)
+        self._count_refusals("t2_blocked", blocked.sum(1))
+        if skip and not bool(crushed.any()):
+            return tissue
+        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds)
+        self._count_refusals("t2_refused", refused)
+        n = rows.shape[0]
+        minus = torch.full((n,), -1.0, dtype=rows.dtype, device=rows.device)
+        kind = torch.full_like(minus, KIND_T2)
+        cols = [rows[:, 0], rows[:, 1], minus, minus, minus, minus, minus, minus, kind, torch.zeros_like(minus),
+                rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 7]]
+        self._log(torch.stack(cols, -1))
+        return tissue
+
+    def _count_refusals(self, name: str, per_tissue: torch.Tensor) -> None:
+        total = per_tissue.sum()
+        self._refused[name] = self._refused[name] + total if name in self._refused else total
+
+    @property
+    def refusals(self) -> dict[str, int]:
+        """Changes the pass wanted but could not make, summed over calls (candidate-steps):
+        ``t1_capacity`` (a T1 that would give a cell more than ``max_sides`` sides; the
+        tissue stops with reason "loop overflow"), ``t2_blocked`` (a crushed triangle next to
+        a cell of fewer than 4 sides or the outside) and ``t2_refused`` (a crushed triangle
+        whose vertices are not interior, 3-fold or alike)."""
+        return {k: int(v) for k, v in self._refused.items()}
+
+    # ------------------------------------------------------------ event log
+    def _log(self, rows: torch.Tensor) -> None:
+        """Append event rows ``[B * M, 16]`` (last column: valid) to the device buffer."""
+        if self._buffer is None or self._buffer.device != rows.device:
+            self._buffer = torch.zeros(self.log_capacity + 1, len(_LOG_COLUMNS), dtype=torch.float64,
+                                       device=rows.device)
+            self._count = torch.zeros((), dtype=torch.int64, device=rows.device)
+        valid = rows[:, -1] > 0
+        pos = self._count + torch.cumsum(valid, 0) - 1
+        slot = torch.where(valid & (pos < self.log_capacity), pos, self.log_capacity)
+        self._buffer.index_copy_(0, slot, rows[:, :-1])
+        self._count = self._count + valid.sum()
+
+    def flush(self) -> None:
+        """Move the buffered events to the host (one sync)."""
+        if self._count is None:
+            return
+        n = int(self._count)
+        kept = min(n, self.log_capacity)
+        if kept:
+            self._chunks.append(self._buffer[:kept].cpu().numpy().copy())
+        if n > kept:
+            self._dropped += n - kept
+            warnings.warn(f"T1 event buffer overflowed: {n - kept} events were not logged; raise log_capacity "
+                          "or lower flush_every", RuntimeWarning, stacklevel=2)
+        self._count.zero_()
+
+    @property
+    def dropped_events(self) -> int:
+        """Number of events lost to buffer overflow so far."""
+        return self._dropped
+
+    def events(self) -> pd.DataFrame:
+        """The event log: one row per topology change or attempt.
+
+        Columns: ``tissue, time, edge`` (permanent edge id), ``lost_a, lost_b`` (cells that
+        lost their shared edge, ``-1`` when none), ``gained_a, gained_b`` (cells that gained
+        one), ``policy`` (name), ``kind`` (``"t1"``, ``"kept"``, ``"merge"`` or ``"t2"``),
+        ``attempt`` (the junction's attempt number, its ``edge_t1_count`` after the event),
+        and for a T2 (``-1`` otherwise) ``cell`` (the extruded cell), ``cell_type`` (its
+        type index into ``tissue.type_names``) and ``nb_a, nb_b, nb_c`` (its three
+        neighbours, which lost a side each).
+        """
+        self.flush()
+        data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(_LOG_COLUMNS)))
+        df = pd.DataFrame(data, columns=list(_LOG_COLUMNS))
+        for c in ("tissue", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "attempt", "cell", "cell_type", "nb_a",
+                  "nb_b", "nb_c"):
+            df[c] = df[c].astype(np.int64)
+        df["policy"] = pd.Categorical.from_codes(df["policy"].astype(np.int64), categories=list(POLICIES))
+        df["kind"] = pd.Categorical.from_codes(df["kind"].astype(np.int64), categories=list(KINDS))
+        return df.sort_values(["tissue", "time", "edge"], kind="stable").reset_index(drop=True)
+
+
+# ----------------------------------------------------------- forced changes
+def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str = "intercalate",
+               new_length_factor: float = 2.2, max_valence: int = 8) -> tuple[Tissue, pd.DataFrame]:
+    """Carry out a T1 (or a merge) on given edges now, whatever their length.
+
+    Args:
+        edges: ``[B]`` or ``[B, n]`` edge ids per tissue (``-1``: none). Edges that fail the
+            conditions of the policy (see the module docstring) or conflict with an
+            earlier-listed shorter one are skipped.
+        policy: ``"intercalate"`` or ``"merge"``.
+    Returns:
+        The new batch and the log of the changes made (columns of :meth:`T1Pass.events`).
+    """
+    if policy not in ("intercalate", "merge"):
+        raise UnknownPolicyError(f"transition policy must be 'intercalate' or 'merge', got {policy!r}")
+    ids = torch.as_tensor(edges, dtype=torch.long, device=tissue.device)
+    ids = ids.view(tissue.batch_size, -1)
+    if ids.numel() and int(ids.max()) >= tissue.n_edges:
+        raise MeshError(f"edge id {int(ids.max())} out of range 0..{tissue.n_edges - 1}")
+    short = torch.zeros(tissue.batch_size, tissue.n_edges + 1, dtype=torch.bool, device=tissue.device)
+    short.scatter_(1, torch.where(ids >= 0, ids, tissue.n_edges), True)
+    short = short[:, :-1] & tissue.edge_alive
+    code = torch.full((tissue.batch_size,), POLICIES.index(policy), device=tissue.device)
+    new, rows, _ = resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
+                         max(1, ids.shape[1]), 3, max_valence)
+    log = T1Pass(policy)
+    log._log(rows)
+    return new, log.events()
