@@ -110,6 +110,9 @@ class TopologyConfig:
             a step).
         t2_area: extrude a three-sided cell below this fraction of its A0 (or with all
             three edges below the T1 threshold); ``null``: no T2 (:mod:`torchvertex.extrusion`).
+        energy_rule: keep a T1 only if it does not raise the energy against the unflipped
+            edge rescaled to the same length (VertAX's rule against flip-flopping junctions;
+            :mod:`torchvertex.flipcheck`).
         pinch: pinch-off / collapse detection.
     """
 
@@ -124,6 +127,7 @@ class TopologyConfig:
     length_spread: float = 1.0
     max_events: int = 8
     t2_area: float | None = None
+    energy_rule: bool = False
     pinch: PinchConfig = field(default_factory=PinchConfig)
 
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
@@ -138,7 +142,7 @@ class TopologyConfig:
                       threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
                       new_length_factor=self.new_length_factor,
                       stochastic=stochastic, pattern=pattern, pinch=pinch, t2_area=self.t2_area,
-                      max_events=self.max_events)
+                      energy_rule=self.energy_rule, max_events=self.max_events)
 
 
 def torch_dtype(name: str, key: str = "experiment.dtype") -> Any:

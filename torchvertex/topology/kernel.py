@@ -14,6 +14,7 @@ import torch
 
 from .. import rng
 from ..errors import ConfigError
+from ..flipcheck import raises_energy
 from ..halfedge import (
     compact,
     gather_at,
@@ -26,6 +27,7 @@ from ..halfedge import (
     sub_geometry,
     walk_vertex,
 )
+from ..patterning import Pattern
 from ..tissue import FAILED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
 
 POLICIES = ("intercalate", "merge", "stochastic")
@@ -110,19 +112,25 @@ def resolve(
     max_events: int,
     rounds: int,
     max_valence: int,
-) -> tuple[Tissue, torch.Tensor]:
+    energy_rule: Pattern | None = None,
+) -> tuple[Tissue, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Resolve the short edges ``short`` ``[B, E]`` (lengths ``[B, E]``) of every tissue.
 
     ``policy`` ``[B]`` holds each tissue's policy code. Returns the new tissue, the
     event-log rows ``[B * M, 16]`` (the last column flags the real events) and ``[B]`` the
     T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
-    reason "loop overflow").
+    reason "loop overflow"), and ``[B]`` the T1s the energy rule turned into kept events.
+    With ``energy_rule`` (the run's pattern) a T1 that would raise the energy is kept
+    instead (:mod:`torchvertex.flipcheck`).
     """
     j = _junctions(tissue, short, policy, stoch, max_events, max_valence)
     _choose(tissue, j, lengths, stoch, rounds)
+    if energy_rule is not None:
+        _apply_energy_rule(tissue, j, length_factor, stoch, energy_rule)
     x_new = _new_positions(tissue, j, length_factor, stoch)
     new = _rewire(tissue, j, x_new)
-    return new, _event_rows(tissue, j), j["no_room"].sum(1)
+    rejected = j.get("energy_rejected", torch.zeros_like(j["t1"])).sum(1)
+    return new, _event_rows(tissue, j), j["no_room"].sum(1), rejected
 
 
 def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch: StochasticResolution,
@@ -180,6 +188,22 @@ def _choose(tissue: Tissue, j: dict[str, torch.Tensor], lengths: torch.Tensor, s
     flip = ~stubborn | (u[..., 0] < stoch.flip_probability)
     j.update(length=length, ev=ev, stubborn=stubborn, u=u, t1=ev & ~j["is_merge"] & flip,
              kept=ev & ~j["is_merge"] & ~flip, merge=ev & j["is_merge"])
+
+
+def _apply_energy_rule(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: float,
+                       stoch: StochasticResolution, pattern: Pattern) -> None:
+    """Turn the T1s of ``j`` whose flipped configuration has a higher energy than the kept
+    one (same midpoint and new length, old pair of cells) into kept events."""
+    cand = j["t1"]
+    if tissue.device.type == "cpu" and not bool(cand.any()):
+        return
+    none = torch.zeros_like(cand)
+    as_flip = dict(j, t1=cand, kept=none, merge=none, ev=cand)
+    flipped = _rewire(tissue, as_flip, _new_positions(tissue, as_flip, length_factor, stoch))
+    as_kept = dict(j, t1=none, kept=cand, merge=none, ev=cand)
+    kept = tissue.replace(x=_new_positions(tissue, as_kept, length_factor, stoch))
+    reject = raises_energy(flipped, pattern.resolve(flipped), kept, pattern.resolve(kept), j["four"], cand)
+    j.update(t1=cand & ~reject, kept=j["kept"] | reject, energy_rejected=reject)
 
 
 def _new_positions(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: float,

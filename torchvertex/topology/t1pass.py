@@ -64,8 +64,12 @@ class T1Pass:
         new_length_factor: length of the new edge over the old one (2.2).
         stochastic: settings of the ``"stochastic"`` policy (default
             :class:`StochasticResolution()`).
-        pattern: the run's pattern; only used to check, at construction, that the pinch
-            criterion's patch type exists.
+        pattern: the run's pattern: used to check, at construction, that the pinch
+            criterion's patch type exists, and by the energy rule.
+        energy_rule: keep a T1 only if it does not raise the energy against the unflipped
+            edge rescaled to the same length (VertAX's rule, :mod:`torchvertex.flipcheck`);
+            a rejected T1 is logged as ``"kept"`` and counted in
+            ``refusals["t1_energy"]``. Needs ``pattern``.
         pinch: a :class:`PinchCriterion`, or None for no pinch-off / collapse detection.
         t2_area: extrude crushed triangles (:mod:`torchvertex.extrusion`): a three-sided
             cell whose area is below ``t2_area · A0`` or whose three edges are all below
@@ -98,6 +102,7 @@ class T1Pass:
         pattern: Pattern | None = None,
         pinch: PinchCriterion | None = None,
         t2_area: float | None = None,
+        energy_rule: bool = False,
         max_events: int = 16,
         rounds: int = 3,
         max_valence: int = 8,
@@ -125,6 +130,9 @@ class T1Pass:
         if pinch is not None and pattern is not None and pinch.patch not in pattern.type_names:
             raise NoPatchError(f"pinch criterion needs cells of type {pinch.patch!r}, but the pattern's types are "
                                f"{pattern.type_names}")
+        if energy_rule and pattern is None:
+            raise ConfigError("energy_rule needs the run's pattern: T1Pass(..., pattern=pattern)")
+        self.energy_rule = pattern if energy_rule else None
         self.threshold = threshold
         self.mobility = float(mobility)
         self.threshold_factor = float(threshold_factor)
@@ -213,10 +221,13 @@ class T1Pass:
         short = short & (tissue.status == RUNNING).unsqueeze(1)
         skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
         if not (skip and not bool(short.any())):
-            tissue, log, capacity = resolve(tissue, short, length, self.policy_codes(tissue), self.new_length_factor,
-                                             self.stochastic, self.max_events, self.rounds, self.max_valence)
+            tissue, log, capacity, rejected = resolve(
+                tissue, short, length, self.policy_codes(tissue), self.new_length_factor, self.stochastic,
+                self.max_events, self.rounds, self.max_valence, self.energy_rule)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
+            if self.energy_rule is not None:
+                self._count_refusals("t1_energy", rejected)
             length = None  # the T1s moved vertices
         if self.t2_area is not None:
             tissue = self._extrude(tissue, params, threshold, length, skip)
@@ -260,7 +271,8 @@ class T1Pass:
         ``t1_capacity`` (a T1 that would give a cell more than ``max_sides`` sides; the
         tissue stops with reason "loop overflow"), ``t2_blocked`` (a crushed triangle next to
         a cell of fewer than 4 sides or the outside) and ``t2_refused`` (a crushed triangle
-        whose vertices are not interior, 3-fold or alike)."""
+        whose vertices are not interior, 3-fold or alike) and, with the energy rule,
+        ``t1_energy`` (a T1 that would have raised the energy, kept instead)."""
         return {k: int(v) for k, v in self._refused.items()}
 
     # ------------------------------------------------------------ event log
@@ -340,7 +352,7 @@ def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str 
     short.scatter_(1, torch.where(ids >= 0, ids, tissue.n_edges), True)
     short = short[:, :-1] & tissue.edge_alive
     code = torch.full((tissue.batch_size,), POLICIES.index(policy), device=tissue.device)
-    new, rows, _ = resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
+    new, rows, _, _ = resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
                          max(1, ids.shape[1]), 3, max_valence)
     log = T1Pass(policy)
     log._log(rows)
