@@ -56,3 +56,12 @@ def test_local_energy_difference_equals_the_total_energy_difference():
 def test_energy_rule_needs_the_pattern():
     with pytest.raises(ConfigError, match="pattern"):
         topo.T1Pass("intercalate", energy_rule=True)
+
+
+def test_energy_rule_follows_compaction_of_the_batch():
+    sheet, pattern, e = _short_central([1.0, 6.0, 6.0])
+    tp = topo.T1Pass("intercalate", threshold=0.05, energy_rule=True, pattern=pattern)
+    tp.select([0, 2])
+    sub = sheet.select(torch.tensor([0, 2]))
+    out = tp(sub, pattern.select([0, 2]).resolve(sub))
+    assert out.n_t1.tolist() == [0, 1]

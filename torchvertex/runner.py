@@ -331,6 +331,8 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
         np.arange(full.tissue.batch_size), ids)))
     state, source, ext, topo = full.select(ids), _select_source(ensemble.source, ids, full.tissue.batch_size), \
         _select_ext(ensemble.ext, ids), ensemble.topology
+    if hasattr(topo, "select") and len(ids) < full.tissue.batch_size:
+        topo.select(ids)
     if rec is not None:
         rec.write(full.tissue, full.step, full.controller)
     bar = _bar(progress, full.tissue.batch_size)

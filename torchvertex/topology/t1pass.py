@@ -177,9 +177,12 @@ class T1Pass:
 
     def select(self, index: Sequence[int]) -> None:
         """Follow a compaction of the batch to the rows ``index``: log the pending events
-        first (:meth:`take_events`), keep the per-tissue policies of those rows."""
+        first (:meth:`take_events`), keep the per-tissue policies (and the energy rule's
+        pattern) of those rows."""
         if len(self.policies) > 1:
             self.policies = tuple(self.policies[int(i)] for i in index)
+        if self.energy_rule is not None:
+            self.energy_rule = self.energy_rule.select(index)
         self._codes = None
 
     # ---------------------------------------------------------------- public
