@@ -24,8 +24,8 @@ all=""
 for f in 0.5 1 0.2 0.1; do for c in 0 0.05 0.1 0.15 0.2; do all="$all f=$f,c=$c"; done; done
 JOBS=${JOBS:-$all}
 run_job() {  # $1 = "f=F,c=C"
-  local name=$1 f c
-  f=${name#f=}; f=${f%%,*}; c=${name#*c=}
+  local f c name
+  f=${1#f=}; f=${f%%,*}; c=${1#*c=}; name="f${f}_c${c}"
   if [[ -f "$OUT/$name/job_summary.json" ]]; then echo "skip $name (done)"; return 0; fi
   rm -rf "$OUT/$name"
   CI=true python -m torchvertex threads=1 tissue=budding "experiment.T=$(grid "$f")" experiment.n_seeds=4 \
