@@ -1,0 +1,49 @@
+"""The budding claims the experiment READMEs make, on the tiny sheet (10 x 11 hexagons,
+a 2.1-spacing patch; the default main job's sheet): low T equilibrates flat, a moderate T
+buckles the patch out of the plane below its flat 2D twin's energy, a high T closes the
+ring and pinches a bud off in some seeds (3 of 6 in the run this was written against), and no tissue fails."""
+
+from __future__ import annotations
+
+import pytest
+
+from torchvertex.dynamics import DynamicsConfig
+from torchvertex.settings import SheetConfig
+from torchvertex.studies import budding
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfg = budding.Config(
+        T=(1.0, 2.0, 4.5, 8.0), n_seeds=3, c=0.0, f=0.5, compare_2d=True,
+        tissue=SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.3, max_sides=16),
+        dynamics=DynamicsConfig(integrator="euler", dt_max=0.03, max_step=0.03, t_max=25.0, force_tol=1e-3,
+                                min_area=1e-4, record_every=50, check_every=50),
+        save_geometry=False)
+    return budding.run(cfg)["results"]
+
+
+def test_low_tension_equilibrates_flat_without_rearrangements(runs):
+    low = runs[runs["T"] == 1.0]
+    assert (low["outcome"] == "equilibrated").all()
+    assert (low["bud_height"] < 0.05).all() and (low["n_t1"] == 0).all()
+
+
+def test_buckled_patch_ends_below_its_flat_2d_twin(runs):
+    mid = runs[runs["T"] == 2.0].pivot(index="seed", columns="dim", values=["energy", "bud_height"])
+    assert (mid[("bud_height", 3)] > 0.2).all()  # out of the plane, ring open
+    assert (mid[("energy", 3)] < mid[("energy", 2)]).all()
+
+
+def test_high_tension_closes_the_ring_and_pinches_off_a_bud(runs):
+    high = runs[(runs["T"] >= 4.5) & (runs["dim"] == 3)]
+    assert high["outcome"].isin(["pinched", "closed_flat"]).all()
+    assert (high["outcome"] == "pinched").sum() >= 1
+    bud = high[high["outcome"] == "pinched"]
+    assert (bud["bud_height"] >= 2 * bud["neck_radius"]).all() and (bud["overhang"] <= 0.25 * bud["bud_height"]).all()
+    flat = runs[(runs["T"] >= 4.5) & (runs["dim"] == 2)]
+    assert (flat["outcome"] != "pinched").all() and (flat["bud_height"] == 0).all()  # a bud needs the third dimension
+
+
+def test_no_tissue_fails(runs):
+    assert not (runs["outcome"] == "failed").any(), runs[runs["outcome"] == "failed"]
