@@ -29,7 +29,9 @@ run_job() {  # $1 = f, $2 = c, $3 = T
     experiment.compare_2d=false experiment.f="$1" experiment.c="$2" \
     experiment.dynamics.t_max="$T_MAX" experiment.dynamics.max_steps=40000 \
     experiment.dynamics.dt_max=0.01 experiment.dynamics.max_step=0.02 experiment.dynamics.check_every=50 \
-    ${EXTRA:-} hydra.run.dir="$OUT/$name" > /dev/null && echo "done $name"
+    ${EXTRA:-} hydra.run.dir="$OUT/$name" > /dev/null
+  git rev-parse HEAD > "$OUT/$name/commit.txt" 2>/dev/null || true
+  echo "done $name"
 }
 export -f run_job
 export OUT T_MAX EXTRA
