@@ -1,0 +1,90 @@
+"""Tables of the pinch-off phase diagram from whatever jobs of ``run.sh`` exist so far.
+
+``python experiments/pinchoff_phase_diagram/summarize.py SWEEP_DIR [OUT_DIR]`` writes into
+OUT_DIR (default: this directory):
+
+* ``runs.csv``: one row per simulation (f, c, T, seed, outcome, times, heights, counts, and
+  the T1-storm measures below);
+* ``outcomes.csv``: simulations per outcome for every (f, c, T), and how many were still
+  running at the end of the window (``max_time``/``max_steps``);
+* ``t1_by_outcome.csv``: T1 statistics per outcome — T1s, ``kept`` re-extensions, distinct
+  junctions, the fraction of attempts that re-form a junction seen before (flip-backs), the
+  largest number of attempts of one junction;
+* ``jobs.csv``: per job, tissues, steps, wall time and tissue-steps/s (``job_summary.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+RUN_COLUMNS = ["f", "c", "T", "seed", "outcome", "reason", "t_end", "step_end", "bud_height", "overhang",
+               "neck_radius", "ring_edges", "n_t1", "n_t2", "n_t2_patch", "energy"]
+OPEN = ("max_time", "max_steps")
+
+
+def storm_measures(events: pd.DataFrame) -> pd.DataFrame:
+    """Per tissue: kept re-extensions, distinct junctions, flip-back fraction, largest attempts."""
+    moves = events[events["kind"].isin(["t1", "kept"])]
+    per = moves.groupby(["tissue", "edge"]).size()
+    g = per.groupby(level="tissue")
+    out = pd.DataFrame({"junctions": g.size(), "max_attempts": g.max(), "attempts": g.sum()})
+    out["kept"] = moves[moves["kind"] == "kept"].groupby("tissue").size().reindex(out.index, fill_value=0)
+    out["repeat_fraction"] = 1 - out["junctions"] / out["attempts"]
+    return out
+
+
+def collect(sweep: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Every finished simulation (one row each) and every finished job (one row each)."""
+    runs, jobs = [], []
+    for job in sorted(p.parent for p in sweep.rglob("job_summary.json")):
+        res = pd.read_parquet(job / "results.parquet")
+        storms = storm_measures(pd.read_parquet(job / "events.parquet"))
+        res = res.join(storms, on="tissue").fillna({"junctions": 0, "max_attempts": 0, "attempts": 0, "kept": 0,
+                                                     "repeat_fraction": 0.0})
+        runs.append(res.assign(job=job.name))
+        summary = json.loads((job / "job_summary.json").read_text())
+        commit = (job / "commit.txt").read_text().strip() if (job / "commit.txt").exists() else ""
+        jobs.append({"job": job.name, **{k: summary.get(k) for k in ("tissues", "steps", "tissue_steps", "wall_time",
+                                                                     "tissue_steps_per_second")}, "commit": commit})
+    if not runs:
+        raise SystemExit(f"no finished job under {sweep}")
+    cols = RUN_COLUMNS + ["kept", "junctions", "repeat_fraction", "max_attempts", "job"]
+    return pd.concat(runs, ignore_index=True)[cols].sort_values(["f", "c", "T", "seed"]), pd.DataFrame(jobs)
+
+
+def outcome_table(runs: pd.DataFrame) -> pd.DataFrame:
+    """Simulations per outcome for every (f, c, T), with the number still open at the end."""
+    table = pd.crosstab([runs["f"], runs["c"], runs["T"]], runs["outcome"])
+    table["still_running"] = runs.assign(o=runs["outcome"].isin(OPEN)).groupby(["f", "c", "T"])["o"].sum()
+    return table.reset_index()
+
+
+def t1_by_outcome(runs: pd.DataFrame) -> pd.DataFrame:
+    """T1-storm statistics per outcome (median and range over the simulations)."""
+    g = runs.groupby("outcome")
+    out = g.size().rename("runs").to_frame()
+    for col in ("n_t1", "kept", "junctions", "repeat_fraction", "max_attempts", "n_t2"):
+        out[f"{col}_median"] = g[col].median()
+        out[f"{col}_min"] = g[col].min()
+        out[f"{col}_max"] = g[col].max()
+    return out.reset_index()
+
+
+def main(sweep: Path, out: Path) -> None:
+    runs, jobs = collect(sweep)
+    runs.to_csv(out / "runs.csv", index=False)
+    outcome_table(runs).to_csv(out / "outcomes.csv", index=False)
+    t1_by_outcome(runs).to_csv(out / "t1_by_outcome.csv", index=False)
+    jobs.to_csv(out / "jobs.csv", index=False)
+    print(outcome_table(runs).to_string(index=False))
+    print(t1_by_outcome(runs)[["outcome", "runs", "n_t1_median", "kept_median", "repeat_fraction_median"]]
+          .to_string(index=False))
+    print(f"{len(jobs)} jobs, {len(runs)} simulations, {jobs['wall_time'].sum():.0f} s of job wall time")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).parent)
