@@ -25,7 +25,7 @@ from torchvertex.config import SheetConfig
 from torchvertex.studies import budding
 
 PHASES = ("evaluate", "step", "check_status", "stiffness_estimate", "resolve_params", "_topology_changed",
-          "_record")
+          "record_row")
 
 
 def default_job(device: str, steps: int, compile: bool) -> budding.Config:

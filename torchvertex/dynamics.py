@@ -339,7 +339,7 @@ def integrate(state: RunState, source: ParamSource, cfg: DynamicsConfig = Dynami
 
     No host sync: the caller checks, between calls, whether any tissue is still running.
     Every ``cfg.record_every`` steps a ``[B, 9]`` time-series row per tissue (see
-    :func:`_record`) is appended to ``records`` when given. Returns the new state.
+    :func:`record_row`) is appended to ``records`` when given. Returns the new state.
     """
     return _advance(state, source, cfg, ext, topology, until, records)[0]
 
@@ -377,7 +377,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
             tissue, t_mark = _check_progress(tissue, t_mark, cfg)
         stop_step = torch.where(before, n, stop_step)
         if records is not None and n % cfg.record_every == 0:
-            records.append(_record(tissue, e, f, before, stop_step))
+            records.append(record_row(tissue, e, f, before, stop_step))
     return RunState(tissue, stiffness, t_mark, stop_step, n, (source, params, e, f, v)), e, f
 
 
@@ -433,12 +433,12 @@ def simulate(
         if n_done == run.tissue.batch_size or run.step >= cfg.max_steps or not at_check:
             break
     done = torch.ones_like(run.tissue.status, dtype=torch.bool)
-    records.append(_record(run.tissue, e, f, done, run.stop_step))
+    records.append(record_row(run.tissue, e, f, done, run.stop_step))
     if bar is not None:
         bar.close()
     if on_check is not None:
         _call_hook(on_check, run)
-    return SimResult(tissue=run.tissue, timeseries=_timeseries(records), steps=run.step,
+    return SimResult(tissue=run.tissue, timeseries=timeseries_table(records), steps=run.step,
                      wall_time=time.perf_counter() - t_start, extra={"state": run})
 
 
@@ -468,7 +468,7 @@ def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:
     return (after.x != before.x).flatten(1).any(1) | (after.next != before.next).any(1)
 
 
-def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
+def record_row(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
             ) -> torch.Tensor:
     """``[B, 9]`` one time-series row per tissue (the last column flags rows to keep)."""
     fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
@@ -476,7 +476,9 @@ def _record(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tens
     return torch.stack([c.detach().to(torch.float64) for c in cols], 1)
 
 
-def _timeseries(records: list[torch.Tensor]) -> pd.DataFrame:
+def timeseries_table(records: list[torch.Tensor]) -> pd.DataFrame:
+    """Time-series table ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2`` from
+    :func:`record_row` rows ``[R] x [B, 9]`` (only flagged rows, one per tissue and step)."""
     cols = ["step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
     if not records:
         return pd.DataFrame(columns=["tissue", *cols])
