@@ -15,6 +15,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+#: File names of a job's tables.
+TABLE_FILES = {"results": "results.parquet", "events": "events.parquet", "timeseries": "timeseries.parquet"}
+#: Columns the runner adds to every results row, after the study's ensemble table and before its measures.
+STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2"]
+#: Columns of a job's ``timeseries.parquet``.
+TIMESERIES_COLUMNS = ["tissue", "step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
+
 
 def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -44,19 +44,15 @@ from .dynamics import (
     ParamSource,
     RunState,
     TopologyPass,
-    _record,
-    _timeseries,
     evaluate,
     integrate,
+    record_row,
+    timeseries_table,
 )
 from .geometry import max_height
 from .params import Params, resolve_params
-from .results import TableFile, write_npz
+from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz
 from .tissue import MAX_STEPS, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
-
-#: Columns the runner adds to every results row (after the ensemble's own columns).
-STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2"]
-TIMESERIES_COLUMNS = ["tissue", "step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
 
 
 @dataclass(frozen=True)
@@ -175,7 +171,7 @@ class _Job:
     def collect(self, state: RunState, ids: np.ndarray, records: list[torch.Tensor]) -> None:
         """Take the chunk's time-series rows and the pass's new events (local rows -> ids)."""
         if records:
-            ts = _timeseries(records)
+            ts = timeseries_table(records)
             self.series.append(ts.assign(tissue=ids[ts["tissue"].to_numpy()]))
         take = getattr(self.ensemble.topology, "take_events", None)
         if take is not None:
@@ -191,7 +187,7 @@ class _Job:
         params = resolve_params(_select_source(source, local, state.tissue.batch_size), sub)
         e, f, _, _ = evaluate(sub, params, self.cfg, _select_ext(self.ensemble.ext, ids[local]))
         stop = state.stop_step[torch.as_tensor(local, device=state.stop_step.device)]
-        last = _timeseries([_record(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
+        last = timeseries_table([record_row(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
         last = last.assign(tissue=gid[last["tissue"].to_numpy()])
         series = pd.concat([*[s[s["tissue"].isin(gid)] for s in self.series], last], ignore_index=True)
         series = series.drop_duplicates(subset=["tissue", "step"], keep="first").sort_values(["tissue", "step"])
