@@ -8,6 +8,7 @@ defaults:
   - dynamics: null
   - topology: null
   - device: null
+  - optional aggregate: ${experiment}   # conf/aggregate/<experiment>.yaml: what a sweep's aggregation fits
   - _self_
 
 threads: 0        # torch threads per job; 0 = from the launcher (cpus_per_task, cores / n_jobs)

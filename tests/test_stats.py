@@ -337,3 +337,22 @@ def test_outcome_table_is_wide_and_readable(results):
     assert wide.loc[wide["T"] == 1.0, "pinched"].item() == "3/10 = 0.30 [0.11, 0.60]"
     one = stats.outcome_table(stats.outcome_fractions(results, by=()))
     assert one["n"].item() == 20 and one["pinched"].item().startswith("11/20 = 0.55")
+
+
+def test_parameter_columns_of_two_studies_tables():
+    # budding: the ensemble table (dim, T, seed, c, f, n_patch), the runner's outputs, the study's measures
+    budding = pd.DataFrame({"tissue": range(4), "dim": 3, "T": [1.0, 2.0, 4.5, 8.0], "seed": 0, "c": 0.0, "f": 0.5,
+                            "n_patch": 14, "outcome": "max_time", "reason": "", "t_end": 40.0, "step_end": 10,
+                            "energy": 1.0, "height": 0.1, "n_t1": 0, "n_t2": 0, "bud_height": 0.2,
+                            "wall_time": 1.0})
+    # one seed: T names each tissue alone, so only the job's settings say it is a parameter
+    assert stats.parameter_columns(budding) == ["dim", "c", "f", "n_patch"]
+    assert stats.parameter_columns(budding, settings=["T", "c", "f", "n_seeds"]) == ["dim", "T", "c", "f", "n_patch"]
+    assert stats.parameter_columns(pd.concat([budding, budding.assign(tissue=budding["tissue"] + 4, seed=1)])) == \
+        ["dim", "T", "c", "f", "n_patch"]
+    # appendage: replicas of one parameter point; the replica number is no parameter, the height no input
+    appendage = pd.DataFrame({"tissue": range(3), "replica": range(3), "seed": range(3), "z_noise": 0.02,
+                              "cable_amp": 2.0, "outcome": "max_time", "t_end": 60.0, "appendage_height": 0.5})
+    assert stats.parameter_columns(appendage) == ["z_noise", "cable_amp"]
+    fractions = stats.outcome_fractions(appendage)
+    assert fractions[["z_noise", "cable_amp", "count", "n"]].values.tolist() == [[0.02, 2.0, 3, 3]]

@@ -1,12 +1,18 @@
 """The sweep aggregation reports missing, unfinished and partial jobs and marks their points."""
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pandas as pd
+from omegaconf import OmegaConf
 
 from torchvertex.results import write_parquet
-from torchvertex.sweep import aggregate, expected_jobs, job_status, main
+from torchvertex.sweep import Aggregation, aggregate, expected_jobs, job_status, main
+
+ROOT = Path(__file__).resolve().parent.parent
+#: The budding study's aggregation node (conf/aggregate/budding.yaml), as multirun.yaml holds it.
+AGGREGATE = OmegaConf.load(ROOT / "conf" / "aggregate" / "budding.yaml")
 
 
 def _rows(c: float, f: float, n: int) -> pd.DataFrame:
@@ -18,7 +24,7 @@ def _rows(c: float, f: float, n: int) -> pd.DataFrame:
 def _job(root: Path, name: str, c: float, f: float, rows: int, summary: int | None) -> None:
     job = root / name
     (job / ".hydra").mkdir(parents=True)
-    (job / "budding_config.json").write_text(json.dumps({"c": c, "f": f}))
+    (job / "config.json").write_text(json.dumps({"T": [2.0, 6.0], "c": c, "f": f, "tissue": {"nx": 6}}))
     if rows:
         write_parquet(_rows(c, f, rows), job / "results.parquet")
     if summary is not None:
@@ -29,9 +35,9 @@ def _job(root: Path, name: str, c: float, f: float, rows: int, summary: int | No
 
 def _sweep(root: Path) -> None:
     """Six jobs (c in 0, 0.1, 0.2 x f in 1, 0.5): two complete, one partial, two unfinished, one missing."""
-    (root / "multirun.yaml").write_text("hydra:\n  overrides:\n    task:\n    - experiment=budding\n"
-                                        "    - experiment.T=[2.0,6.0]\n    - experiment.c=0,0.1,0.2\n"
-                                        "    - experiment.f=1,0.5\n")
+    task = ["experiment=budding", "experiment.T=[2.0,6.0]", "experiment.c=0,0.1,0.2", "experiment.f=1,0.5"]
+    OmegaConf.save(OmegaConf.create({"hydra": {"overrides": {"task": task}}, "aggregate": AGGREGATE}),
+                   root / "multirun.yaml")
     _job(root, "0", 0.0, 1.0, rows=20, summary=20)
     _job(root, "1", 0.0, 0.5, rows=20, summary=20)
     _job(root, "2", 0.1, 1.0, rows=15, summary=20)  # finished, but 5 rows never reached the table
@@ -70,7 +76,11 @@ def test_sweep_command_reports_and_tcrit_marks_incomplete_points(tmp_path: Path,
 def test_a_gap_in_job_numbers_is_a_missing_job(tmp_path: Path) -> None:
     _job(tmp_path, "0", 0.0, 1.0, rows=5, summary=5)
     _job(tmp_path, "2", 0.1, 1.0, rows=5, summary=5)
-    out = aggregate(tmp_path, plot=False)
+    spec = Aggregation.from_mapping(OmegaConf.to_container(AGGREGATE))
+    out = aggregate(tmp_path, spec, plot=False)
+    assert out["by"] == []  # no multirun.yaml and no job overrides: nothing is known to be swept
     assert out["job_status"].set_index("job")["status"].to_dict() == {"0": "complete", "1": "missing",
                                                                       "2": "complete"}
-    assert out["tcrit"]["complete"].all()
+    assert not out["onsets"]["tcrit"]["complete"].any()  # one point over all jobs, one of them missing
+    out = aggregate(tmp_path, dataclasses.replace(spec, by=("c", "f")), plot=False)
+    assert len(out["onsets"]["tcrit"]) == 2 and out["onsets"]["tcrit"]["complete"].all()

@@ -174,11 +174,14 @@ class AppConfig:
         threads: torch threads per job; 0 takes them from the launcher (submitit's
             ``cpus_per_task``, the cores divided by joblib's ``n_jobs``) or all cores.
         progress: show a progress bar; ``None`` shows it only on a terminal outside CI.
+        aggregate: what a sweep's aggregation computes (``conf/aggregate/<experiment>.yaml``,
+            :class:`torchvertex.sweep.Aggregation`); None: the gathered table and job status only.
     """
 
     experiment: Any = MISSING
     threads: int = 0
     progress: Optional[bool] = None  # noqa: UP045 (OmegaConf reads typing.Optional)
+    aggregate: Any = None
 
 
 def register_configs() -> None:

@@ -20,11 +20,14 @@ on ``key``.
 Intervals:
 
 * binomial proportions by Wilson's score interval (:func:`wilson_interval`) or the exact
-  Clopper–Pearson interval (:func:`clopper_pearson_interval`);
+  Clopper–Pearson interval (:func:`clopper_pearson_interval`), both scipy's
+  ``binomtest(...).proportion_ci``;
 * means, medians and other statistics of a sample by the percentile bootstrap
-  (:func:`bootstrap_interval`) with an explicit :class:`numpy.random.Generator`, so a
-  table is reproducible from its seed. Groups are processed in sorted order and draw from
-  one generator in turn.
+  (:func:`bootstrap_interval`, ``scipy.stats.bootstrap``) with an explicit
+  :class:`numpy.random.Generator`, so a table is reproducible from its seed. Groups are
+  processed in sorted order and draw from one generator in turn;
+* right-censored times by the Kaplan–Meier estimate (:func:`kaplan_meier`,
+  ``scipy.stats.ecdf`` on ``CensoredData``).
 
 Figures are :class:`matplotlib.figure.Figure` objects made without pyplot (no display,
 no global state); ``savefig`` renders them with Agg.
@@ -40,19 +43,15 @@ import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from scipy import special
 from scipy import stats as sps
 
 from .errors import ConfigError
+from .results import STANDARD_COLUMNS, TABLE_FILES
 
-#: Columns of a results table that are outputs or identifiers, not parameters.
-OUTPUT_COLUMNS = frozenset({
-    "tissue", "job", "job_id", "seed", "outcome", "status", "reason", "t_end", "step_end", "energy", "energy_2d",
-    "energy_start", "height", "n_t1", "steps", "wall_time", "force_norm", "run", "replica", "n_attempts",
-    "first_t1", "appendage_height", "appendage_floor_edges", "appendage_off_floor",
-})
-#: File names of a job's tables (DESIGN.md §7, the Hydra app).
-TABLE_FILES = {"results": "results.parquet", "events": "events.parquet", "timeseries": "timeseries.parquet"}
+#: Columns that identify a tissue (or its job), never a parameter point.
+IDENTIFIERS = ("job", "tissue", "seed")
+#: The outputs the runner adds to every results row, and its clock.
+RUNNER_OUTPUTS = (*STANDARD_COLUMNS, "wall_time")
 #: Outcome names in display order (others are appended alphabetically).
 OUTCOME_ORDER = ("equilibrated", "pinched", "closed_flat", "collapsed", "max_time", "max_steps", "stalled", "failed",
                  "running")
@@ -82,14 +81,30 @@ def _generator(rng: RNGLike) -> np.random.Generator:
     return np.random.default_rng(rng)
 
 
-def parameter_columns(results: pd.DataFrame, exclude: Sequence[str] = ()) -> list[str]:
+def parameter_columns(results: pd.DataFrame, exclude: Sequence[str] = (), settings: Sequence[str] = ()
+                      ) -> list[str]:
     """Columns of ``results`` that describe the parameter point, in table order.
 
-    All columns except the known outputs and identifiers (:data:`OUTPUT_COLUMNS`) and
-    ``exclude``.
+    The runner writes each row as the study's ensemble table (parameters and metadata),
+    then its outputs (:data:`RUNNER_OUTPUTS`, from ``outcome`` on), then the study's own
+    measures. The parameters are the ensemble-table columns (all columns but the runner's
+    outputs when the table has no ``outcome``), less the :data:`IDENTIFIERS`, ``exclude``,
+    and any column that names each tissue of a job alone (a replica number) unless it is
+    one of the job's ``settings`` (the names of its config, e.g. a swept ``T`` with one seed).
     """
-    skip = OUTPUT_COLUMNS | set(exclude)
-    return [c for c in results.columns if c not in skip]
+    cols = list(results.columns)
+    head = cols[:cols.index("outcome")] if "outcome" in cols else [c for c in cols if c not in RUNNER_OUTPUTS]
+    skip = set(IDENTIFIERS) | set(exclude)
+    out = []
+    for c in head:
+        if c in skip:
+            continue
+        per_job = results.groupby("job")[c] if "job" in results else None
+        distinct = per_job.nunique().min() if per_job is not None else results[c].nunique()
+        rows = per_job.size().min() if per_job is not None else len(results)
+        if c in settings or rows < 2 or distinct < rows:
+            out.append(c)
+    return out
 
 
 def _by(results: pd.DataFrame, by: str | Sequence[str] | None, key: Sequence[str] = ()) -> list[str]:
@@ -122,47 +137,43 @@ def _join_params(table: pd.DataFrame, results: pd.DataFrame | None, by: list[str
 
 
 # ------------------------------------------------------------ proportions
-def wilson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Wilson score interval of a binomial proportion ``k / n``.
-
-    ``(p̂ + z²/2n ± z √(p̂(1−p̂)/n + z²/4n²)) / (1 + z²/n)`` with ``z`` the
-    ``(1 + confidence)/2`` normal quantile (Wilson 1927). NaN where ``n == 0``.
-    Returns ``(lower, upper)`` arrays of the broadcast shape of ``k`` and ``n``.
-    """
+def _proportion_ci(k: np.ndarray | int, n: np.ndarray | int, confidence: float, method: str, name: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``scipy.stats.binomtest(k, n).proportion_ci(confidence, method)`` elementwise over the
+    broadcast ``k`` and ``n``; NaN where ``n == 0``, exact 0 / 1 bounds at ``k = 0`` / ``k = n``."""
     k = np.asarray(k, dtype=float)
     n = np.asarray(n, dtype=float)
-    if np.any(k < 0) or np.any(k > n):
-        raise ConfigError("wilson_interval needs 0 <= k <= n")
-    z = special.ndtri(0.5 + confidence / 2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p = k / n
-        denom = 1 + z**2 / n
-        centre = (p + z**2 / (2 * n)) / denom
-        half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
-    lo = np.where(k == 0, 0.0, np.clip(centre - half, 0, 1))
-    hi = np.where(k == n, 1.0, np.clip(centre + half, 0, 1))
-    empty = n == 0
-    return np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)
+    if np.any(k < 0) or np.any(k > n) or np.any(k != np.round(k)) or np.any(n != np.round(n)):
+        raise ConfigError(f"{name} needs whole numbers 0 <= k <= n")
+    k, n = np.broadcast_arrays(k, n)
+    lo, hi = np.full(k.shape, np.nan), np.full(k.shape, np.nan)
+    for i in np.ndindex(k.shape):
+        if n[i] == 0:
+            continue
+        ci = sps.binomtest(int(k[i]), int(n[i])).proportion_ci(confidence_level=confidence, method=method)
+        lo[i] = 0.0 if k[i] == 0 else min(max(ci.low, 0.0), 1.0)
+        hi[i] = 1.0 if k[i] == n[i] else min(max(ci.high, 0.0), 1.0)
+    return lo, hi
+
+
+def wilson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval of a binomial proportion ``k / n`` (Wilson 1927), by scipy's
+    ``binomtest(k, n).proportion_ci(method="wilson")``.
+
+    Returns ``(lower, upper)`` arrays of the broadcast shape of ``k`` and ``n``; NaN where
+    ``n == 0``.
+    """
+    return _proportion_ci(k, n, confidence, "wilson", "wilson_interval")
 
 
 def clopper_pearson_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: float = 0.95
                              ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact (Clopper–Pearson) interval of a binomial proportion ``k / n``.
-
-    ``lower = Beta⁻¹(α/2; k, n−k+1)`` (0 when ``k = 0``), ``upper = Beta⁻¹(1−α/2; k+1, n−k)``
-    (1 when ``k = n``), ``α = 1 − confidence``. NaN where ``n == 0``.
+    """Exact (Clopper–Pearson) interval of a binomial proportion ``k / n``, by scipy's
+    ``binomtest(k, n).proportion_ci(method="exact")``: ``Beta⁻¹(α/2; k, n−k+1)`` to
+    ``Beta⁻¹(1−α/2; k+1, n−k)``, ``α = 1 − confidence``. NaN where ``n == 0``.
     """
-    k = np.asarray(k, dtype=float)
-    n = np.asarray(n, dtype=float)
-    if np.any(k < 0) or np.any(k > n):
-        raise ConfigError("clopper_pearson_interval needs 0 <= k <= n")
-    alpha = 1 - confidence
-    with np.errstate(invalid="ignore", divide="ignore"):
-        lo = np.where(k > 0, sps.beta.ppf(alpha / 2, np.maximum(k, 1), n - k + 1), 0.0)
-        hi = np.where(k < n, sps.beta.ppf(1 - alpha / 2, k + 1, np.maximum(n - k, 1)), 1.0)
-    empty = n == 0
-    return np.where(empty, np.nan, lo), np.where(empty, np.nan, hi)
+    return _proportion_ci(k, n, confidence, "exact", "clopper_pearson_interval")
 
 
 _INTERVALS = {"wilson": wilson_interval, "clopper_pearson": clopper_pearson_interval}
@@ -180,11 +191,12 @@ def binomial_interval(k: np.ndarray | int, n: np.ndarray | int, confidence: floa
 def bootstrap_interval(sample: Sequence[float] | np.ndarray, statistic: Statistic = np.mean,
                        n_resamples: int = 2000, confidence: float = 0.95, rng: RNGLike = 0
                        ) -> tuple[float, float, float]:
-    """Percentile-bootstrap interval of ``statistic`` of a 1D sample.
+    """Percentile-bootstrap interval of ``statistic`` of a 1D sample, by
+    ``scipy.stats.bootstrap(method="percentile")``.
 
-    Draws ``n_resamples`` resamples with replacement as one index array
-    ``rng.integers(0, n, size=(n_resamples, n))``, evaluates ``statistic(resamples, axis=1)``
-    and takes the ``(1 ∓ confidence)/2`` quantiles (numpy's default linear quantile).
+    scipy draws the resamples as one index array ``rng.integers(0, n, size=(n_resamples, n))``,
+    evaluates ``statistic(resamples, axis=-1)`` and takes the ``(1 ∓ confidence)/2``
+    quantiles (linear interpolation).
 
     Args:
         sample: finite values (NaNs are dropped).
@@ -192,7 +204,7 @@ def bootstrap_interval(sample: Sequence[float] | np.ndarray, statistic: Statisti
         rng: a seed or a :class:`numpy.random.Generator` (advanced in place).
     Returns:
         ``(estimate, lower, upper)``: the statistic of the sample and the interval; all NaN
-        for an empty sample.
+        for an empty sample, the value itself for a sample of one.
     """
     x = np.asarray(sample, dtype=float).ravel()
     x = x[~np.isnan(x)]
@@ -203,10 +215,12 @@ def bootstrap_interval(sample: Sequence[float] | np.ndarray, statistic: Statisti
     gen = _generator(rng)
     if x.size == 0:
         return np.nan, np.nan, np.nan
-    idx = gen.integers(0, x.size, size=(n_resamples, x.size))
-    values = np.asarray(statistic(x[idx], axis=1), dtype=float)
-    lo, hi = np.quantile(values, [(1 - confidence) / 2, (1 + confidence) / 2])
-    return float(statistic(x)), float(lo), float(hi)
+    estimate = float(statistic(x))
+    if x.size == 1:  # scipy needs two observations; every resample is the sample itself
+        return estimate, estimate, estimate
+    res = sps.bootstrap((x,), statistic, n_resamples=n_resamples, confidence_level=confidence,
+                        method="percentile", vectorized=True, axis=-1, rng=gen)
+    return estimate, float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 # ----------------------------------------------------------------- outcomes
@@ -368,7 +382,8 @@ def first_event_times(results: pd.DataFrame, events: pd.DataFrame, key: Sequence
 
 
 def kaplan_meier(time: Sequence[float] | np.ndarray, observed: Sequence[bool] | np.ndarray) -> pd.DataFrame:
-    """Kaplan–Meier estimate of the survival ``S(t) = P(T > t)`` from right-censored times.
+    """Kaplan–Meier estimate of the survival ``S(t) = P(T > t)`` from right-censored times,
+    by ``scipy.stats.ecdf`` on :class:`scipy.stats.CensoredData`.
 
     ``time`` is each tissue's event time, or its censoring time (e.g. ``t_end`` of a run
     that never pinched) where ``observed`` is false. At a time with both, events count
@@ -382,10 +397,14 @@ def kaplan_meier(time: Sequence[float] | np.ndarray, observed: Sequence[bool] | 
     keep = ~np.isnan(t)
     t, d = t[keep], d[keep]
     grid = np.unique(t[d])
-    at_risk = np.array([(t >= u).sum() for u in grid], dtype=int)
-    events = np.array([((t == u) & d).sum() for u in grid], dtype=int)
-    survival = np.cumprod(1.0 - events / np.maximum(at_risk, 1))
-    return pd.DataFrame({"time": grid, "at_risk": at_risk, "events": events, "survival": survival})
+    at_risk = (t[None, :] >= grid[:, None]).sum(1)
+    events = ((t[None, :] == grid[:, None]) & d[None, :]).sum(1)
+    if grid.size:
+        survival = sps.ecdf(sps.CensoredData(uncensored=t[d], right=t[~d])).sf.evaluate(grid)
+    else:
+        survival = np.zeros(0)
+    return pd.DataFrame({"time": grid, "at_risk": at_risk.astype(int), "events": events.astype(int),
+                         "survival": survival})
 
 
 def kaplan_meier_median(time: Sequence[float] | np.ndarray, observed: Sequence[bool] | np.ndarray) -> float:
@@ -663,32 +682,44 @@ def load_tables(path: str | Path) -> tuple[dict[str, pd.DataFrame | None], list[
 
     ``path`` is a job directory (it holds ``results.parquet``): the tables are read as
     they are and the tissue key is ``["tissue"]``. Otherwise every job directory below
-    ``path`` is read and its rows get a ``job`` column (the directory relative to
-    ``path``), and the key is ``["job", "tissue"]``. Missing or unreadable events and
-    time-series files give None (a job killed early may lack them).
+    ``path`` is read (:func:`torchvertex.sweep.collect`: a ``job`` column, the directory
+    relative to ``path``, and the swept parameters), and the key is ``["job", "tissue"]``.
+    Missing or unreadable events and time-series files give None (a job killed early may
+    lack them).
 
     Returns ``(tables, key)``.
     Raises:
         FileNotFoundError: no ``results.parquet`` at or below ``path``.
     """
+    from .sweep import collect
+
     root = Path(path)
     if (root / TABLE_FILES["results"]).is_file():
-        tables: dict[str, pd.DataFrame | None] = {}
-        for name, file in TABLE_FILES.items():
-            tables[name] = _read(root / file)
-        return tables, ["tissue"]
-    jobs = sorted(p.parent for p in root.rglob(TABLE_FILES["results"]))
-    if not jobs:
-        raise FileNotFoundError(f"no {TABLE_FILES['results']} at or below {root}")
-    tables = {}
-    for name, file in TABLE_FILES.items():
-        frames = []
-        for job in jobs:
-            df = _read(job / file)
-            if df is not None:
-                frames.append(df.assign(job=str(job.relative_to(root))))
+        return {name: _read(root / file) for name, file in TABLE_FILES.items()}, ["tissue"]
+    results = collect(root) if root.is_dir() else pd.DataFrame()
+    if not len(results):
+        raise FileNotFoundError(f"no {TABLE_FILES['results']} with rows at or below {root}")
+    tables: dict[str, pd.DataFrame | None] = {"results": results}
+    for name in ("events", "timeseries"):
+        frames = [df.assign(job=job) for job in results["job"].unique()
+                  if (df := _read(root / job / TABLE_FILES[name])) is not None]
         tables[name] = pd.concat(frames, ignore_index=True) if frames else None
     return tables, ["job", "tissue"]
+
+
+def settings_of(path: str | Path) -> list[str]:
+    """The setting names of a job, or of every job of a sweep: the leaves of each job's
+    ``config.json`` and Hydra overrides, and the sweep's swept parameters
+    (:func:`torchvertex.sweep.job_values`, :func:`torchvertex.sweep.swept_parameters`)."""
+    from .sweep import job_values, swept_parameters
+
+    root = Path(path)
+    if (root / TABLE_FILES["results"]).is_file():
+        return list(job_values(root))
+    names = dict.fromkeys(swept_parameters(root))
+    for results in sorted(root.rglob(TABLE_FILES["results"])):
+        names.update(dict.fromkeys(job_values(results.parent)))
+    return list(names)
 
 
 def _read(path: Path) -> pd.DataFrame | None:
@@ -706,7 +737,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m torchvertex.stats", description=main.__doc__)
     parser.add_argument("path", help="a job directory (results.parquet) or a sweep directory")
     parser.add_argument("--by", nargs="*", default=None,
-                        help="grouping (parameter) columns; default: inferred; give none for one group")
+                        help="grouping (parameter) columns; default: the parameter columns (parameter_columns, "
+                             "with the job's settings); give none for one group")
     parser.add_argument("--x", default=None, help="parameter on the x axis of the outcome figure")
     parser.add_argument("--out", default=None, help="where to write the tables and figures (default PATH/stats)")
     parser.add_argument("--method", default="wilson", choices=sorted(_INTERVALS))
@@ -716,7 +748,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         tables, key = load_tables(args.path)
         results = tables["results"]
-        by = None if args.by is None else args.by
+        by = parameter_columns(results, key, settings_of(args.path)) if args.by is None else args.by
         out_dir = Path(args.out) if args.out else Path(args.path) / "stats"
         report = ensemble_report(results, tables["events"], tables["timeseries"], by=by, key=key, x=args.x,
                                  out_dir=out_dir, confidence=args.confidence, method=args.method, rng=args.seed)
@@ -744,7 +776,7 @@ def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path
 
 
 __all__ = [
-    "OUTCOME_ORDER", "OUTPUT_COLUMNS", "TABLE_FILES", "align_profiles", "attempts_distribution",
+    "IDENTIFIERS", "OUTCOME_ORDER", "RUNNER_OUTPUTS", "TABLE_FILES", "align_profiles", "attempts_distribution",
     "binomial_interval", "bootstrap_interval", "clopper_pearson_interval", "count_distribution", "count_summary",
     "ensemble_report", "first_event_times", "junction_attempts", "kaplan_meier", "kaplan_meier_median",
     "load_tables", "main", "outcome_fractions", "outcome_table", "parameter_columns", "plot_aligned_profiles",
