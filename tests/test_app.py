@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
@@ -108,6 +109,29 @@ def test_dynamics_and_device_groups_apply_to_the_appendage():
     _, config = study_config(cfg)
     assert config.dynamics.integrator == "heun" and config.dynamics.t_max == 60.0
     assert (config.device, config.dtype) == ("cpu", "float32")
+
+
+@pytest.mark.parametrize("name", ["cable_buckling", "stiffness_buckling"])
+def test_device_group_applies_to_the_buckling_scans_and_unknown_keys_stay_errors(name, tmp_path):
+    pytest.importorskip(STUDIES[name].module)
+    with pytest.raises(ConfigCompositionException, match="dynamics"):
+        _compose([f"experiment={name}", "dynamics=heun"])  # a relaxation scan has no integrator
+    with pytest.raises(ConfigCompositionException, match="Tt"):
+        _compose([f"experiment={name}", "experiment.Tt=3"])
+    with pytest.raises(ConfigError, match=r"experiment\.Tt"):
+        study_config(_compose([f"experiment={name}", "+experiment.Tt=3"]))
+    grid = "T_values" if name == "cable_buckling" else "f_values"
+    cfg = _compose([f"experiment={name}", "device=cpu32", "experiment.nx=6", "experiment.ny=7",
+                    "experiment.patch_radius=1.1", "experiment.stretches=[1.0]", "experiment.bendings=[0.0]",
+                    f"experiment.{grid}=[0.5,1.0]", "experiment.n_bisect=0", "experiment.lambda_rtol=0",
+                    "experiment.render=false", "experiment.max_steps=2000"])
+    study, config = study_config(cfg)
+    assert (config.device, config.dtype) == ("cpu", "float32")
+    result = study.run(config, out_dir=tmp_path)
+    assert result.buckled.dtype == torch.float32 and len(result.results) == 2
+    results = pd.read_parquet(tmp_path / "results.parquet")
+    assert list(results.columns[:2]) == ["tissue", "case"] and set(results["outcome"]) <= {"equilibrated", "max_steps"}
+    assert (tmp_path / "config.json").is_file() and (tmp_path / "job_summary.json").is_file()
 
 
 def test_cfg_job_prints_the_resolved_config():

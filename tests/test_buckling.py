@@ -7,6 +7,7 @@ those of the 16 x 19 sheet (the fixed boundary is closer), the orderings are the
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -78,9 +79,17 @@ def test_cable_regression_values(cable):
 def test_cable_outputs_written(cable):
     _, res, out = cable
     names = {p.name for p in res.files}
-    for stem in ("cable_tissues", "cable_critical"):
-        assert {f"{stem}.csv", f"{stem}.parquet"} <= names
-        assert pd.read_parquet(out / f"{stem}.parquet").shape == pd.read_csv(out / f"{stem}.csv").shape
+    assert {"results.parquet", "cable_tissues.csv", "cable_critical.csv", "cable_critical.parquet"} <= names
+    assert pd.read_parquet(out / "cable_critical.parquet").shape == pd.read_csv(out / "cable_critical.csv").shape
+    # the job's standard results: the same rows in the runner's layout (tissue, scan point, outcome, ...)
+    results = pd.read_parquet(out / "results.parquet")
+    pd.testing.assert_frame_equal(results[list(res.tissues.columns)], res.tissues)
+    pd.testing.assert_frame_equal(pd.read_csv(out / "cable_tissues.csv"), res.tissues)
+    assert list(results.columns[:10]) == ["tissue", "case", "stretch", "c", "T", "seed", "outcome", "reason",
+                                          "energy", "height"]
+    assert (results["outcome"] == "equilibrated").all() and (results["height"] >= results["h"]).all()
+    assert json.loads((out / "job_summary.json").read_text())["tissues"] == len(results)
+    assert json.loads((out / "config.json").read_text())["T_values"] == list(res.tissues["T"].unique())
     for png in ("cable_height.png", "cable_lambda.png", "cable_render.png"):
         assert (out / png).stat().st_size > 10_000
     assert list(res.critical.columns) == ["case", "stretch", "c", "crit_lambda", "crit_h", "crit_h_lo",

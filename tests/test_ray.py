@@ -5,9 +5,11 @@ Slow, and skipped where Ray or hydra-ray-launcher is not installed (the default 
 
 import contextlib
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -50,18 +52,22 @@ def test_a_local_ray_sweep(tmp_path):
 def test_the_documented_cluster_commands(tmp_path):
     env = _env(tmp_path / "home")
     subprocess.run([str(RAY), "get-auth-token", "--generate"], env=env, check=True, capture_output=True, timeout=120)
-    head = subprocess.Popen([str(RAY), "start", "--head", "--num-cpus=2", "--disable-usage-stats", "--block",
-                             f"--temp-dir={tmp_path / 'ray'}"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+    log = tmp_path / "head.log"
+    short = tempfile.mkdtemp(prefix="tvray")  # Ray's socket paths must stay under 108 bytes
+    with open(log, "w") as out:
+        head = subprocess.Popen([str(RAY), "start", "--head", "--num-cpus=2", "--disable-usage-stats", "--block",
+                                 f"--temp-dir={short}"], env=env, stdout=out, stderr=subprocess.STDOUT,
+                                start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while subprocess.run([str(RAY), "status"], env=env, capture_output=True, timeout=60).returncode:
-            assert head.poll() is None and time.monotonic() < deadline, "ray start --head did not come up"
+            assert head.poll() is None and time.monotonic() < deadline, log.read_text()[-3000:]
             time.sleep(2)
         _sweep("ray_cluster", tmp_path / "sweep", env)
     finally:
-        os.killpg(head.pid, signal.SIGTERM)  # the head's own process group: the cluster it started
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            head.wait(timeout=20)
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(head.pid, signal.SIGKILL)
+        for sig, wait in ((signal.SIGTERM, 20), (signal.SIGKILL, 0)):  # the head's process group: its cluster
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(head.pid, sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                head.wait(timeout=wait or None)
+        shutil.rmtree(short, ignore_errors=True)

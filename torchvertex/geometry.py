@@ -107,10 +107,11 @@ def edge_lengths(tissue: Tissue, x: torch.Tensor | None = None) -> torch.Tensor:
     return torch.linalg.vector_norm(p[:, :, 1] - p[:, :, 0], dim=-1)
 
 
-def max_height(tissue: Tissue, x: torch.Tensor | None = None) -> torch.Tensor:
-    """``[B]`` largest |z| of a live vertex above the mean plane of the fixed boundary vertices."""
+def max_height(tissue: Tissue, x: torch.Tensor | None = None, vertices: torch.Tensor | None = None) -> torch.Tensor:
+    """``[B]`` largest |z| above the mean plane of the fixed boundary vertices, over the live
+    vertices, or over the ``[B, V]`` bool ``vertices`` (e.g. ``tissue.vertices_of(cells)``)."""
     x = tissue.x if x is None else x
     fixed = (~tissue.free[..., 2]).to(x.dtype)
     z_ref = (x[..., 2] * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-    dz = (x[..., 2] - z_ref.unsqueeze(1)).abs() * tissue.vertex_alive
+    dz = (x[..., 2] - z_ref.unsqueeze(1)).abs() * (tissue.vertex_alive if vertices is None else vertices)
     return dz.amax(1)

@@ -9,7 +9,7 @@ sees either the previous complete file or the new complete file, never a truncat
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -23,27 +23,37 @@ STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height"
 TIMESERIES_COLUMNS = ["tissue", "step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+def _atomic(path: Path | str, write: Callable[[Path], object]) -> Path:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it over ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+    return path
 
 
 def write_parquet(df: pd.DataFrame, path: Path | str) -> Path:
     """Write ``df`` to ``path`` (parquet) atomically; returns the path."""
-    path = Path(path)
-    tmp = _tmp(path)
-    df.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
-    return path
+    return _atomic(path, lambda tmp: df.to_parquet(tmp, index=False))
+
+
+def write_csv(df: pd.DataFrame, path: Path | str) -> Path:
+    """Write ``df`` to ``path`` (CSV, no index) atomically; returns the path."""
+    return _atomic(path, lambda tmp: df.to_csv(tmp, index=False))
+
+
+def write_text(text: str, path: Path | str) -> Path:
+    """Write ``text`` to ``path`` atomically (e.g. a job's ``config.json``); returns the path."""
+    return _atomic(path, lambda tmp: tmp.write_text(text))
 
 
 def write_npz(arrays: Mapping[str, np.ndarray], path: Path | str) -> Path:
     """Write a dict of arrays to ``path`` (``.npz``, compressed) atomically; returns the path."""
-    path = Path(path)
-    tmp = _tmp(path)
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
-    os.replace(tmp, path)
-    return path
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+
+    return _atomic(path, save)
 
 
 class TableFile:
@@ -87,4 +97,5 @@ class TableFile:
         write_parquet(self.frame, self.path)
 
 
-__all__ = ["TableFile", "write_npz", "write_parquet"]
+__all__ = ["STANDARD_COLUMNS", "TABLE_FILES", "TIMESERIES_COLUMNS", "TableFile", "write_csv", "write_npz",
+           "write_parquet", "write_text"]

@@ -51,7 +51,7 @@ from .dynamics import (
 )
 from .geometry import max_height
 from .params import Params, resolve_params
-from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz
+from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz, write_text
 from .tissue import MAX_STEPS, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
 
 
@@ -283,9 +283,7 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
                              f"{cfg.check_every}")
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        if config is not None:
-            (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str))
+        write_job_files(out, config=config)
     t0 = time.perf_counter()
     full = RunState.start(ensemble.tissue, cfg) if state is None else state
     job = _Job(ensemble, cfg, out, save_geometry)
@@ -306,8 +304,19 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
                "wall_time": wall, "steps_per_second": full.step / max(wall, 1e-12),
                "tissue_steps_per_second": tissue_steps / max(wall, 1e-12), "threads": torch.get_num_threads()}
     if out is not None:
-        (out / "job_summary.json").write_text(json.dumps(summary, indent=2))
+        write_job_files(out, summary=summary)
     return Solution(tables["results"], tables["timeseries"], tables["events"], full, summary)
+
+
+def write_job_files(out_dir: Path | str, config: Any = None, summary: dict | None = None) -> None:
+    """Write a job's ``config.json`` (the study's config dataclass) and ``job_summary.json``
+    (written last: its presence marks a finished job), each atomically, into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if config is not None:
+        write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str), out / "config.json")
+    if summary is not None:
+        write_text(json.dumps(summary, indent=2), out / "job_summary.json")
 
 
 def _trajectory(out: Path | None, ensemble: Ensemble, every: int) -> Any:
@@ -372,4 +381,5 @@ def _bar(progress: bool, total: int) -> Any:
     return tqdm(total=total, desc="tissues", unit="tissue", leave=False)
 
 
-__all__ = ["Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS", "run_ensemble", "state_at"]
+__all__ = ["Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS", "run_ensemble", "state_at",
+           "write_job_files"]

@@ -144,6 +144,29 @@ class Tissue:
         return self.face.view(self.batch_size, -1, 2)
 
     @property
+    def interior_edges(self) -> torch.Tensor:
+        """``[B, E]`` bool: live edges with a cell on both sides."""
+        return (self.edge_faces >= 0).all(-1) & self.edge_alive
+
+    @property
+    def edge_cell_types(self) -> torch.Tensor:
+        """``[B, E, 2]`` the types of the cells on either side of each edge (``-1`` outside the sheet)."""
+        faces = self.edge_faces.long()
+        types = self.cell_type.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
+        return torch.where(faces >= 0, types, -1)
+
+    def type_pair_edges(self, a: int, b: int) -> torch.Tensor:
+        """``[B, E]`` bool: interior edges between a cell of type ``a`` and one of type ``b``."""
+        t = self.edge_cell_types
+        return self.interior_edges & (((t[..., 0] == a) & (t[..., 1] == b)) | ((t[..., 0] == b) & (t[..., 1] == a)))
+
+    def vertices_of(self, cells: torch.Tensor) -> torch.Tensor:
+        """``[B, V]`` bool: the vertices of the cells in the ``[B, C]`` bool mask ``cells``."""
+        sel = cells.unsqueeze(-1) & self.loop_mask
+        out = torch.zeros(self.batch_size, self.n_vertices, dtype=torch.long, device=self.device)
+        return out.scatter_add_(1, self.loops.long().flatten(1), sel.flatten(1).long()) > 0
+
+    @property
     def edge_vertices(self) -> torch.Tensor:
         """``[B, E, 2]`` the two vertices of each edge."""
         return self.origin.view(self.batch_size, -1, 2)

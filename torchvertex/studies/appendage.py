@@ -39,7 +39,7 @@ from .. import stats
 from ..dynamics import DynamicsConfig, RunState
 from ..energy import energy
 from ..errors import ConfigError
-from ..geometry import tissue_geometry
+from ..geometry import max_height, tissue_geometry
 from ..params import Params
 from ..patterning import Pattern
 from ..results import write_parquet
@@ -115,7 +115,7 @@ class Config:
     a T2 extrudes it (``t2_area``, :mod:`torchvertex.extrusion`); the run goes on. With
     ``crush_fraction > 0`` (0 by default: off) a tissue instead stops as ``collapsed`` once
     any cell's area falls below ``crush_fraction · A0`` (checked every ``crush_every``
-    topology passes), the behaviour of the study before T2s existed.
+    topology passes).
 
     Dynamics (``dynamics``, the app's ``dynamics`` group applies: ``dynamics=heun``):
     by default displacement-limited explicit Euler (no vertex moves more than ``max_step``
@@ -293,20 +293,14 @@ def dynamics(config: Config) -> DynamicsConfig:
 # ------------------------------------------------------------------ measures
 def appendage_height(tissue: Tissue) -> torch.Tensor:
     """``[B]`` largest |z| of an appendage-cell vertex above the plane of the fixed boundary."""
-    fixed = (~tissue.free[..., 2]).to(tissue.dtype)
-    z_ref = (tissue.x[..., 2] * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-    z = tissue.x[..., 2].gather(1, tissue.loops.long().flatten(1)).view_as(tissue.loops) - z_ref.view(-1, 1, 1)
-    on = (tissue.cell_type == APPENDAGE).unsqueeze(-1) & tissue.loop_mask
-    return (z.abs() * on).flatten(1).amax(1)
+    return max_height(tissue, vertices=tissue.vertices_of(tissue.cell_type == APPENDAGE))
 
 
 def contacts(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
     """``[B]`` number of live appendage–floor edges and of appendage cells with no floor contact."""
     faces = tissue.edge_faces.long()
-    t = tissue.cell_type.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
-    inner = (faces >= 0).all(-1) & tissue.edge_alive
-    pair = torch.sort(t, -1).values
-    cable = inner & (pair[..., 0] == FLOOR) & (pair[..., 1] == APPENDAGE)
+    t = tissue.edge_cell_types
+    cable = tissue.type_pair_edges(FLOOR, APPENDAGE)
     touch = torch.zeros(tissue.batch_size, tissue.n_cells + 1, dtype=torch.long, device=tissue.device)
     app_side = torch.where(t == APPENDAGE, faces, tissue.n_cells)
     touch.scatter_add_(1, torch.where(cable.unsqueeze(-1), app_side, tissue.n_cells).flatten(1),

@@ -33,10 +33,15 @@ stable side) above the tolerance, refined by ``n_bisect`` bisections of the brac
 cases bisected together in one batch); the midpoint of the final bracket is reported.
 They *agree* when they differ by at most the grid spacing of the bracket. Either is
 ``nan`` when the grid holds no transition (λ_m or h never crosses from the stable side),
-and ``crit_h`` also when the first grid point is already buckled. Everything runs in
-float64 (the force tolerances are below float32 resolution).
+and ``crit_h`` also when the first grid point is already buckled. ``device`` and
+``dtype`` (the app's ``device`` group) say where and in which precision the scan runs; in
+float32 (``device=cpu32``) the FIRE force tolerances are raised to
+:data:`FLOAT32_FORCE_TOL`, since the float64 ones lie below float32's resolution.
 
-Outputs (``out_dir``): ``{name}_tissues.{parquet,csv}`` (one row per tissue),
+Outputs (``out_dir``), each written atomically (:mod:`torchvertex.results`): the job's
+standard files ``config.json`` (first), ``results.parquet`` (one row per tissue in the
+runner's layout, :attr:`BucklingResult.results`) and ``job_summary.json`` (last: tissues,
+timings, threads); the study's ``{name}_tissues.csv`` (the same rows, the study's columns),
 ``{name}_critical.{parquet,csv}`` (one row per case), ``{name}_height.png``,
 ``{name}_lambda.png`` and ``{name}_render.png`` (a buckled patch in 3D), with ``name``
 ``cable`` or ``stiffness``.
@@ -48,14 +53,20 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import torch
 
 from ..dynamics import FireConfig
+from ..energy import energy
 from ..errors import ConfigError
+from ..geometry import max_height
 from ..patterning import Pattern
+from ..results import write_csv, write_parquet
+from ..runner import write_job_files
+from ..settings import torch_dtype
 from ..stability import (
     StabilityConfig,
     add_z_noise,
@@ -66,9 +77,13 @@ from ..stability import (
     leading_eigenvalue,
     relax_batch,
 )
-from ..tissue import EQUILIBRATED, RUNNING, Tissue, hex_sheet
+from ..tissue import EQUILIBRATED, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue, hex_sheet
 
 TYPES = ("outside", "patch")
+#: Columns of :attr:`BucklingResult.tissues` (the scan parameter ``T`` or ``f`` after ``c``).
+TISSUE_COLUMNS = ["case", "stretch", "c", "h", "h_sheet", "lambda_m", "flat_converged", "buckled_converged", "seed"]
+#: Smallest FIRE force tolerance of a float32 scan (``device=cpu32``).
+FLOAT32_FORCE_TOL = 1e-5
 CASE_STYLES = (("tab:blue", "-", "o"), ("tab:orange", "--", "s"), ("tab:green", "-.", "^"), ("tab:red", ":", "D"))
 
 
@@ -97,6 +112,8 @@ class _Common:
     fire_dt_max: float = 0.2
     eig_method: str = "auto"
     render: bool = True
+    device: str = "cpu"
+    dtype: str = "float64"
 
     def _coerce(self, *names: str) -> None:
         # Hydra/OmegaConf hand sequences over as lists; store them as tuples (hashable, frozen)
@@ -116,6 +133,19 @@ class _Common:
             raise ConfigError(f"lambda_rtol must lie in [0, 1), got {self.lambda_rtol}")
         if self.n_bisect < 0 or self.max_steps < 1 or self.relax_chunk < 1:
             raise ConfigError("n_bisect must be >= 0, max_steps and relax_chunk >= 1")
+        torch_dtype(self.dtype)
+
+    @property
+    def tensors(self) -> dict[str, Any]:
+        """``dtype`` and ``device`` of the scan's tensors, as keyword arguments."""
+        return {"dtype": torch_dtype(self.dtype), "device": self.device}
+
+    def tolerances(self) -> tuple[float, float]:
+        """FIRE force tolerances ``(flat, 3D)``: the configured ones, in float32 at least
+        :data:`FLOAT32_FORCE_TOL` (the configured 10⁻⁶ / 10⁻⁷ lie below float32's resolution
+        of these forces)."""
+        floor = FLOAT32_FORCE_TOL if torch_dtype(self.dtype) == torch.float32 else 0.0
+        return max(self.flat_force_tol, floor), max(self.force_tol, floor)
 
 
 @dataclass(frozen=True)
@@ -177,6 +207,9 @@ class BucklingResult:
             crit_h_hi, spacing, agree``.
         timings: seconds: ``flat_relax, eigensolver, relax_3d, bisection, total``.
         flat, buckled: the flat and 3D equilibria of the scan batch (same order as ``tissues``).
+        results: the job's ``results.parquet``, the rows of ``tissues`` in the runner's layout:
+            ``tissue, case, stretch, c, <T|f>, seed``, the 3D relaxation's ``outcome``,
+            ``reason``, ``energy``, ``height``, then ``h, h_sheet, lambda_m`` and the flags.
         files: paths written to ``out_dir``.
     """
 
@@ -185,20 +218,23 @@ class BucklingResult:
     timings: dict[str, float]
     flat: Tissue
     buckled: Tissue
+    results: pd.DataFrame
     files: list[Path] = field(default_factory=list)
 
 
 # ------------------------------------------------------------------ building
-def cable_pattern(T: float, c: float) -> Pattern:
+def cable_pattern(T: float, c: float, dtype: torch.dtype = torch.float64,
+                  device: torch.device | str | None = None) -> Pattern:
     """Batch-1 pattern: reference cells, cable tension ``T`` on patch/outside edges, bending ``c``."""
-    return Pattern.build(TYPES, tension={("outside", "patch"): T}, default_bending=c)
+    return Pattern.build(TYPES, tension={("outside", "patch"): T}, default_bending=c, dtype=dtype, device=device)
 
 
-def stiffness_pattern(f: float, c: float, cable_tension: float = 1.0) -> Pattern:
+def stiffness_pattern(f: float, c: float, cable_tension: float = 1.0, dtype: torch.dtype = torch.float64,
+                      device: torch.device | str | None = None) -> Pattern:
     """Batch-1 pattern: outside cells softened by ``f`` (a, b and outside/outside σ), bending ``c``."""
     return Pattern.build(TYPES, cells={"outside": {"a": f, "b": 0.1 * f}},
                          tension={("outside", "outside"): f, ("outside", "patch"): cable_tension},
-                         default_bending=c)
+                         default_bending=c, dtype=dtype, device=device)
 
 
 def case_label(stretch: float, c: float) -> str:
@@ -206,24 +242,15 @@ def case_label(stretch: float, c: float) -> str:
     return f"stretch {stretch:g}, c {c:g}"
 
 
-def patch_vertices(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
-    """``[B, V]`` bool, vertices of cells of type ``cell_type``."""
-    sel = (tissue.cell_type == cell_type).unsqueeze(-1) & tissue.loop_mask
-    out = torch.zeros(tissue.batch_size, tissue.n_vertices, dtype=torch.long, device=tissue.device)
-    return out.scatter_add_(1, tissue.loops.long().flatten(1), sel.flatten(1).long()) > 0
-
-
 def patch_height(tissue: Tissue, cell_type: int = 1) -> torch.Tensor:
-    """``[B]`` largest ``|z|`` of a patch vertex above the mean plane of the fixed boundary vertices."""
-    z = tissue.x[..., 2]
-    fixed = (~tissue.free[..., 2]).to(z.dtype)
-    z_ref = (z * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-    return ((z - z_ref.unsqueeze(1)).abs() * patch_vertices(tissue, cell_type)).amax(1)
+    """``[B]`` largest ``|z|`` of a vertex of a ``cell_type`` cell above the mean plane of the
+    fixed boundary vertices (:func:`~torchvertex.geometry.max_height`)."""
+    return max_height(tissue, vertices=tissue.vertices_of(tissue.cell_type == cell_type))
 
 
 def _sheets(cfg: _Common, cases: list[tuple[float, float]], n_per_case: int, seed0: int) -> Tissue:
     sheets = [hex_sheet(cfg.nx, cfg.ny, patch_radius=cfg.patch_radius, stretch=s, batch_size=n_per_case,
-                        seed=[seed0 + i * n_per_case + k for k in range(n_per_case)])
+                        seed=[seed0 + i * n_per_case + k for k in range(n_per_case)], **cfg.tensors)
               for i, (s, _) in enumerate(cases)]
     return Tissue.stack(sheets)
 
@@ -242,17 +269,18 @@ class _Equilibria:
 def _equilibria(cfg: _Common, tissue: Tissue, pattern: Pattern, with_lambda: bool = True) -> _Equilibria:
     """Flat equilibrium, λ_m there, and the 3D equilibrium from a z seed, for a whole batch."""
     t0 = time.perf_counter()
-    fire_flat = FireConfig(force_tol=cfg.flat_force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+    flat_tol, tol = cfg.tolerances()
+    fire_flat = FireConfig(force_tol=flat_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
     flat = flat_equilibrium(tissue, pattern, fire_flat, cfg.relax_chunk)
     t1 = time.perf_counter()
     if with_lambda:
         stab = leading_eigenvalue(flat, pattern, cfg.eig_method, "auto", config=StabilityConfig())
         lam = stab.lambda_max
     else:
-        lam = torch.full((tissue.batch_size,), math.nan, dtype=tissue.dtype)
+        lam = torch.full((tissue.batch_size,), math.nan, dtype=tissue.dtype, device=tissue.device)
     t2 = time.perf_counter()
     seeded = add_z_noise(flat.replace(status=torch.full_like(flat.status, RUNNING)), cfg.z_noise)
-    fire_3d = FireConfig(force_tol=cfg.force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+    fire_3d = FireConfig(force_tol=tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
     buckled = relax_batch(seeded, pattern, fire_3d, cfg.relax_chunk)
     t3 = time.perf_counter()
     return _Equilibria(flat, buckled, lam, patch_height(buckled), t1 - t0, t2 - t1, t3 - t2)
@@ -261,6 +289,8 @@ def _equilibria(cfg: _Common, tissue: Tissue, pattern: Pattern, with_lambda: boo
 def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unstable_above: bool,
          out_dir: str | Path | None, progress: bool) -> BucklingResult:
     t_start = time.perf_counter()
+    if out_dir is not None:
+        write_job_files(out_dir, config=cfg)
     column = "T" if name == "cable" else "f"
     cases = [(s, c) for s in cfg.stretches for c in cfg.bendings]
     n = len(values)
@@ -276,14 +306,38 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
     say(f"flat {eq.t_flat:.1f}s, eigensolver {eq.t_eig:.1f}s, 3D relaxation {eq.t_3d:.1f}s")
     h = eq.h.view(len(cases), n).cpu().numpy()
     lam = eq.lam.view(len(cases), n).cpu().numpy()
-    flat_ok = (eq.flat.status == EQUILIBRATED).view(len(cases), n).cpu().numpy()
-    buck_ok = (eq.buckled.status == EQUILIBRATED).view(len(cases), n).cpu().numpy()
-    h_sheet = _sheet_height(eq.buckled).view(len(cases), n).cpu().numpy()
-
     vals = np.asarray(values)
+    t0 = time.perf_counter()
+    lo, hi, spacing = _bisect_height(cfg, cases, vals, h, make_pattern, unstable_above, say)
+    t_bisect = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lam_lo, lam_hi, n_lam = _bisect_lambda(cfg, cases, vals, lam, make_pattern, unstable_above)
+    if n_lam:
+        say(f"λ_m bisection: {n_lam} batched evaluations, brackets {np.round(np.c_[lam_lo, lam_hi], 5).tolist()}")
+    t_lam = time.perf_counter() - t0
+    results = _results(cfg, cases, values, column, eq, pattern)
+    critical = _critical(cases, vals, lam, (lo, hi, spacing), (lam_lo, lam_hi), unstable_above)
+    timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect,
+                   lambda_bisection=t_lam)
+    result = BucklingResult(results[TISSUE_COLUMNS[:3] + [column] + TISSUE_COLUMNS[3:]], critical, timings,
+                            eq.flat, eq.buckled, results)
+    if out_dir is not None:
+        result.files = _write(result, name, column, cfg, Path(out_dir))
+    timings["total"] = time.perf_counter() - t_start
+    if out_dir is not None:
+        write_job_files(out_dir, summary={"tissues": len(results), "wall_time": timings["total"], **timings,
+                                          "threads": torch.get_num_threads()})
+    say(f"done in {timings['total']:.1f}s")
+    return result
+
+
+def _bisect_height(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndarray, h: np.ndarray, make_pattern,
+                   unstable_above: bool, say) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bracket ``(lo, hi)`` of the onset of ``h > h_tol`` per case, from the grid refined
+    by ``cfg.n_bisect`` bisections (all cases in one batch per step), and the grid spacing
+    of the unrefined bracket."""
     lo, hi = _height_brackets(cfg, vals, h, unstable_above)
     spacing = hi - lo
-    t0 = time.perf_counter()
     live = np.flatnonzero(np.isfinite(lo))
     for step in range(cfg.n_bisect if live.size else 0):
         mid = 0.5 * (lo[live] + hi[live])
@@ -300,39 +354,42 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
             lo[live] = np.where(buckled_mid, mid, lo[live])
             hi[live] = np.where(buckled_mid, hi[live], mid)
         say(f"bisection {step + 1}/{cfg.n_bisect}: brackets {np.round(np.c_[lo[live], hi[live]], 4).tolist()}")
-    t_bisect = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    lam_lo, lam_hi, n_lam = _bisect_lambda(cfg, cases, vals, lam, make_pattern, unstable_above)
-    if n_lam:
-        say(f"λ_m bisection: {n_lam} batched evaluations, brackets {np.round(np.c_[lam_lo, lam_hi], 5).tolist()}")
-    t_lam = time.perf_counter() - t0
+    return lo, hi, spacing
 
+
+def _results(cfg: _Common, cases: list[tuple[float, float]], values: tuple[float, ...], column: str,
+             eq: _Equilibria, pattern: Pattern) -> pd.DataFrame:
+    """One row per tissue in the runner's layout: the scan point, the 3D relaxation's
+    outcome and reason, its energy and height, then the study's measures."""
+    B = eq.buckled.batch_size
+    height = max_height(eq.buckled).cpu().double().numpy()
+    point = pd.DataFrame({"tissue": np.arange(B), "case": [case_label(s, c) for s, c in cases for _ in values],
+                          "stretch": [s for s, _ in cases for _ in values], "c": [c for _, c in cases for _ in values],
+                          column: [v for _ in cases for v in values], "seed": cfg.seed + np.arange(B)})
+    return point.assign(
+        outcome=[STATUS_NAMES[int(k)] for k in eq.buckled.status.cpu()],
+        reason=[REASON_NAMES[int(k)] for k in eq.buckled.reason.cpu()],
+        energy=energy(eq.buckled, pattern).detach().cpu().double().numpy(),
+        height=height, h=eq.h.cpu().double().numpy(), h_sheet=height, lambda_m=eq.lam.cpu().double().numpy(),
+        flat_converged=(eq.flat.status == EQUILIBRATED).cpu().numpy(),
+        buckled_converged=(eq.buckled.status == EQUILIBRATED).cpu().numpy())
+
+
+def _critical(cases: list[tuple[float, float]], vals: np.ndarray, lam: np.ndarray,
+              h_bracket: tuple[np.ndarray, np.ndarray, np.ndarray], lam_bracket: tuple[np.ndarray, np.ndarray],
+              unstable_above: bool) -> pd.DataFrame:
+    """One row per case: the λ_m crossing (interpolated and bisected) and the onset of h."""
+    (lo, hi, spacing), (lam_lo, lam_hi) = h_bracket, lam_bracket
     rows = []
-    for i, (s, c) in enumerate(cases):
-        for k, v in enumerate(values):
-            rows.append(dict(case=case_label(s, c), stretch=s, c=c, **{column: v}, h=float(h[i, k]),
-                             h_sheet=float(h_sheet[i, k]), lambda_m=float(lam[i, k]),
-                             flat_converged=bool(flat_ok[i, k]), buckled_converged=bool(buck_ok[i, k]),
-                             seed=cfg.seed + i * n + k))
-    tissues = pd.DataFrame(rows)
-    crit_rows = []
     for i, (s, c) in enumerate(cases):
         cl = crossing(vals, lam[i], unstable_above)
         ch = 0.5 * (lo[i] + hi[i])
-        crit_rows.append(dict(case=case_label(s, c), stretch=s, c=c, crit_lambda=cl, crit_h=ch, crit_h_lo=lo[i],
-                              crit_h_hi=hi[i], spacing=spacing[i],
-                              agree=bool(np.isfinite(cl) and np.isfinite(ch) and abs(cl - ch) <= spacing[i]),
-                              crit_lambda_bisect=0.5 * (lam_lo[i] + lam_hi[i]), crit_lambda_lo=lam_lo[i],
-                              crit_lambda_hi=lam_hi[i]))
-    critical = pd.DataFrame(crit_rows)
-    timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect,
-                   lambda_bisection=t_lam)
-    timings["total"] = time.perf_counter() - t_start
-    result = BucklingResult(tissues, critical, timings, eq.flat, eq.buckled)
-    if out_dir is not None:
-        result.files = _write(result, name, column, cfg, Path(out_dir))
-    say(f"done in {timings['total']:.1f}s")
-    return result
+        rows.append(dict(case=case_label(s, c), stretch=s, c=c, crit_lambda=cl, crit_h=ch, crit_h_lo=lo[i],
+                         crit_h_hi=hi[i], spacing=spacing[i],
+                         agree=bool(np.isfinite(cl) and np.isfinite(ch) and abs(cl - ch) <= spacing[i]),
+                         crit_lambda_bisect=0.5 * (lam_lo[i] + lam_hi[i]), crit_lambda_lo=lam_lo[i],
+                         crit_lambda_hi=lam_hi[i]))
+    return pd.DataFrame(rows)
 
 
 def _height_brackets(cfg: _Common, vals: np.ndarray, h: np.ndarray, unstable_above: bool
@@ -363,31 +420,27 @@ def _bisect_lambda(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndar
     def lam_at(mid: np.ndarray, which: np.ndarray) -> np.ndarray:
         t = Tissue.stack([_sheets(cfg, [cases[i]], 1, cfg.seed) for i in which])
         p = Pattern.stack([make_pattern(float(m), cases[i][1]) for m, i in zip(mid, which)])
-        fire = FireConfig(force_tol=cfg.flat_force_tol, max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
+        fire = FireConfig(force_tol=cfg.tolerances()[0], max_steps=cfg.max_steps, dt_max=cfg.fire_dt_max)
         flat = flat_equilibrium(t, p, fire, cfg.relax_chunk)
         return leading_eigenvalue(flat, p, cfg.eig_method, "auto", config=StabilityConfig()).lambda_max.cpu().numpy()
 
     return bisect_crossing(lam_at, brackets[:, 0], brackets[:, 1], unstable_above, cfg.lambda_rtol)
 
 
-def _sheet_height(tissue: Tissue) -> torch.Tensor:
-    z = tissue.x[..., 2]
-    fixed = (~tissue.free[..., 2]).to(z.dtype)
-    z_ref = (z * fixed).sum(1) / fixed.sum(1).clamp_min(1)
-    return (z - z_ref.unsqueeze(1)).abs().amax(1)
-
-
 def run_cable(config: CableConfig = CableConfig(), out_dir: str | Path | None = None,
               progress: bool = False) -> BucklingResult:
     """Run the cable-buckling scan (DESIGN.md §6.1); see the module docstring for outputs."""
-    return _run(config, "cable", config.T_values, cable_pattern, True, out_dir, progress)
+    def make(T: float, c: float) -> Pattern:
+        return cable_pattern(T, c, **config.tensors)
+
+    return _run(config, "cable", config.T_values, make, True, out_dir, progress)
 
 
 def run_stiffness(config: StiffnessConfig = StiffnessConfig(), out_dir: str | Path | None = None,
                   progress: bool = False) -> BucklingResult:
     """Run the stiffness-buckling scan (DESIGN.md §6.2); see the module docstring for outputs."""
     def make(f: float, c: float) -> Pattern:
-        return stiffness_pattern(f, c, config.cable_tension)
+        return stiffness_pattern(f, c, config.cable_tension, **config.tensors)
 
     return _run(config, "stiffness", config.f_values, make, False, out_dir, progress)
 
@@ -397,12 +450,10 @@ def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Pa
     from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
-    files = []
-    for key, df in (("tissues", result.tissues), ("critical", result.critical)):
-        for ext in ("parquet", "csv"):
-            p = out / f"{name}_{key}.{ext}"
-            df.to_parquet(p, index=False) if ext == "parquet" else df.to_csv(p, index=False)
-            files.append(p)
+    files = [write_parquet(result.results, out / "results.parquet"),
+             write_csv(result.tissues, out / f"{name}_tissues.csv"),
+             write_parquet(result.critical, out / f"{name}_critical.parquet"),
+             write_csv(result.critical, out / f"{name}_critical.csv")]
     label = {"T": "cable tension T", "f": "stiffness factor f"}[column]
     for quantity, ylabel, fname in (("h", "patch height h", "height"), ("lambda_m", "λ_m of J = −ηH", "lambda")):
         fig = Figure(figsize=(6, 4.2), dpi=110)
@@ -459,4 +510,4 @@ def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> P
 
 
 __all__ = ["BucklingResult", "CableConfig", "StiffnessConfig", "cable_pattern", "case_label", "patch_height",
-           "patch_vertices", "render_patch", "run_cable", "run_stiffness", "stiffness_pattern"]
+           "render_patch", "run_cable", "run_stiffness", "stiffness_pattern"]
