@@ -140,3 +140,30 @@ def test_constraints_per_axis():
     assert not tv.confine_to_plane(t).free[..., 2].any()
     with pytest.raises(tv.ParameterError):
         tv.constrain(t, [free_v], "q")
+
+
+def test_derived_masks_and_heights_by_hand():
+    from torchvertex.geometry import max_height
+
+    t = tv.hex_sheet(8, 9, patch_radius=1.6, z_noise=0.2, batch_size=2, seed=[3, 4])
+    patch = t.cell_type == 1
+    for b in range(2):  # the vertices of the patch cells, from the loops one cell at a time
+        want = {int(v) for c in torch.nonzero(patch[b]).flatten() for v, m in zip(t.loops[b, c], t.loop_mask[b, c])
+                if m}
+        assert set(torch.nonzero(t.vertices_of(patch)[b]).flatten().tolist()) == want
+    faces = t.edge_faces
+    interior = (faces >= 0).all(-1)
+    assert torch.equal(t.interior_edges, interior & t.edge_alive)
+    types = t.edge_cell_types
+    assert ((types == -1) == (faces < 0)).all()
+    ring = t.type_pair_edges(0, 1)
+    assert torch.equal(ring, t.type_pair_edges(1, 0)) and ring.any()
+    assert torch.equal(ring, interior & (types[..., 0] != types[..., 1]))
+    # the height over a vertex set: |z - mean z of the fixed vertices|, largest over the set
+    z = t.x[..., 2]
+    fixed = ~t.free[..., 2]
+    ref = torch.stack([z[b][fixed[b]].mean() for b in range(2)])
+    mask = t.vertices_of(patch)
+    want = torch.stack([(z[b][mask[b]] - ref[b]).abs().max() for b in range(2)])
+    torch.testing.assert_close(max_height(t, vertices=mask), want, rtol=0, atol=1e-15)
+    assert (max_height(t) >= max_height(t, vertices=mask)).all()
