@@ -242,3 +242,9 @@ def test_a_joblib_multirun_runs_two_studies_side_by_side(tmp_path):
     stiffness = pd.read_csv(tmp_path / "sweep" / "1" / "stiffness_tissues.csv")
     assert "T" in cable and "f" in stiffness and len(cable) > 2 and len(stiffness) > 2
     assert "joblib" in (tmp_path / "sweep" / "multirun.yaml").read_text()
+    # both scans write the standard results, so the sweep gathers them, keyed by the swept experiment
+    gathered = pd.read_parquet(tmp_path / "sweep" / "sweep_results.parquet")
+    assert set(gathered["experiment"]) == {"small_cable_buckling", "small_stiffness_buckling"}
+    assert len(gathered) == len(cable) + len(stiffness)
+    status = pd.read_csv(tmp_path / "sweep" / "job_status.csv")
+    assert (status["status"] == "complete").all() and len(status) == 2
