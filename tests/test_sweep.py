@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 from omegaconf import OmegaConf
 
 from torchvertex import stats
@@ -204,3 +205,14 @@ def test_a_job_summary_without_its_speed_keys_is_read(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "20 tissues per job" in out and "wall time per job: mean 2.0 s" in out
     assert "steps/s" not in out
+
+
+def test_an_unknown_aggregation_key_is_an_error_naming_it():
+    from torchvertex.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"aggregate\.onsets\.tcrit\.colour"):
+        Aggregation.from_mapping({"onsets": {"tcrit": {"parameter": "T", "outcomes": ["pinched"], "colour": "red"}}})
+    with pytest.raises(ConfigError, match=r"aggregate\.bye"):
+        Aggregation.from_mapping({"bye": ["c"]})
+    spec = Aggregation.from_mapping({"by": ["c", "f"], "onsets": {"x": {"parameter": "T", "outcomes": ["pinched"]}}})
+    assert spec.by == ("c", "f") and spec.onsets["x"] == Onset("T", ("pinched",))

@@ -227,7 +227,8 @@ def collect(sweep_dir: Path | str, swept: Sequence[str] | None = None) -> pd.Dat
             continue
         missing = [k for k in swept if k not in df]
         values = job_values(path.parent) if missing else {}
-        for i, k in enumerate(k for k in missing if k in values and not isinstance(values[k], (list, dict))):
+        scalar = [k for k in missing if k in values and not isinstance(values[k], (list, dict))]
+        for i, k in enumerate(scalar):
             df.insert(i, k, values[k])
         df.insert(0, "job", str(path.parent.relative_to(root)))
         frames.append(df)
