@@ -110,7 +110,7 @@ def central_edge(tissue: Tissue) -> int:
     """Id of the horizontal interior edge whose midpoint is nearest the sheet centre."""
     ends = tissue.x[0].index_select(0, tissue.edge_vertices[0].flatten().long()).view(-1, 2, 3)
     horizontal = (ends[:, 0, 1] - ends[:, 1, 1]).abs() < 1e-9
-    interior = (tissue.edge_faces[0] >= 0).all(-1)
+    interior = tissue.interior_edges[0]
     centre = (tissue.x[0, :, :2].amax(0) + tissue.x[0, :, :2].amin(0)) / 2
     dist = torch.linalg.vector_norm(edge_midpoints(tissue)[0, :, :2] - centre, dim=-1)
     dist = torch.where(horizontal & interior, dist, torch.inf)
