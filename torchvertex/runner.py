@@ -44,19 +44,15 @@ from .dynamics import (
     ParamSource,
     RunState,
     TopologyPass,
-    _record,
-    _timeseries,
     evaluate,
     integrate,
+    record_row,
+    timeseries_table,
 )
 from .geometry import max_height
 from .params import Params, resolve_params
-from .results import TableFile, write_npz
+from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz, write_text
 from .tissue import MAX_STEPS, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
-
-#: Columns the runner adds to every results row (after the ensemble's own columns).
-STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2"]
-TIMESERIES_COLUMNS = ["tissue", "step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
 
 
 @dataclass(frozen=True)
@@ -175,7 +171,7 @@ class _Job:
     def collect(self, state: RunState, ids: np.ndarray, records: list[torch.Tensor]) -> None:
         """Take the chunk's time-series rows and the pass's new events (local rows -> ids)."""
         if records:
-            ts = _timeseries(records)
+            ts = timeseries_table(records)
             self.series.append(ts.assign(tissue=ids[ts["tissue"].to_numpy()]))
         take = getattr(self.ensemble.topology, "take_events", None)
         if take is not None:
@@ -191,7 +187,7 @@ class _Job:
         params = resolve_params(_select_source(source, local, state.tissue.batch_size), sub)
         e, f, _, _ = evaluate(sub, params, self.cfg, _select_ext(self.ensemble.ext, ids[local]))
         stop = state.stop_step[torch.as_tensor(local, device=state.stop_step.device)]
-        last = _timeseries([_record(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
+        last = timeseries_table([record_row(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
         last = last.assign(tissue=gid[last["tissue"].to_numpy()])
         series = pd.concat([*[s[s["tissue"].isin(gid)] for s in self.series], last], ignore_index=True)
         series = series.drop_duplicates(subset=["tissue", "step"], keep="first").sort_values(["tissue", "step"])
@@ -287,9 +283,7 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
                              f"{cfg.check_every}")
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        if config is not None:
-            (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str))
+        write_job_files(out, config=config)
     t0 = time.perf_counter()
     full = RunState.start(ensemble.tissue, cfg) if state is None else state
     job = _Job(ensemble, cfg, out, save_geometry)
@@ -310,8 +304,19 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
                "wall_time": wall, "steps_per_second": full.step / max(wall, 1e-12),
                "tissue_steps_per_second": tissue_steps / max(wall, 1e-12), "threads": torch.get_num_threads()}
     if out is not None:
-        (out / "job_summary.json").write_text(json.dumps(summary, indent=2))
+        write_job_files(out, summary=summary)
     return Solution(tables["results"], tables["timeseries"], tables["events"], full, summary)
+
+
+def write_job_files(out_dir: Path | str, config: Any = None, summary: dict | None = None) -> None:
+    """Write a job's ``config.json`` (the study's config dataclass) and ``job_summary.json``
+    (written last: its presence marks a finished job), each atomically, into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if config is not None:
+        write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str), out / "config.json")
+    if summary is not None:
+        write_text(json.dumps(summary, indent=2), out / "job_summary.json")
 
 
 def _trajectory(out: Path | None, ensemble: Ensemble, every: int) -> Any:
@@ -378,4 +383,5 @@ def _bar(progress: bool, total: int) -> Any:
     return tqdm(total=total, desc="tissues", unit="tissue", leave=False)
 
 
-__all__ = ["Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS", "run_ensemble", "state_at"]
+__all__ = ["Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS", "run_ensemble", "state_at",
+           "write_job_files"]
