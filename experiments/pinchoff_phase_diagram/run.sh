@@ -41,9 +41,11 @@ for f in ${F:-0.5 1 0.2 0.1}; do for c in ${C:-0 0.05 0.1 0.15 0.2}; do for T in
 done; done; done | xargs -P "$N_JOBS" -L 1 bash -c 'run_job "$@"' _
 echo "wall time of this call: $(( $(date +%s) - start )) s"
 n=$(find "$OUT" -name job_summary.json | wc -l)
-if [[ "$n" -ge 100 ]]; then
-  python -m torchvertex.sweep "$OUT"
-  cp "$OUT"/tcrit.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$OUT"/sweep_results.parquet "$OUT"/jobs.csv "$HERE"/
-else
-  echo "$n of 100 jobs done; run this script again to continue"
+# aggregation (also of a partial sweep: AGGREGATE=1): T_crit of pinch-off and of ring closure per (f, c)
+if [[ "$n" -ge 100 || -n "${AGGREGATE:-}" ]]; then
+  python -m torchvertex.sweep "$OUT" --by f c --where dim=3 --onset tcrit T pinched \
+    --onset tcrit_closure T pinched,closed_flat,collapsed
+  cp "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$HERE"/
+  python "$HERE"/summarize.py "$OUT" "$HERE"
 fi
+[[ "$n" -ge 100 ]] || echo "$n of 100 jobs done; run this script again to continue"
