@@ -15,6 +15,7 @@ import torch
 
 from .geometry import Geometry, geometry
 from .kernels import gather_rows, incidence, live_width, loop_slots_active, norm
+from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, loop_tension, tension_weights
 from .tissue import Tissue
 
@@ -82,7 +83,8 @@ def _batched(v: Value, batch: int, n: int) -> Value:
 _TOPOLOGY_CACHE: dict[str, tuple] = {}
 
 
-def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torch.Tensor | None, ...]:
+def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: bool = False
+                     ) -> tuple[torch.Tensor | None, ...]:
     """Loops cut to the live width (and, on request, their incidence tables), cached per topology.
 
     Returns loops ``[B, C, K']`` int64 (``K'`` the largest live number of sides, rounded up
@@ -92,7 +94,8 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
     without a topology change reuses it; on CPU an equal copy is recognised by comparing
     the tables). The incidence tables are built only ``with_incidence`` and on CPU (``None``
     otherwise: the gathers keep their native scatter backward); off the CPU the width stays
-    ``max_sides``: the width and ``M`` are host syncs.
+    ``max_sides``: the width and ``M`` are host syncs. ``transposed``: mask, weights and
+    edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells).
     """
     key = (tissue.loops, tissue.loop_he, tissue.face)
     versions = tuple(t._version for t in key)
@@ -109,9 +112,11 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
         mask = tissue.loop_mask
         K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides
         mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
+        weights = tension_weights(tissue)[..., :K]
         value = {"loops": tissue.loops[..., :K].long().contiguous(), "mask": mask, "he": he,
-                 "weights": tension_weights(tissue)[..., :K].contiguous(), "edge": he.clamp_min(0) >> 1,
-                 "n_vertices": tissue.n_vertices}
+                 "weights": weights.contiguous(), "edge": he.clamp_min(0) >> 1, "n_vertices": tissue.n_vertices,
+                 "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
+                 "edge_t": (he.clamp_min(0) >> 1).transpose(1, 2).contiguous()}
     _TOPOLOGY_CACHE["last"] = (key, versions, value)
     if with_incidence and cpu and "vinc" not in value:
         B, C, K = value["loops"].shape
@@ -119,6 +124,8 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
                                   tissue.n_vertices)
         value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
+    if transposed:
+        return value["loops"], value["mask_t"], *inc, value["weights_t"], value["edge_t"]
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
@@ -132,7 +139,7 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
     incidence tables (``None`` without them) are for the compiled kernel, since eager on CPU
     measured the native scatter backward faster (README, "Speed and memory")."""
     B, C = tissue.batch_size, tissue.n_cells
-    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue, with_incidence)
+    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue, with_incidence, transposed=True)
     sigma = params.sigma
     if isinstance(sigma, torch.Tensor):
         sig = sigma.to(tissue.dtype).expand(B, tissue.n_edges)
@@ -153,18 +160,17 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
 
 
 def slot_sum(v: torch.Tensor) -> torch.Tensor:
-    """``[..., K] -> [...]``: the sum over loop slots, added in slot order.
+    """``[..., K, C] -> [..., C]``: the sum over loop slots (the axis outside the cells), added
+    in slot order (:class:`~torchvertex.kernels.SlotSum`).
 
     The loops are cut to the widest live cell of the batch, so a tissue's loops carry as
     many trailing padding slots (exact zeros) as the widest cell of its batch asks for. A
     vectorised reduction would add them in a width-dependent order and change the last
     bit; added one slot after the other, trailing zeros change nothing, so a tissue's
-    energy and forces are the same bits whatever batch it is in.
+    energy and forces are the same bits whatever batch it is in. With the slot axis
+    outside the cells every slot is a contiguous ``[..., C]`` slice.
     """
-    out = v[..., 0]
-    for k in range(1, v.shape[-1]):  # a loop over polygon slots (K <= max_sides), not over cells or tissues
-        out = out + v[..., k]
-    return out
+    return kernel_slot_sum(v)
 
 
 def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor | None, mask: torch.Tensor,
@@ -174,21 +180,22 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
-    ``x [B, V, 3]``; ``loops, mask, wsig [B, C, K]``; ``vinc [B, V, M]`` (see
-    :func:`_fitted_topology`); ``c, interior [B, E]``; ``hface [B, H]`` the cell of each
+    ``x [B, V, 3]``; ``loops [B, C, K]``; ``mask, wsig [B, K, C]`` (slots outside the
+    cells); ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``c, interior [B, E]``; ``hface [B, H]`` the cell of each
     half-edge; ``finc [B, C, K]``. The vector area is taken about each loop's first vertex,
     detached: the sum is origin-independent, so every derivative is unchanged.
     """
     B, C, K = loops.shape
-    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3).permute(0, 3, 1, 2).contiguous()
-    xr = xl - xl[..., :1].detach()  # [B, 3, C, K]: each coordinate contiguous for the elementwise ops
-    xn = xr.roll(-1, -1)
+    # [B, 3, K, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum)
+    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3).permute(0, 3, 2, 1).contiguous()
+    xr = xl - xl[:, :, :1].detach()
+    xn = xr.roll(-1, -2)
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
     va = 0.5 * torch.stack((slot_sum(y0 * z1 - z0 * y1), slot_sum(z0 * x1 - x0 * z1),
                             slot_sum(x0 * y1 - y0 * x1)), -1)
     area = norm(va)
     length = norm(xn - xr, mask, dim=1)
-    alive = mask[..., 0]  # a dead (extruded) cell has no real loop slot and no energy
+    alive = mask[:, 0]  # a dead (extruded) cell has no real loop slot and no energy
     cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(slot_sum(length), b)) * alive
     total = (cell + slot_sum(wsig * length)).sum(-1)
     if c is not None:

@@ -91,6 +91,26 @@ def gather_rows(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor | None
     return IncidenceGather.apply(src, index, inc)
 
 
+def slot_sum(v: torch.Tensor) -> torch.Tensor:
+    """``[..., K, C] -> [..., C]``: the sum over the slot axis, accumulated one slot after the
+    other (``((v_0 + v_1) + v_2) + …``, the order in which trailing zero slots change no bit).
+
+    The value is that sequential sum, taken off the autograd graph (``K − 1`` in-place adds
+    of contiguous slices); the gradient comes from one vectorised sum added as an exact
+    zero, ``s − s.detach()``, whose backward is a single broadcast (an autograd graph of
+    ``K`` slices would scatter each slot's gradient into a fresh zero tensor). The value is
+    the sequential sum exactly where it is finite.
+    """
+    w = v.detach()
+    out = w.select(-2, 0).clone()
+    for k in range(1, w.shape[-2]):  # over polygon slots (K <= max_sides), not cells or tissues
+        out.add_(w.select(-2, k))
+    if not v.requires_grad:
+        return out
+    s = v.sum(-2)
+    return out + (s - s.detach())
+
+
 def incidence(index: torch.Tensor, active: torch.Tensor, n_rows: int) -> torch.Tensor:
     """``[B, R, M]`` the positions ``n`` with ``index[b, n] == r`` and ``active[b, n]``, for
     every row ``r < n_rows``, padded with ``N`` (``M`` the largest count rounded up to even;
