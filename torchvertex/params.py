@@ -60,6 +60,18 @@ class Params:
         if not isinstance(s, torch.Tensor) and not math.isfinite(float(s)):
             raise ParameterError(f"parameter sigma = {s} is not finite")
 
+    @classmethod
+    def resolved(cls, a: Value, b: Value, sigma: Value, A0: Value, c: Value) -> Params:
+        """Params built without the value checks of ``__post_init__``, for the per-step
+        parameters a validated :class:`~torchvertex.Pattern` resolves: its tables were
+        checked when it was built, and checking again would be a host sync every step. A
+        non-finite value can then only come from a non-finite state, and makes that
+        tissue's energy non-finite (it stops as failed, the others go on)."""
+        obj = object.__new__(cls)
+        for name, value in (("a", a), ("b", b), ("sigma", sigma), ("A0", A0), ("c", c)):
+            object.__setattr__(obj, name, value)
+        return obj
+
     def resolve(self, tissue: Tissue) -> Params:
         """Parameters for ``tissue`` at its current state (plain Params are constant).
 

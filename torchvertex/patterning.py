@@ -326,7 +326,7 @@ class Pattern:
         amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
         sigma = sigma * (1 + amp * tissue.edge_noise)
         c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
-        return Params(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
+        return Params.resolved(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
 
 
 RAMP_KEYS = frozenset({"pair", "t0", "t1", "start", "end"})
