@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ConfigError
-from .geometry import max_height, tissue_geometry
+from .geometry import geometry, max_height
 from .tissue import CLOSED_FLAT, COLLAPSED, PINCHED, RUNNING, Tissue
 
 
@@ -54,14 +54,45 @@ def ring_edges(tissue: Tissue, patch_type: int) -> tuple[torch.Tensor, torch.Ten
     return ring, torch.where(is_patch[..., 0], 2 * e, 2 * e + 1)
 
 
+def _patch_cells(tissue: Tissue, patch_type: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[B, P]`` ids of each tissue's cells of type ``patch_type`` (dead ones included; ``P``
+    the largest count, padded with a repeat of the first id) and ``[B, P]`` which are real.
+    Cell types never change during a run, so the result is cached per ``cell_type`` tensor
+    (the count ``P`` is a host sync once per run and batch)."""
+    ct = tissue.cell_type
+    hit = _PATCH_CACHE.get("last")
+    if hit is not None and hit[0] is ct and hit[1] == (ct._version, patch_type):
+        return hit[2]
+    is_patch = ct == patch_type
+    P = max(int(is_patch.sum(1).amax()), 1)
+    order = torch.argsort((~is_patch).to(torch.int8), dim=1, stable=True)[:, :P]
+    real = is_patch.gather(1, order)
+    ids = torch.where(real, order, order[:, :1])
+    _PATCH_CACHE["last"] = (ct, (ct._version, patch_type), (ids, real))
+    return ids, real
+
+
+_PATCH_CACHE: dict[str, tuple] = {}
+
+
 def patch_measures(tissue: Tissue, patch_type: int, A0: float | torch.Tensor) -> dict[str, torch.Tensor]:
-    """The patch's and its ring's measures (module docstring), each ``[B]``."""
+    """The patch's and its ring's measures (module docstring), each ``[B]``.
+
+    The geometry is computed on the patch cells only (the same per-cell arithmetic as the
+    whole sheet's; the areas go back into a ``[B, C]`` array of zeros, so every sum over
+    cells adds the same numbers in the same order)."""
     dt = tissue.dtype
-    g = tissue_geometry(tissue)
+    ids, real = _patch_cells(tissue, patch_type)
+    B, P = ids.shape
+    sub_loops = tissue.loops.gather(1, ids.unsqueeze(-1).expand(B, P, tissue.max_sides))
+    sub_mask = tissue.loop_mask.gather(1, ids.unsqueeze(-1).expand(B, P, tissue.max_sides))
+    g = geometry(tissue.x, sub_loops, sub_mask)
     patch = (tissue.cell_type == patch_type) & tissue.cell_alive
     pf = patch.to(dt)
-    area = (g.area * pf).sum(1)
-    A0 = torch.as_tensor(A0, dtype=dt, device=tissue.device).expand_as(g.area)
+    sub_patch = patch.gather(1, ids) & real
+    area_all = torch.zeros_like(pf).scatter_(1, ids, torch.where(real, g.area, 0.0))
+    area = (area_all * pf).sum(1)
+    A0 = torch.as_tensor(A0, dtype=dt, device=tissue.device).expand_as(pf)
     rel_area = area / (A0 * pf).sum(1).clamp_min(torch.finfo(dt).tiny)
     ring, he = ring_edges(tissue, patch_type)
     rf = ring.to(dt)
@@ -75,12 +106,13 @@ def patch_measures(tissue: Tissue, patch_type: int, A0: float | torch.Tensor) ->
     centre = (0.5 * (xo + xt) * rf.unsqueeze(-1)).sum(1) / n_ring.clamp_min(1).unsqueeze(-1)
     varea = 0.5 * (torch.cross(xo - centre.unsqueeze(1), xt - centre.unsqueeze(1), dim=-1) * rf.unsqueeze(-1)).sum(1)
     normal = varea / torch.linalg.vector_norm(varea, dim=-1, keepdim=True).clamp_min(torch.finfo(dt).tiny)
-    slot = tissue.loop_mask & patch.unsqueeze(-1)
+    slot = sub_mask & sub_patch.unsqueeze(-1)
     d = ((g.first.unsqueeze(2) + g.loop_x - centre.view(-1, 1, 1, 3)) * normal.view(-1, 1, 1, 3)).sum(-1)
     ninf = torch.full_like(d, -math.inf)
     up, down = torch.where(slot, d, ninf).flatten(1).amax(1), torch.where(slot, -d, ninf).flatten(1).amax(1)
     bud_up = up >= down
-    vmask = torch.zeros_like(tissue.vertex_alive).scatter_(1, tissue.loops.long().flatten(1), slot.flatten(1))
+    full_slot = tissue.loop_mask & patch.unsqueeze(-1)
+    vmask = torch.zeros_like(tissue.vertex_alive).scatter_(1, tissue.loops.long().flatten(1), full_slot.flatten(1))
     return {"ring_length": length, "ring_edges": n_ring.long(), "patch_area": area, "relative_area": rel_area,
             "n_patch": patch.sum(1), "neck_radius": length / (2 * math.pi),
             "bud_height": torch.where(bud_up, up, down).clamp_min(0),
