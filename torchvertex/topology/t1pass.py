@@ -209,9 +209,10 @@ class T1Pass:
                 self._euler = euler_characteristic(tissue)
         length = edge_lengths(tissue)
         threshold = self.thresholds(tissue, params)
-        short = (length < threshold) & eligible_edges(tissue)
-        short = short & (tissue.status == RUNNING).unsqueeze(1)
+        short = (length < threshold) & (tissue.status == RUNNING).unsqueeze(1)
         skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
+        if not (skip and not bool(short.any())):  # (no short edge at all: eligibility need not be known)
+            short = short & eligible_edges(tissue)
         if not (skip and not bool(short.any())):
             tissue, log, capacity = resolve(tissue, short, length, self.policy_codes(tissue), self.new_length_factor,
                                              self.stochastic, self.max_events, self.rounds, self.max_valence)
