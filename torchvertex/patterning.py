@@ -300,7 +300,23 @@ class Pattern:
             raise ConfigError(f"pattern has batch {self.batch_size}, tissue has {tissue.batch_size}")
 
     def resolve(self, tissue: Tissue) -> Params:
-        """Per-element :class:`Params` for the tissue's current types, times and positions."""
+        """Per-element :class:`Params` for the tissue's current types, times and positions.
+
+        Without ramps and profiles the result depends on the topology, the cell types and
+        the edge noise only; the last one is kept and given again while those tensors are
+        the same objects, unmodified (a step without a topology change)."""
+        if self.ramps or self.profiles:
+            return self._resolve(tissue)
+        key = (tissue.face, tissue.cell_type, tissue.edge_noise)
+        versions = tuple(t._version for t in key)
+        hit = _RESOLVED.get("last")
+        if hit is not None and hit[0] is self and hit[2] == versions and all(a is b for a, b in zip(hit[1], key)):
+            return hit[3]
+        params = self._resolve(tissue)
+        _RESOLVED["last"] = (self, key, versions, params)
+        return params
+
+    def _resolve(self, tissue: Tissue) -> Params:
         self._check(tissue)
         B, T = tissue.batch_size, len(self.type_names)
         ct = tissue.cell_type
@@ -328,6 +344,8 @@ class Pattern:
         c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
         return Params.resolved(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
 
+
+_RESOLVED: dict[str, tuple] = {}
 
 RAMP_KEYS = frozenset({"pair", "t0", "t1", "start", "end"})
 PROFILE_KEYS = frozenset({"pair", "centre", "base", "amp", "width"})
