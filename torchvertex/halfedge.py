@@ -78,6 +78,13 @@ def prev_half_edge(nxt: torch.Tensor, h: torch.Tensor, steps: int) -> torch.Tens
     return p
 
 
+def prev_half_edges(nxt: torch.Tensor) -> torch.Tensor:
+    """``[B, H]`` the half-edge before each one around its face: the inverse permutation of
+    ``next`` (dead half-edges are their own ``next``, so their own ``prev``)."""
+    B, H = nxt.shape
+    return torch.empty_like(nxt).scatter_(1, nxt, torch.arange(H, device=nxt.device).expand(B, H))
+
+
 def sides_of(tissue: Tissue, cells: torch.Tensor) -> torch.Tensor:
     """Number of sides of ``cells`` ``[B, ...]`` (from the padded loops)."""
     B, K = tissue.batch_size, tissue.max_sides

@@ -18,7 +18,7 @@ from ..halfedge import (
     compact,
     gather_at,
     normalize,
-    prev_half_edge,
+    prev_half_edges,
     rotate,
     scatter_at,
     select_disjoint,
@@ -135,13 +135,15 @@ def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch:
     e, cand = compact(short, M)
     h = 2 * e.clamp_min(0)
     t = h + 1
-    hn, tn = gather_at(nxt, h), gather_at(nxt, t)
-    hp, tp = prev_half_edge(nxt, h, K + 1), prev_half_edge(nxt, t, K + 1)
-    i, j = gather_at(org, h), gather_at(org, t)
-    A, Bc = gather_at(face, h), gather_at(face, t)
-    Cc, D = gather_at(face, tn ^ 1), gather_at(face, hn ^ 1)
-    out_i, faces_i, closed_i, inner_i = walk_vertex(nxt, face, h, max_valence)
-    out_j, faces_j, closed_j, inner_j = walk_vertex(nxt, face, t, max_valence)
+    ht = torch.cat([h, t], 1)  # [B, 2M]: both half-edges of every candidate, looked up together
+    hn, tn = gather_at(nxt, ht).split(M, 1)
+    hp, tp = gather_at(prev_half_edges(nxt), ht).split(M, 1)
+    i, j = gather_at(org, ht).split(M, 1)
+    A, Bc = gather_at(face, ht).split(M, 1)
+    Cc, D = gather_at(face, torch.cat([tn, hn], 1) ^ 1).split(M, 1)
+    out, faces, closed, inner = walk_vertex(nxt, face, ht, max_valence)
+    (out_i, out_j), (faces_i, faces_j) = out.split(M, 1), faces.split(M, 1)
+    (closed_i, closed_j), (inner_i, inner_j) = closed.split(M, 1), inner.split(M, 1)
     three_i = closed_i & (out_i[..., 3:] < 0).all(-1) & (out_i[..., 2] >= 0)
     three_j = closed_j & (out_j[..., 3:] < 0).all(-1) & (out_j[..., 2] >= 0)
     free = tissue.free.any(-1)
