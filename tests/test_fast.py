@@ -140,3 +140,44 @@ def test_forces_do_not_depend_on_the_widest_cell_of_the_batch():
         e_b, f_b = tv.energy_and_forces(t, tv.Params(c=c))
         e_1, f_1 = tv.energy_and_forces(t.select([0]), tv.Params(c=c))
         assert torch.equal(e_b[0], e_1[0]) and torch.equal(f_b[0], f_1[0])
+
+
+def test_slot_sum_is_the_slot_order_sum_with_a_broadcast_gradient():
+    """The value is ((v0 + v1) + v2) + ... bit for bit (trailing zero slots change nothing)
+    and the gradient is one per slot; second derivatives pass through."""
+    from torchvertex.kernels import slot_sum
+
+    g = torch.Generator().manual_seed(4)
+    v = torch.randn(3, 7, 11, generator=g, dtype=torch.float64, requires_grad=True)
+    seq = v[:, 0]
+    for k in range(1, 7):
+        seq = seq + v[:, k]
+    out = slot_sum(v)
+    assert torch.equal(out, seq)
+    padded = torch.cat([v, torch.zeros(3, 5, 11, dtype=v.dtype)], 1)
+    assert torch.equal(slot_sum(padded), out)
+    (grad,) = torch.autograd.grad((out * out).sum(), v, create_graph=True)
+    assert torch.allclose(grad, 2 * out.detach().unsqueeze(1).expand_as(v), atol=1e-14)
+    (hess,) = torch.autograd.grad(grad.sum(), v)
+    assert torch.allclose(hess, torch.full_like(v, 14.0), atol=1e-12)
+    assert torch.autograd.gradcheck(lambda w: slot_sum(w) ** 2, (v.detach()[:1, :3, :4].clone().requires_grad_(),))
+
+
+def test_resolved_pattern_is_reused_only_while_the_tissue_is_unchanged():
+    from torchvertex import topology as topo
+
+    t = tv.hex_sheet(6, 6, batch_size=2, seed=[0, 1], z_noise=0.1)
+    pat = tv.uniform_pattern(t.type_names, sigma=1.0, noise={("outside", "outside"): 0.2})
+    t = pat.draw_noise(t)
+    p0 = pat.resolve(t)
+    assert pat.resolve(t.replace(x=t.x + 0.01)) is p0  # positions do not enter this pattern
+    t2 = t.replace(edge_noise=t.edge_noise.clone())
+    p2 = pat.resolve(t2)
+    assert p2 is not p0 and torch.equal(p2.sigma, p0.sigma)
+    t2.edge_noise.mul_(0.5)  # changed in place: the version check sees it
+    assert torch.equal(pat.resolve(t2).sigma, pat._resolve(t2).sigma)
+    assert not torch.equal(pat.resolve(t2).sigma, p0.sigma)
+    edge = int(torch.nonzero(topo.eligible_edges(t)[0]).flatten()[5])
+    t1, _ = topo.transition(t, torch.tensor([[edge], [-1]]))
+    p1 = pat.resolve(t1)
+    assert p1 is not p0 and torch.equal(p1.sigma, pat._resolve(t1).sigma)

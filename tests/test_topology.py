@@ -409,3 +409,19 @@ def test_in_plane_collapse_is_reported_as_collapsed_not_pinched():
     x[0, v, :2] = centre[:2] + 0.1 * (x[0, v, :2] - centre[:2])  # the ring contracts, the sheet stays flat
     out = topo.T1Pass(pinch=topo.PinchCriterion(every=1))(t.replace(x=x), tv.Params())
     assert int(out.status[0]) == COLLAPSED
+
+
+def test_prev_half_edges_invert_next_and_match_the_walk_around_each_face():
+    from torchvertex.halfedge import prev_half_edge, prev_half_edges
+
+    t = tv.hex_sheet(6, 6, batch_size=2, seed=[0, 1], z_noise=0.1)
+    for k in (3, 9, 14):
+        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
+        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    nxt = t.next.long()
+    prev = prev_half_edges(nxt)
+    assert torch.equal(nxt.gather(1, prev), torch.arange(nxt.shape[1]).expand_as(nxt))
+    inner = (t.face >= 0).nonzero()
+    h = inner[:, 1].view(1, -1).expand(2, -1)
+    walked = prev_half_edge(nxt, h, t.max_sides + 1)
+    assert torch.equal(walked, prev.gather(1, h))
