@@ -1,0 +1,196 @@
+"""The budding job's tissue-steps/s, this code against a base checkout, back to back (issue 12).
+
+Runs the Fig. 6 budding job (DESIGN.md §8 sheet, 20 x 23 hexagons, 34-cell patch, f = 0.5,
+T = 5.5, c = 0, ``--seeds`` seeds with their 2D twins, T1 storms and T2s) for ``--steps``
+steps through :func:`torchvertex.studies.budding.run`, alternately with the code of
+``--base`` (a checkout of the base commit, imported through ``PYTHONPATH`` in a subprocess)
+and with this checkout, ``--repeats`` times each, one thread. It prints the tissue-steps/s
+of every run, the ratio of the best runs (of wall time, and of the process's CPU time, which a loaded
+machine disturbs less), whether the two codes give bit-identical final
+positions, clocks, counters and event logs, and the profile of this code's job (the share of
+the topology pass, and the top ops by self time).
+
+    git worktree add /tmp/base 41e3ee5
+    python benchmarks/bench_budding.py --base /tmp/base                # 8 tissues, 600 steps
+    python benchmarks/bench_budding.py --base /tmp/base --steps 2000   # with T2s
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def job(steps: int, seeds: int, compile: bool):
+    """The budding config of the benchmark (``max_steps = steps``)."""
+    from torchvertex.config import SheetConfig
+    from torchvertex.studies import budding
+
+    base = budding.Config()
+    dyn = dataclasses.replace(base.dynamics, t_max=40.0, max_steps=steps, check_every=50)
+    if compile:
+        dyn = dataclasses.replace(dyn, compile=True)
+    return budding.Config(T=(5.5,), seed=0, n_seeds=seeds, c=0.0, f=0.5, compare_2d=True, save_geometry=False,
+                          tissue=SheetConfig(nx=20, ny=23, patch_radius=3.1, z_noise=0.1, max_sides=16),
+                          dynamics=dyn)
+
+
+def fingerprint(out: dict) -> dict:
+    """Digests of the final state and the event log (equal digests: bit-identical runs)."""
+    import numpy as np
+
+    tissue, events = out["tissue"], out["events"]
+    digest = {}
+    for name in ("x", "t", "n_t1", "n_t2", "status", "origin", "next", "face"):
+        digest[name] = hashlib.sha1(np.ascontiguousarray(getattr(tissue, name).cpu().numpy()).tobytes()).hexdigest()
+    ev = events.drop(columns=[c for c in ("wall_time",) if c in events.columns])
+    digest["events"] = hashlib.sha1(ev.to_csv(index=False).encode()).hexdigest()
+    digest["n_events"] = int(len(events))
+    digest["kinds"] = {str(k): int(v) for k, v in events["kind"].value_counts().items()}
+    return digest
+
+
+def worker(args: argparse.Namespace) -> None:
+    """One job in this process; prints one JSON line."""
+    import torch
+
+    torch.set_num_threads(1)
+    from torchvertex.studies import budding
+
+    cfg = job(args.steps, args.seeds, args.compile)
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = budding.run(cfg)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(json.dumps({"wall": wall, "cpu": cpu, "tissue_steps": int(out["tissue_steps"]),
+                      "tissue_steps_per_second": out["tissue_steps"] / wall,
+                      "tissue_steps_per_cpu_second": out["tissue_steps"] / cpu, "steps": int(out["steps"]),
+                      "digest": fingerprint(out)}))
+
+
+def _phases():
+    """(label, owner, attribute) of the timed parts of a step: the dynamics phases, the
+    topology pass and, inside it, its parts."""
+    from torchvertex import dynamics, outcomes, topology
+    from torchvertex.topology import t1pass
+
+    owners = [("evaluate (energy + forces)", dynamics, "evaluate"), ("integrator step", dynamics, "step"),
+              ("check_status", dynamics, "check_status"), ("resolve_params", dynamics, "resolve_params"),
+              ("stiffness_estimate", dynamics, "stiffness_estimate"), ("_topology_changed", dynamics,
+                                                                       "_topology_changed"),
+              ("_record", dynamics, "_record"), ("topology pass (all)", topology.T1Pass, "__call__"),
+              ("  pass: T1 kernel (resolve)", t1pass, "resolve"), ("  pass: eligible_edges", t1pass,
+                                                                   "eligible_edges"),
+              ("  pass: edge_lengths", t1pass, "edge_lengths"), ("  pass: thresholds", topology.T1Pass, "thresholds"),
+              ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
+              ("  pass: pinch detection", outcomes.PinchCriterion, "apply")]
+    return [(label, owner, name) for label, owner, name in owners if hasattr(owner, name)]
+
+
+def profile_job(args: argparse.Namespace) -> None:
+    """The phases and top ops of this code's job (shorter: ``--profile-steps``)."""
+    import torch
+    from torch.profiler import profile
+
+    torch.set_num_threads(1)
+    from torchvertex.studies import budding
+
+    cfg = job(args.profile_steps, args.seeds, args.compile)
+    budding.run(job(20, args.seeds, args.compile))  # warm-up
+    spent: dict[str, float] = {}
+    saved = []
+    for label, owner, name in _phases():
+        fn = getattr(owner, name)
+        saved.append((owner, name, fn))
+        spent[label] = 0.0
+
+        def timed(*a, _fn=fn, _label=label, **k):
+            t0 = time.perf_counter()
+            out = _fn(*a, **k)
+            spent[_label] += time.perf_counter() - t0
+            return out
+
+        setattr(owner, name, timed)
+    t0 = time.perf_counter()
+    out = budding.run(cfg)
+    wall = time.perf_counter() - t0
+    for owner, name, fn in saved:
+        setattr(owner, name, fn)
+    n = int(out["steps"])
+    print(f"\nprofile of this code: {args.profile_steps} steps, {out['tissue_steps']} tissue-steps, {wall:.2f} s, "
+          f"{out['tissue_steps'] / wall:.0f} tissue-steps/s (timers on)")
+    print("\n| phase | ms / step | share of the job |\n|---|---|---|")
+    for label, sec in spent.items():
+        print(f"| {label} | {sec / n * 1e3:.3f} | {100 * sec / wall:.1f} % |")
+    top = sum(v for k, v in spent.items() if not k.startswith("  "))
+    print(f"| rest (loop, runner, outputs) | {(wall - top) / n * 1e3:.3f} | {100 * (wall - top) / wall:.1f} % |")
+    with profile() as p:
+        budding.run(cfg)
+    print("\ntop ops by self time:")
+    print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=18, max_name_column_width=44))
+
+
+def spawn(path: Path | None, args: argparse.Namespace) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if path is not None:
+        env["PYTHONPATH"] = str(path)
+    cmd = [sys.executable, str(HERE / "bench_budding.py"), "--worker", "--steps", str(args.steps), "--seeds",
+           str(args.seeds)] + (["--compile"] if args.compile else [])
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd="/")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", type=Path, required=False, help="checkout of the base commit")
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--profile-steps", type=int, default=300)
+    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--no-profile", action="store_true")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        worker(args)
+        return
+    print(f"budding job: 20 x 23 sheet, f = 0.5, T = 5.5, c = 0, {args.seeds} seeds + 2D twins, {args.steps} steps, "
+          f"1 thread; load average {os.getloadavg()[0]:.2f}")
+    runs: dict[str, list[dict]] = {"base": [], "this": []}
+    for _ in range(args.repeats):
+        for name, path in (("base", args.base), ("this", HERE.parent)):
+            if name == "base" and path is None:
+                continue
+            r = spawn(path, args)
+            runs[name].append(r)
+            print(f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
+                  f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s "
+                  f"CPU, {r['steps']} steps, events {r['digest']['kinds']}, load {os.getloadavg()[0]:.1f})",
+                  flush=True)
+    best = {k: max(r["tissue_steps_per_second"] for r in v) for k, v in runs.items() if v}
+    best_cpu = {k: max(r["tissue_steps_per_cpu_second"] for r in v) for k, v in runs.items() if v}
+    print("\n| code | best tissue-steps/s (wall) | best tissue-steps per CPU second |\n|---|---|---|")
+    for k, v in best.items():
+        print(f"| {k} | {v:.0f} | {best_cpu[k]:.0f} |")
+    if runs["base"]:
+        print(f"this / base: {best['this'] / best['base']:.2f}x (wall), {best_cpu['this'] / best_cpu['base']:.2f}x "
+              f"(CPU time; load average now {os.getloadavg()[0]:.2f})")
+        a, b = runs["base"][0]["digest"], runs["this"][0]["digest"]
+        same = [k for k in a if a[k] == b[k]]
+        differ = [k for k in a if a[k] != b[k]]
+        print(f"bit-identical to base: {'yes' if not differ else 'NO'} (equal: {', '.join(same)}"
+              + (f"; differ: {', '.join(differ)})" if differ else ")"))
+    if not args.no_profile:
+        profile_job(args)
+
+
+if __name__ == "__main__":
+    main()
