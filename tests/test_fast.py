@@ -142,6 +142,29 @@ def test_forces_do_not_depend_on_the_widest_cell_of_the_batch():
         assert torch.equal(e_b[0], e_1[0]) and torch.equal(f_b[0], f_1[0])
 
 
+
+def test_forces_do_not_depend_on_the_batch_width_where_a_cell_fills_its_loop():
+    """A cell with as many sides as the loop width has no padded slot: its closing edge must
+    still end at a slot of its own (the closed loops), not wrap round to slot 0, or the
+    gradient at its first vertex is added in another order when the same tissue sits in a
+    wider batch (the batch dependence of long budding runs, found at 5.6e-17). Every
+    cell's loop is started two vertices on, so that first vertices are shared with
+    lower-numbered cells (on the generated sheet they are not, which hid it)."""
+    from torchvertex import topology as topo
+
+    t = tv.hex_sheet(6, 6, batch_size=2, seed=[0, 1], z_noise=0.1)
+    nxt, fs = t.next.long(), t.face_start.long()
+    for _ in range(2):
+        fs = torch.where(fs >= 0, nxt.gather(1, fs.clamp_min(0)), fs)
+    loops, loop_he, _ = build_loops(t.origin, t.next, fs.to(t.face_start.dtype), t.max_sides)
+    t = t.replace(face_start=fs.to(t.face_start.dtype), loops=loops, loop_he=loop_he)
+    edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[10])
+    t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    assert int(t.sides[0].max()) == 6 and int(t.sides[1].max()) == 7  # widths 6 alone, 8 together
+    e_b, f_b = tv.energy_and_forces(t, tv.Params(c=0.1))
+    e_1, f_1 = tv.energy_and_forces(t.select([0]), tv.Params(c=0.1))
+    assert torch.equal(e_b[0], e_1[0]) and torch.equal(f_b[0], f_1[0])
+
 def test_slot_sum_is_the_slot_order_sum_with_a_broadcast_gradient():
     """The value is ((v0 + v1) + v2) + ... bit for bit (trailing zero slots change nothing)
     and the gradient is one per slot; second derivatives pass through."""

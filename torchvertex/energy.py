@@ -95,7 +95,10 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     the tables). The incidence tables are built only ``with_incidence`` and on CPU (``None``
     otherwise: the gathers keep their native scatter backward); off the CPU the width stays
     ``max_sides``: the width and ``M`` are host syncs. ``transposed``: mask, weights and
-    edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells).
+    edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells), and the loops
+    *closed*, ``[B, C, K' + 1]``: each loop followed by its first vertex again, so that the
+    edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
+    extra one), whatever the width; the vertex incidence then indexes the closed loops.
     """
     key = (tissue.loops, tissue.loop_he, tissue.face)
     versions = tuple(t._version for t in key)
@@ -113,19 +116,21 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
         K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides
         mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
         weights = tension_weights(tissue)[..., :K]
-        value = {"loops": tissue.loops[..., :K].long().contiguous(), "mask": mask, "he": he,
+        loops = tissue.loops[..., :K].long()
+        value = {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
                  "weights": weights.contiguous(), "edge": he.clamp_min(0) >> 1, "n_vertices": tissue.n_vertices,
                  "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
                  "edge_t": (he.clamp_min(0) >> 1).transpose(1, 2).contiguous()}
     _TOPOLOGY_CACHE["last"] = (key, versions, value)
     if with_incidence and cpu and "vinc" not in value:
-        B, C, K = value["loops"].shape
-        value["vinc"] = incidence(value["loops"].view(B, C * K), loop_slots_active(value["mask"]).view(B, C * K),
-                                  tissue.n_vertices)
+        B, C, K1 = value["closed"].shape
+        open_slot = torch.zeros_like(value["mask"][..., :1])
+        active = loop_slots_active(torch.cat([value["mask"], open_slot], -1))
+        value["vinc"] = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
         value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
     if transposed:
-        return value["loops"], value["mask_t"], *inc, value["weights_t"], value["edge_t"]
+        return value["closed"], value["mask_t"], *inc, value["weights_t"], value["edge_t"]
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
@@ -180,16 +185,21 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
-    ``x [B, V, 3]``; ``loops [B, C, K]``; ``mask, wsig [B, K, C]`` (slots outside the
-    cells); ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``c, interior [B, E]``; ``hface [B, H]`` the cell of each
-    half-edge; ``finc [B, C, K]``. The vector area is taken about each loop's first vertex,
-    detached: the sum is origin-independent, so every derivative is unchanged.
+    ``x [B, V, 3]``; ``loops [B, C, K + 1]`` closed and ``vinc [B, V, M]`` (see
+    :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
+    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``.
+    The vector area is taken about each loop's first vertex, detached: the sum is
+    origin-independent, so every derivative is unchanged.
     """
-    B, C, K = loops.shape
-    # [B, 3, K, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum)
-    xl = gather_rows(x, loops.view(B, C * K), vinc).view(B, C, K, 3).permute(0, 3, 2, 1).contiguous()
-    xr = xl - xl[:, :, :1].detach()
-    xn = xr.roll(-1, -2)
+    B, C, K1 = loops.shape
+    # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
+    # The closed loops end with the first vertex again: the edge out of slot k ends at slot
+    # k + 1, never wrapping round to slot 0, so the gradient at a cell's closing vertex takes
+    # the same path (its own slot) whether or not the cell has padding, i.e. whatever the
+    # width of the batch (a wrap-around would add it to slot 0's first: other rounding).
+    xl = gather_rows(x, loops.view(B, C * K1), vinc).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
+    xc = xl - xl[:, :, :1].detach()
+    xr, xn = xc[:, :, :-1], xc[:, :, 1:]
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
     va = 0.5 * torch.stack((slot_sum(y0 * z1 - z0 * y1), slot_sum(z0 * x1 - x0 * z1),
                             slot_sum(x0 * y1 - y0 * x1)), -1)
@@ -348,7 +358,7 @@ def energy_forces_min_area(
     args = _kernel_args(tissue, params, with_incidence=compile)
     B = x.shape[0]
     if chunk_size is None:
-        chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2], x.dtype, x.device, compile)
+        chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2] - 1, x.dtype, x.device, compile)
     if chunk_size >= B:
         fn, a = _pick_kernel(compile, x, args)
         return fn(x, *a)
