@@ -28,6 +28,14 @@ def test_the_wheel_holds_every_config_file(wheel):
     assert not missing, missing
 
 
+
+def test_the_wheel_holds_every_module(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    modules = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "torchvertex").rglob("*.py"))
+    assert len(modules) > 30
+    missing = [m for m in modules if m not in names]
+    assert not missing, missing
+
 def test_a_non_editable_install_runs_the_app_from_another_directory(wheel, tmp_path):
     # a fresh environment that borrows this one's dependencies (torch, hydra, ...) through a
     # .pth line, but not its editable torchvertex (site-packages' .pth files are not read there)
