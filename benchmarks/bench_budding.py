@@ -13,6 +13,7 @@ the topology pass, and the top ops by self time).
     git worktree add /tmp/base 41e3ee5
     python benchmarks/bench_budding.py --base /tmp/base                # 8 tissues, 600 steps
     python benchmarks/bench_budding.py --base /tmp/base --steps 2000   # with T2s
+    PYTHONPATH=/tmp/base python benchmarks/bench_budding.py --repeats 0   # the base code's profile
 """
 
 from __future__ import annotations
@@ -79,15 +80,22 @@ def worker(args: argparse.Namespace) -> None:
 def _phases():
     """(label, owner, attribute) of the timed parts of a step: the dynamics phases, the
     topology pass and, inside it, its parts."""
+    import importlib
+
     from torchvertex import dynamics, outcomes, topology
-    from torchvertex.topology import t1pass
+
+    try:  # the pass's own module (a plain topology.py in older code, with ``_resolve``)
+        t1pass = importlib.import_module("torchvertex.topology.t1pass")
+    except ImportError:
+        t1pass = topology
+    kernel = "resolve" if hasattr(t1pass, "resolve") else "_resolve"
 
     owners = [("evaluate (energy + forces)", dynamics, "evaluate"), ("integrator step", dynamics, "step"),
               ("check_status", dynamics, "check_status"), ("resolve_params", dynamics, "resolve_params"),
               ("stiffness_estimate", dynamics, "stiffness_estimate"), ("_topology_changed", dynamics,
                                                                        "_topology_changed"),
               ("_record", dynamics, "_record"), ("topology pass (all)", topology.T1Pass, "__call__"),
-              ("  pass: T1 kernel (resolve)", t1pass, "resolve"), ("  pass: eligible_edges", t1pass,
+              ("  pass: T1 kernel (resolve)", t1pass, kernel), ("  pass: eligible_edges", t1pass,
                                                                    "eligible_edges"),
               ("  pass: edge_lengths", t1pass, "edge_lengths"), ("  pass: thresholds", topology.T1Pass, "thresholds"),
               ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
