@@ -3,9 +3,10 @@
 ``python benchmarks/check_batch_invariance.py N`` runs the budding job (DESIGN.md §8 sheet,
 f = 0.5, T = 5.5, c = 0) for N steps twice: seed 1 with its 2D twin, and seeds 0–3 with
 their twins; it prints whether seed 1's 3D tissue has the same positions in both, the
-largest difference, both clocks and T1 counts. Measured: equal at N = 400, 3000, 4200;
-they part after seed 3 stops in the larger batch (t ≈ 23.1): 5e-14 at N = 4600, with
-``compact_every`` 200 and 0 alike.
+largest difference, both clocks and T1 counts. Measured before the closed loops of
+:mod:`torchvertex.energy`: equal at N = 400, 3000, 4200, 5e-14 apart at N = 4600 (with
+``compact_every`` 200 and 0 alike; the cause was the loop width, located with
+``locate_batch_dependence.py``); after them: equal at N = 4600 (difference 0.0).
 """
 
 import dataclasses
