@@ -59,8 +59,11 @@ from .errors import ConfigError
 from .params import Params
 from .tissue import RUNNING, Tissue
 
-BLOCKS = ("auto", "z", "full")
+BLOCKS = ("auto", "z", "xy", "full")
 METHODS = ("auto", "dense", "lanczos")
+#: Coordinate axes of each Hessian block (``"xy"``: the in-plane block, e.g. for the
+#: equilibrium sensitivities of a flat state, whose z is held fixed).
+BLOCK_AXES = {"z": (2,), "xy": (0, 1), "full": (0, 1, 2)}
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,8 @@ class StabilityConfig:
             compacted to its unconverged tissues (see :func:`relax_batch`).
         method: ``"dense"`` (batched ``eigh``), ``"lanczos"`` (HVPs + Lanczos) or
             ``"auto"`` (dense up to ``dense_max_dof`` degrees of freedom).
-        block: ``"z"`` (out-of-plane block, valid at flat states), ``"full"`` or ``"auto"``.
+        block: ``"z"`` (out-of-plane block, valid at flat states), ``"xy"`` (in-plane),
+            ``"full"`` or ``"auto"``.
         dense_max_dof: largest number of degrees of freedom solved densely by ``"auto"``.
         dense_max_elements: the dense assembly is done in batch chunks of at most this
             many matrix entries (memory bound).
@@ -246,7 +250,7 @@ class HessianOperator:
 def _block_dofs(tissue: Tissue, block: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Flat DOF ids (into ``V * 3``) free in some tissue, ``[n]``, and per-tissue free ``[B, n]``."""
     axes = torch.zeros(3, dtype=torch.bool, device=tissue.device)
-    axes[2 if block == "z" else slice(None)] = True
+    axes[list(BLOCK_AXES[block])] = True
     free = (tissue.free & axes).flatten(1)
     dofs = torch.nonzero(free.any(0)).flatten()
     return dofs, free[:, dofs]
@@ -276,7 +280,8 @@ def hessian(tissue: Tissue, source: ParamSource, block: str = "full",
 
     Args:
         block: ``"full"`` (x, y, z of every vertex) or ``"z"`` (z only; the whole
-            out-of-plane block at a flat state, see the module docstring).
+            out-of-plane block at a flat state, see the module docstring) or ``"xy"``
+            (x and y only: the in-plane block).
         op: a :class:`HessianOperator` to reuse (its HVP counter is advanced).
     Returns:
         ``H`` ``[B, n, n]`` (n DOFs free in some tissue; rows and columns of DOFs fixed
@@ -290,7 +295,7 @@ def hessian(tissue: Tissue, source: ParamSource, block: str = "full",
     coupling = vertex_coupling(tissue, params)
     colour = torch.as_tensor(distance2_colouring(coupling), device=tissue.device)
     n_colour = int(colour.max()) + 1
-    axes = (2,) if block == "z" else (0, 1, 2)
+    axes = BLOCK_AXES[block]
     B, V = tissue.batch_size, tissue.n_vertices
     # compressed[b, k, :] = H[b] @ seed_k (flat over V * 3), seed k = (colour, axis)
     compressed = torch.empty(B, n_colour * len(axes), V * 3, dtype=tissue.dtype, device=tissue.device)
