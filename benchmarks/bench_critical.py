@@ -28,7 +28,7 @@ from torchvertex import sensitivity as sens
 from torchvertex.dynamics import FireConfig
 from torchvertex.patterning import Pattern
 from torchvertex.stability import bisect_crossing, grid_bracket, leading_eigenvalue
-from torchvertex.studies.buckling import CableConfig, case_label, cable_pattern, stiffness_pattern
+from torchvertex.studies.buckling import CableConfig, cable_pattern, case_label, stiffness_pattern
 from torchvertex.tissue import Tissue, hex_sheet
 
 ROOT = Path(__file__).resolve().parents[1]

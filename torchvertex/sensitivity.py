@@ -455,8 +455,8 @@ def critical_parameter(tissue: Tissue, source_fn: SourceFn, theta0: torch.Tensor
     work = Counter()
     state, n_fire = flat_state(tissue, source_fn(theta), state_tol, fire, work)
     live = torch.ones_like(theta, dtype=torch.bool)
-    history, lam, it = [theta.clone()], torch.full_like(theta, torch.nan), 0
-    for it in range(1, max_iter + 1):  # Newton iterations on θ, batched over tissues
+    history, lam = [theta.clone()], torch.full_like(theta, torch.nan)
+    for _ in range(max_iter):  # Newton iterations on θ, batched over tissues
         lam, dlam, tangent = _eigen_forward(state, source_fn, theta, mobility, config, work)
         lo, hi = _update_bracket(theta, lam, dlam, lo, hi)
         cap = max_rel_step * theta.abs().clamp_min(1.0)
@@ -474,7 +474,7 @@ def critical_parameter(tissue: Tissue, source_fn: SourceFn, theta0: torch.Tensor
             break
     params = detached(resolve_params(source_fn(theta), state))
     lam = -mobility * _lowest_z_mode(state, params, work)[0]
-    return CriticalResult(theta, lam, ~live, it, work, n_fire, torch.stack(history), state)
+    return CriticalResult(theta, lam, ~live, len(history) - 1, work, n_fire, torch.stack(history), state)
 
 
 def _update_bracket(theta: torch.Tensor, lam: torch.Tensor, dlam: torch.Tensor, lo: torch.Tensor,
