@@ -302,10 +302,11 @@ def equilibrium_gradient(tissue: Tissue, source_fn: SourceFn, theta: torch.Tenso
 
 
 def equilibrium_tangent(tissue: Tissue, source_fn: SourceFn, theta: torch.Tensor, dtheta: torch.Tensor,
-                        config: SolveConfig = SolveConfig()) -> torch.Tensor:
+                        config: SolveConfig = SolveConfig(), work: Counter | None = None) -> torch.Tensor:
     """``dx*/dθ · dθ`` ``[B, V, 3]``: how the equilibrium moves along the direction ``dθ`` (θ's shape).
 
-    Uses ``∂_θ ∇_x E · dθ = ∇_x (∂_θ E · dθ)`` and one solve per tissue. Zero on fixed DOFs.
+    Uses ``∂_θ ∇_x E · dθ = ∇_x (∂_θ E · dθ)`` and one solve per tissue (added to ``work``).
+    Zero on fixed DOFs.
     """
     theta = _check_theta(theta)
     x = tissue.x.detach().requires_grad_(True)
@@ -315,7 +316,7 @@ def equilibrium_tangent(tissue: Tissue, source_fn: SourceFn, theta: torch.Tensor
         (de_dth,) = torch.autograd.grad(e, theta, create_graph=True)
         (rhs,) = torch.autograd.grad((de_dth * dtheta).sum(), x, allow_unused=True)
     rhs = _grad_or_zero(rhs, x)
-    return -hessian_solve(tissue, params, rhs, config)
+    return -hessian_solve(tissue, params, rhs, config, work)
 
 
 # ------------------------------------------------------------ eigenvalues
