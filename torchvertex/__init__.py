@@ -23,11 +23,12 @@ _LAZY = {
     "trajectory": ("Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue"),
     "export": ("export_trajectory", "read_mesh", "write_vtu"),
     "stability": ("hessian", "leading_eigenvalue", "linear_stability"),
+    "sensitivity": ("critical_parameter", "eigenvalue_gradient", "equilibrium_gradient", "run_gradient"),
 }
 
 
 def __getattr__(name: str) -> object:
-    """Rendering, trajectory, export and stability functions load their libraries on first use."""
+    """Rendering, trajectory, export, stability and sensitivity functions load their libraries on first use."""
     import importlib
 
     for module, names in _LAZY.items():
@@ -47,5 +48,6 @@ __all__ = [
     "Trajectory", "TrajectoryWriter", "read_tissue", "write_tissue", "export_trajectory", "read_mesh", "write_vtu",
     "PinchCriterion", "StochasticResolution", "T1Pass", "check_topology", "transition",
     "hessian", "leading_eigenvalue", "linear_stability",
+    "critical_parameter", "eigenvalue_gradient", "equilibrium_gradient", "run_gradient",
     *_RENDER,
 ]

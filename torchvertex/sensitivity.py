@@ -145,7 +145,8 @@ def with_edge_values(source: ParamSource, edges: torch.Tensor, values: torch.Ten
     """
     def resolve(tissue: Tissue) -> Params:
         p = resolve_params(source, tissue)
-        sigma = p.sigma if isinstance(p.sigma, torch.Tensor) else torch.tensor(float(p.sigma), dtype=tissue.dtype)
+        sigma = p.sigma if isinstance(p.sigma, torch.Tensor) else \
+            torch.tensor(float(p.sigma), dtype=tissue.dtype, device=tissue.device)
         sigma = sigma.to(tissue.dtype).expand(tissue.batch_size, tissue.n_edges)
         onehot = torch.zeros(tissue.n_edges, values.shape[-1], dtype=tissue.dtype, device=tissue.device)
         onehot[edges.long(), torch.arange(edges.numel(), device=tissue.device)] = 1.0
@@ -371,7 +372,9 @@ class CriticalResult:
 
     Attributes:
         theta: ``[B]`` the critical parameter values. lambda_max: ``[B]`` λ_m there.
-        converged: ``[B]`` bool, the last Newton step was below ``tol · |θ|``.
+        converged: ``[B]`` bool, the last Newton step was below ``tol · max(1, |θ|)`` at a
+            finite λ_m (a tissue whose step could not be taken, e.g. λ_m not finite and no
+            bracket yet, stops unconverged).
         iterations: Newton iterations. work: Hessians and HVPs (all of them: the
             eigenproblems, the Newton refinements of the flat states and the adjoint solves).
         fire_steps: FIRE relaxations run (the first flat states, and fallbacks).
@@ -456,6 +459,7 @@ def critical_parameter(tissue: Tissue, source_fn: SourceFn, theta0: torch.Tensor
     work = Counter()
     state, n_fire = flat_state(tissue, source_fn(theta), state_tol, fire, work)
     live = torch.ones_like(theta, dtype=torch.bool)
+    converged = torch.zeros_like(live)
     history, lam = [theta.clone()], torch.full_like(theta, torch.nan)
     for _ in range(max_iter):  # Newton iterations on θ, batched over tissues
         lam, dlam, tangent = _eigen_forward(state, source_fn, theta, mobility, config, work)
@@ -465,7 +469,9 @@ def critical_parameter(tissue: Tissue, source_fn: SourceFn, theta0: torch.Tensor
         bad = ~torch.isfinite(new) | (new <= lo) | (new >= hi)
         mid = torch.where(torch.isfinite(lo) & torch.isfinite(hi), 0.5 * (lo + hi), theta)
         new = torch.where(live, torch.where(bad, mid, new), theta)
-        live = live & ((new - theta).abs() > tol * theta.abs().clamp_min(1.0))
+        done = live & ((new - theta).abs() <= tol * theta.abs().clamp_min(1.0))
+        converged = converged | (done & torch.isfinite(lam))
+        live = live & ~done
         predicted = state.replace(x=state.x + torch.nan_to_num(tangent) * (new - theta).view(-1, 1, 1))
         theta = new
         history.append(theta.clone())
@@ -475,7 +481,7 @@ def critical_parameter(tissue: Tissue, source_fn: SourceFn, theta0: torch.Tensor
             break
     params = detached(resolve_params(source_fn(theta), state))
     lam = -mobility * _lowest_z_mode(state, params, work)[0]
-    return CriticalResult(theta, lam, ~live, len(history) - 1, work, n_fire, torch.stack(history), state)
+    return CriticalResult(theta, lam, converged, len(history) - 1, work, n_fire, torch.stack(history), state)
 
 
 def _update_bracket(theta: torch.Tensor, lam: torch.Tensor, dlam: torch.Tensor, lo: torch.Tensor,

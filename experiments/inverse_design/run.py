@@ -18,7 +18,7 @@ ring edges) finds a tension per ring edge that makes the shape.
 
     python experiments/inverse_design/run.py [--part height|pattern|both] [--out DIR]
 
-Writes ``height_design.csv``, ``height_convergence.png``, ``height_shapes.png``,
+Writes ``height_design.csv``, ``height_convergence.png``, ``height_tension.png``,
 ``pattern_design.csv``, ``pattern_convergence.png``, ``pattern_shapes.png`` to ``--out``
 (default: this folder).
 """
@@ -57,13 +57,15 @@ def buckled_state(tissue: Tissue, source: object) -> Tissue:
     return equilibrate(state, source, res)
 
 
-def equilibrate(state: Tissue, source: object, res: torch.Tensor | None = None) -> Tissue:
+def equilibrate(state: Tissue, source: object, res: torch.Tensor | None = None,
+                work: sens.Counter | None = None) -> Tissue:
     """Newton to 1e-11 from ``state``; FIRE first for the tissues where Newton alone fails."""
     if res is None:
-        state, res = sens.refine_equilibrium(state, source)
+        state, res = sens.refine_equilibrium(state, source, work=work)
     if not bool((res < 1e-11).all()):
+        print(f"  FIRE for {int((res >= 1e-11).sum())} tissue(s) where Newton did not converge", flush=True)
         retry = state.replace(status=torch.where(res < 1e-11, state.status, RUNNING))
-        state, res = sens.refine_equilibrium(relax(retry, source, FIRE), source)
+        state, res = sens.refine_equilibrium(relax(retry, source, FIRE), source, work=work)
     if not bool((res < 1e-11).all()):
         raise RuntimeError(f"equilibrium not reached: largest force {float(res.max()):.2e}")
     return state
@@ -105,15 +107,23 @@ def design_heights(out: Path, n_targets: int = 16, max_iter: int = 12) -> pd.Dat
         step = -(grad_loss / (2 * dh**2)).clamp(-0.5, 0.5)
         step = torch.maximum(step, -0.5 * (T - T_c))  # at most half-way to the threshold
         T = T + step
-        state = equilibrate(state.replace(x=state.x + dx_dT * step.view(-1, 1, 1)), source(T))
+        state = equilibrate(state.replace(x=state.x + dx_dT * step.view(-1, 1, 1)), source(T), work=work)
+    t_design = time.perf_counter() - t0
+    # independent check: the designed T relaxed afresh (flat sheet, z seed, FIRE, Newton)
+    fresh = buckled_state(hex_sheet(16, 19, patch_radius=2.1, batch_size=n_targets,
+                                    seed=[100 + i for i in range(n_targets)]), source(T))
+    h_fresh = height(fresh, None)
     rows = [dict(target=float(targets[i]), T=float(T[i]), h=float(h[i]),
-                 rel_error=float((h[i] - targets[i]).abs() / targets[i]), iterations=len(history) - 1)
+                 rel_error=float((h[i] - targets[i]).abs() / targets[i]), h_fresh=float(h_fresh[i]),
+                 rel_error_fresh=float((h_fresh[i] - targets[i]).abs() / targets[i]), iterations=len(history) - 1)
             for i in range(n_targets)]
     table = pd.DataFrame(rows)
     table.to_csv(out / "height_design.csv", index=False)
     print(table.to_string(index=False))
-    print(f"height design: {len(history) - 1} iterations, {time.perf_counter() - t0:.1f} s, "
-          f"{work.hessians} Hessians in the tangents")
+    print(f"height design: {len(history) - 1} iterations, {t_design:.1f} s (with T_c and the first 3D "
+          f"relaxation), {work.hessians} Hessian assemblies after the first state (tangents and Newton "
+          f"refinements); largest error of a fresh relaxation at the designed T: "
+          f"{table.rel_error_fresh.max():.2e}")
     _plot_height(out, targets, history, state)
     return table
 
@@ -136,10 +146,10 @@ def _plot_height(out: Path, targets: torch.Tensor, history: list[dict], state: T
         for s in segs:
             ax2.plot(s[:, 0], np.abs(s[:, 1]), color=colour, lw=1.2)
         ax2.axhline(float(targets[i]), color=colour, ls=":", lw=0.8)
+    ax2.set_xlim(-5, 5)
     ax2.set_xlabel("x (section through the sheet centre)")
     ax2.set_ylabel("|z|")
-    ax2.set_title("final shapes (dotted: targets)")
-    ax2.set_aspect("equal")
+    ax2.set_title("final shapes, every third target (dotted: h*, the highest patch vertex)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "height_convergence.png")
     fig2 = Figure(figsize=(6, 4), dpi=110)
@@ -151,7 +161,7 @@ def _plot_height(out: Path, targets: torch.Tensor, history: list[dict], state: T
     ax.set_ylabel("patch height h")
     ax.legend()
     fig2.tight_layout()
-    fig2.savefig(out / "height_shapes.png")
+    fig2.savefig(out / "height_tension.png")
 
 
 # ------------------------------------------------------------------ part 2
