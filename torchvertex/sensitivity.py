@@ -32,7 +32,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from torch.utils.checkpoint import checkpoint
 
 from .boundary import confine_to_plane
 from .dynamics import FireConfig, ParamSource, relax, resolve_params
@@ -495,15 +494,19 @@ def _update_bracket(theta: torch.Tensor, lam: torch.Tensor, dlam: torch.Tensor, 
 
 # ------------------------------------------------------------ through a run
 def _euler_segment(x: torch.Tensor, theta: torch.Tensor, tissue: Tissue, source_fn: SourceFn, n: int, dt: float,
-                   mobility: float) -> torch.Tensor:
-    """``n`` explicit Euler steps of ``dx/dt = η P F(x, θ)``, differentiable in ``x`` and ``θ``."""
+                   mobility: float, create_graph: bool) -> torch.Tensor:
+    """``n`` explicit Euler steps of ``dx/dt = η P F(x, θ)`` from ``tissue.t``; with
+    ``create_graph`` differentiable in ``x`` and ``θ``, else without any graph kept."""
     mask = tissue.free.to(x.dtype)
     t = tissue.t
     for _ in range(n):  # steps of one checkpoint segment
-        state = tissue.replace(x=x, t=t)
-        params = resolve_params(source_fn(theta), state)
-        (g,) = torch.autograd.grad(energy(state, params, x).sum(), x, create_graph=True)
-        x = x - (dt * mobility) * g * mask
+        xg = x if create_graph else x.detach().requires_grad_(True)
+        state = tissue.replace(x=xg, t=t)
+        with torch.enable_grad():
+            params = resolve_params(source_fn(theta if create_graph else theta.detach()), state)
+            (g,) = torch.autograd.grad(energy(state, params, xg).sum(), xg, create_graph=create_graph)
+        x = xg - (dt * mobility) * g * mask
+        x = x if create_graph else x.detach()
         t = t + dt
     return x
 
@@ -514,10 +517,11 @@ def run_gradient(tissue: Tissue, source_fn: SourceFn, theta: torch.Tensor, obser
     """Gradient of ``observable`` after ``n_steps`` fixed Euler steps of the overdamped dynamics.
 
     No topology changes happen (T1/T2 events are not differentiated; run this between
-    them). With ``checkpoint_every = k`` only the states at every ``k``-th step are kept
-    and each segment is recomputed in the backward pass: memory ``O(n_steps / k + k)``
-    states at about twice the forward cost. Returns the observable ``[B]``, its gradient
-    (θ's shape, of ``Σ_b o_b``) and the final tissue.
+    them). With ``checkpoint_every = k`` the forward pass keeps only the states at the
+    start of each ``k``-step segment (no graph); the backward pass recomputes one segment
+    at a time with its graph and carries the adjoint ``∂o/∂x`` back through it: memory
+    ``O(n_steps / k)`` states plus one ``k``-step graph, for one extra forward pass. Returns
+    the observable ``[B]``, its gradient (θ's shape, of ``Σ_b o_b``) and the final tissue.
     """
     if n_steps < 1 or not dt > 0:
         raise ConfigError(f"need n_steps >= 1 and dt > 0, got {n_steps}, {dt}")
@@ -525,22 +529,30 @@ def run_gradient(tissue: Tissue, source_fn: SourceFn, theta: torch.Tensor, obser
         raise ConfigError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
     theta = _check_theta(theta)
     k = n_steps if checkpoint_every is None else checkpoint_every
-    with torch.enable_grad():
-        x = tissue.x.detach().requires_grad_(True)
-        done = 0
-        while done < n_steps:  # one pass per checkpoint segment
-            n = min(k, n_steps - done)
-            seg_tissue = tissue.replace(t=tissue.t + done * dt)
-            if checkpoint_every is None:
-                x = _euler_segment(x, theta, seg_tissue, source_fn, n, dt, mobility)
-            else:
-                x = checkpoint(_euler_segment, x, theta, seg_tissue, source_fn, n, dt, mobility,
-                               use_reentrant=False)
-            done += n
-        end = tissue.replace(x=x, t=tissue.t + n_steps * dt)
-        value = observable(end, resolve_params(source_fn(theta), end))
-        (grad,) = torch.autograd.grad(value.sum(), theta, allow_unused=True)
-    return value.detach(), _grad_or_zero(grad, theta), end.replace(x=x.detach())
+    starts = list(range(0, n_steps, k))
+
+    def at(step: int) -> Tissue:
+        return tissue.replace(t=tissue.t + step * dt)
+
+    xs = [tissue.x.detach()]
+    for s in starts[:-1]:  # forward pass, states at the segment starts only
+        xs.append(_euler_segment(xs[-1], theta, at(s), source_fn, k, dt, mobility, False))
+    adjoint, grad, value, end = None, torch.zeros_like(theta), None, None
+    for s, x0 in zip(reversed(starts), reversed(xs)):  # backward, one recomputed segment at a time
+        x0 = x0.requires_grad_(True)
+        with torch.enable_grad():
+            x1 = _euler_segment(x0, theta, at(s), source_fn, min(k, n_steps - s), dt, mobility, True)
+            if adjoint is None:  # the last segment: ∂o/∂x at the end and the direct ∂o/∂θ (x held)
+                xe = x1.detach().requires_grad_(True)
+                end = tissue.replace(x=xe, t=tissue.t + n_steps * dt)
+                value = observable(end, resolve_params(source_fn(theta), end))
+                g_xe, g_th = torch.autograd.grad(value.sum(), (xe, theta), allow_unused=True)
+                grad = grad + _grad_or_zero(g_th, theta)
+                adjoint = _grad_or_zero(g_xe, xe)
+            g_x0, g_th = torch.autograd.grad(x1, (x0, theta), adjoint, allow_unused=True)
+        grad = grad + _grad_or_zero(g_th, theta)
+        adjoint = _grad_or_zero(g_x0, x0)
+    return value.detach(), grad.detach(), end.replace(x=end.x.detach())
 
 
 def vertex_height(vertices: torch.Tensor | Sequence[int] | None = None) -> Observable:
