@@ -218,3 +218,18 @@ def test_bad_input_is_named():
         sens.run_gradient(t, source, torch.ones(2, dtype=torch.float64), sens.vertex_height(), 0, 0.1)
     with pytest.raises(ConfigError, match="unknown cell type"):
         sens.with_pair_value(cable_pattern(1.0, 0.0), "sigma", ("outside", "bud"), torch.ones(1))
+
+
+def test_in_plane_hessian_block_equals_the_full_one_with_z_held():
+    from torchvertex.boundary import confine_to_plane
+    from torchvertex.stability import HessianOperator, hessian
+
+    t, source = flat_cases()
+    T = torch.tensor([2.2, 3.0], dtype=torch.float64)
+    plane = confine_to_plane(sens.flat_state(t, source(T), fire=FIRE)[0])
+    p = source(T).resolve(plane)
+    op_xy, op_full = HessianOperator(plane, p), HessianOperator(plane, p)
+    H_xy, dofs_xy, _ = hessian(plane, p, "xy", op_xy)
+    H_full, dofs_full, _ = hessian(plane, p, "full", op_full)
+    assert torch.equal(dofs_xy, dofs_full) and torch.allclose(H_xy, H_full, rtol=0, atol=1e-12)
+    assert float(H_xy.abs().max()) > 0.1 and op_xy.count * 3 == op_full.count * 2

@@ -59,10 +59,11 @@ from .errors import ConfigError
 from .params import Params
 from .tissue import RUNNING, Tissue
 
-BLOCKS = ("auto", "z", "xy", "full")
+BLOCKS = ("auto", "z", "full")
 METHODS = ("auto", "dense", "lanczos")
-#: Coordinate axes of each Hessian block (``"xy"``: the in-plane block, e.g. for the
-#: equilibrium sensitivities of a flat state, whose z is held fixed).
+#: Coordinate axes of each Hessian block of :func:`hessian` (``"xy"``, the in-plane block,
+#: only there: it is for the equilibrium solves of a flat state, whose z is held fixed, and
+#: not an eigenvalue block of :class:`StabilityConfig`).
 BLOCK_AXES = {"z": (2,), "xy": (0, 1), "full": (0, 1, 2)}
 
 
@@ -76,8 +77,7 @@ class StabilityConfig:
             compacted to its unconverged tissues (see :func:`relax_batch`).
         method: ``"dense"`` (batched ``eigh``), ``"lanczos"`` (HVPs + Lanczos) or
             ``"auto"`` (dense up to ``dense_max_dof`` degrees of freedom).
-        block: ``"z"`` (out-of-plane block, valid at flat states), ``"xy"`` (in-plane),
-            ``"full"`` or ``"auto"``.
+        block: ``"z"`` (out-of-plane block, valid at flat states), ``"full"`` or ``"auto"``.
         dense_max_dof: largest number of degrees of freedom solved densely by ``"auto"``.
         dense_max_elements: the dense assembly is done in batch chunks of at most this
             many matrix entries (memory bound).
@@ -288,7 +288,7 @@ def hessian(tissue: Tissue, source: ParamSource, block: str = "full",
         in a particular tissue are zero there), ``dofs`` ``[n]`` flat ids into ``V * 3``
         (``3 * vertex + axis``) and ``free`` ``[B, n]`` bool.
     """
-    block = resolve_block(tissue, block)
+    block = block if block == "xy" else resolve_block(tissue, block)
     params = resolve_params(source, tissue)
     op = HessianOperator(tissue, params) if op is None else op
     dofs, free = _block_dofs(tissue, block)
