@@ -61,6 +61,10 @@ from .tissue import RUNNING, Tissue
 
 BLOCKS = ("auto", "z", "full")
 METHODS = ("auto", "dense", "lanczos")
+#: Coordinate axes of each Hessian block of :func:`hessian` (``"xy"``, the in-plane block,
+#: only there: it is for the equilibrium solves of a flat state, whose z is held fixed, and
+#: not an eigenvalue block of :class:`StabilityConfig`).
+BLOCK_AXES = {"z": (2,), "xy": (0, 1), "full": (0, 1, 2)}
 
 
 @dataclass(frozen=True)
@@ -246,7 +250,7 @@ class HessianOperator:
 def _block_dofs(tissue: Tissue, block: str) -> tuple[torch.Tensor, torch.Tensor]:
     """Flat DOF ids (into ``V * 3``) free in some tissue, ``[n]``, and per-tissue free ``[B, n]``."""
     axes = torch.zeros(3, dtype=torch.bool, device=tissue.device)
-    axes[2 if block == "z" else slice(None)] = True
+    axes[list(BLOCK_AXES[block])] = True
     free = (tissue.free & axes).flatten(1)
     dofs = torch.nonzero(free.any(0)).flatten()
     return dofs, free[:, dofs]
@@ -276,21 +280,22 @@ def hessian(tissue: Tissue, source: ParamSource, block: str = "full",
 
     Args:
         block: ``"full"`` (x, y, z of every vertex) or ``"z"`` (z only; the whole
-            out-of-plane block at a flat state, see the module docstring).
+            out-of-plane block at a flat state, see the module docstring) or ``"xy"``
+            (x and y only: the in-plane block).
         op: a :class:`HessianOperator` to reuse (its HVP counter is advanced).
     Returns:
         ``H`` ``[B, n, n]`` (n DOFs free in some tissue; rows and columns of DOFs fixed
         in a particular tissue are zero there), ``dofs`` ``[n]`` flat ids into ``V * 3``
         (``3 * vertex + axis``) and ``free`` ``[B, n]`` bool.
     """
-    block = resolve_block(tissue, block)
+    block = block if block == "xy" else resolve_block(tissue, block)
     params = resolve_params(source, tissue)
     op = HessianOperator(tissue, params) if op is None else op
     dofs, free = _block_dofs(tissue, block)
     coupling = vertex_coupling(tissue, params)
     colour = torch.as_tensor(distance2_colouring(coupling), device=tissue.device)
     n_colour = int(colour.max()) + 1
-    axes = (2,) if block == "z" else (0, 1, 2)
+    axes = BLOCK_AXES[block]
     B, V = tissue.batch_size, tissue.n_vertices
     # compressed[b, k, :] = H[b] @ seed_k (flat over V * 3), seed k = (colour, axis)
     compressed = torch.empty(B, n_colour * len(axes), V * 3, dtype=tissue.dtype, device=tissue.device)
