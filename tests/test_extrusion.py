@@ -13,7 +13,7 @@ from torchvertex import topology as topo
 from torchvertex.energy import energy_terms
 from torchvertex.extrusion import crushed_triangles, extrude
 from torchvertex.geometry import tissue_geometry
-from torchvertex.outcomes import PinchCriterion
+from torchvertex.outcomes import PinchCriterion, patch_measures
 from torchvertex.tissue import CLOSED_FLAT, COLLAPSED, FAILED, PINCHED, REASON_NAMES, RUNNING
 
 torch.set_num_threads(1)
@@ -216,6 +216,27 @@ def test_patch_crushed_in_the_plane_or_extruded_is_collapsed():
     assert classify(t.replace(x=x)) == COLLAPSED
     fs = torch.where(t.cell_type == 1, -1, t.face_start)  # every patch cell extruded
     assert classify(t.replace(face_start=fs)) == COLLAPSED
+
+
+def test_patch_height_counts_the_ring_vertices():
+    from torchvertex.settings import SheetConfig
+    from torchvertex.studies import budding
+
+    sheet = SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.0, max_sides=16)  # the main job's sheet
+    t = budding.build(budding.Config(T=(4.0,), n_seeds=1, compare_2d=False, tissue=sheet))[0]
+    patch = t.cell_type[0] == 1
+    inner = torch.zeros(t.n_vertices, dtype=torch.bool)
+    ring = torch.zeros(t.n_vertices, dtype=torch.bool)
+    inner[t.loops[0][patch].flatten().long()] = True
+    ring[t.loops[0][~patch].flatten().long()] = True
+    inner, ring = inner & ~ring, inner & ring
+    ids = torch.nonzero(ring).flatten()
+    batch = t.select(torch.zeros(len(ids), dtype=torch.long))
+    x = batch.x.clone()
+    x[:, inner | ring, 2] = 0.0
+    x[torch.arange(len(ids)), ids, 2] = 0.2  # a flat patch but for one ring vertex, lifted above flat_height
+    m = patch_measures(batch.replace(x=x), 1, tv.params.REFERENCE_A0)
+    assert torch.allclose(m["height"], torch.full_like(m["height"], 0.2), atol=1e-12, rtol=0)
 
 
 def test_dead_cells_are_left_out_of_exports_and_renders(tmp_path):

@@ -111,13 +111,11 @@ def patch_measures(tissue: Tissue, patch_type: int, A0: float | torch.Tensor) ->
     ninf = torch.full_like(d, -math.inf)
     up, down = torch.where(slot, d, ninf).flatten(1).amax(1), torch.where(slot, -d, ninf).flatten(1).amax(1)
     bud_up = up >= down
-    full_slot = tissue.loop_mask & patch.unsqueeze(-1)
-    vmask = torch.zeros_like(tissue.vertex_alive).scatter_(1, tissue.loops.long().flatten(1), full_slot.flatten(1))
     return {"ring_length": length, "ring_edges": n_ring.long(), "patch_area": area, "relative_area": rel_area,
             "n_patch": patch.sum(1), "neck_radius": length / (2 * math.pi),
             "bud_height": torch.where(bud_up, up, down).clamp_min(0),
             "overhang": torch.where(bud_up, down, up).clamp_min(0),
-            "height": max_height(tissue.replace(vertex_alive=vmask))}
+            "height": max_height(tissue, vertices=tissue.vertices_of(patch))}
 
 
 @dataclass(frozen=True)
