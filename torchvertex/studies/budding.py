@@ -22,10 +22,10 @@ and ``max_steps`` for a tissue still running when ``dynamics.max_steps`` ran out
 triangles are extruded (T2, ``topology.t2_area = 0.05``): a small crushed cell is an
 event, never an outcome.
 
-Step and T1 threshold: ``dt ≤ 0.01`` (the default T1 threshold ``2 σ η Δt`` grows with
-the step, and at ``T ≳ 6`` with ``Δt = 0.02`` it fires cable T1s before the patch can
-buckle) and a threshold floor ``topology.min_threshold = 0.05``: without it a T1 storm
-drives the step, the threshold and the new edges down together until the step underflows.
+Study defaults (:class:`Config`): ``dt_max = 0.01``, ``max_step = 0.02``, the T1 threshold
+floor ``topology.min_threshold = 0.05`` and loops 16 wide; ``conf/experiment/budding.yaml``
+(the default main job, on the tiny sheet) sets ``dt_max = max_step = 0.03``. Why these
+values: ``experiments/pinchoff_phase_diagram/README.md``.
 
 Files in ``out_dir``: the standard outputs of :func:`torchvertex.runner.run_ensemble`
 (``results.parquet``, ``timeseries.parquet``, ``events.parquet``, ``final_geometry.npz``,
