@@ -38,7 +38,7 @@ def line_tension_energy(edge_length: torch.Tensor, weighted_sigma: torch.Tensor 
 def bending_energy(normal: torch.Tensor, tissue: Tissue, c: Value) -> torch.Tensor:
     """``[B, E]`` ``c (1 − n_α·n_β)`` for the two cells of each live interior edge."""
     faces = tissue.edge_faces.long()
-    return _pair_bending(normal, faces, (faces >= 0).all(-1) & tissue.edge_alive, c)
+    return _pair_bending(normal, faces, tissue.interior_edges, c)
 
 
 def _pair_bending(normal: torch.Tensor, faces: torch.Tensor, interior: torch.Tensor, c: Value) -> torch.Tensor:
@@ -155,7 +155,7 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
     hface = interior = None
     if c is not None:
         faces = tissue.edge_faces.long()
-        interior = (faces >= 0).all(-1) & tissue.edge_alive
+        interior = tissue.interior_edges
         hface = faces.clamp_min(0).view(B, -1)
         c = _batched(c, B, tissue.n_edges)
         if not isinstance(c, torch.Tensor):

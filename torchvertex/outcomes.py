@@ -49,7 +49,7 @@ def ring_edges(tissue: Tissue, patch_type: int) -> tuple[torch.Tensor, torch.Ten
     faces = tissue.edge_faces.long()
     patch = (tissue.cell_type == patch_type) & tissue.cell_alive
     is_patch = patch.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces) & (faces >= 0)
-    ring = (is_patch[..., 0] ^ is_patch[..., 1]) & (faces >= 0).all(-1) & tissue.edge_alive
+    ring = (is_patch[..., 0] ^ is_patch[..., 1]) & tissue.interior_edges
     e = torch.arange(tissue.n_edges, device=tissue.device)
     return ring, torch.where(is_patch[..., 0], 2 * e, 2 * e + 1)
 
