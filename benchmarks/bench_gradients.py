@@ -28,7 +28,7 @@ from torchvertex.dynamics import FireConfig, relax
 from torchvertex.energy import energy_and_forces
 from torchvertex.patterning import Pattern
 from torchvertex.stability import add_z_noise
-from torchvertex.studies.buckling import cable_pattern, patch_vertices
+from torchvertex.studies.buckling import cable_pattern
 from torchvertex.tissue import RUNNING
 
 FIRE = FireConfig(force_tol=1e-6, max_steps=30_000, dt_max=0.2)
@@ -57,7 +57,7 @@ def run_child(batch: int, steps: int, every: int | None) -> None:
     torch.set_num_threads(1)
     source, T, flat = setup(batch)
     start = add_z_noise(flat, 0.05)
-    height = sens.vertex_height(patch_vertices(start))
+    height = sens.vertex_height(start.vertices_of(start.cell_type == 1))
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     (value, grad, _), t = timed(sens.run_gradient, start, source, T, height, steps, 0.05, every)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -78,7 +78,7 @@ def main() -> None:
     source, T, flat = setup(args.batch)
     seeded = add_z_noise(flat.replace(status=torch.full_like(flat.status, RUNNING)), 1e-2)
     state, _ = sens.refine_equilibrium(relax(seeded, source(T), FIRE), source(T))
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     n_dof = int(state.free.sum() / args.batch)
     print(f"sheet 16x19, batch {args.batch}, {n_dof} free DOFs per tissue (3D state)")
     _, t_force = timed(energy_and_forces, state, source(T))

@@ -21,7 +21,7 @@ import test_sensitivity as ts  # noqa: E402
 from torchvertex import sensitivity as sens  # noqa: E402
 from torchvertex.outcomes import ring_edges  # noqa: E402
 from torchvertex.patterning import Pattern  # noqa: E402
-from torchvertex.studies.buckling import cable_pattern, patch_vertices  # noqa: E402
+from torchvertex.studies.buckling import cable_pattern  # noqa: E402
 
 
 def report(name: str, grad: torch.Tensor, fd: torch.Tensor) -> None:
@@ -33,21 +33,21 @@ def main() -> None:
     T = torch.tensor([2.8, 3.2], dtype=torch.float64)
     source = ts.cable_source(0.03, 2)
     state = ts.buckled(source, T)
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     for label, obs in (("height", height), ("energy", ts.energy_observable)):
         g = sens.equilibrium_gradient(state, source, T, obs)
         report(f"d{label}/dT", g.grad, ts.fd_observable(state, source, T, obs, torch.ones_like(T)))
     for label, src, theta in (("dh/dc", ts.bending_source(3.0, 2), torch.tensor([0.02, 0.05], dtype=torch.float64)),
                               ("dh/df", ts.stiffness_source(0.0, 2), torch.tensor([0.15, 0.25], dtype=torch.float64))):
         st = ts.buckled(src, theta)
-        h = sens.vertex_height(patch_vertices(st))
+        h = sens.vertex_height(st.vertices_of(st.cell_type == 1))
         report(label, sens.equilibrium_gradient(st, src, theta, h).grad,
                ts.fd_observable(st, src, theta, h, torch.ones_like(theta)))
     base = Pattern.stack([cable_pattern(1.0, 0.03)] * 2)
     ids = torch.nonzero(ring_edges(state, 1)[0][0]).flatten()
     sigma0 = torch.zeros(2, ids.numel(), dtype=torch.float64) + T.view(-1, 1)
     edge_src = lambda s: sens.with_edge_values(base, ids, s)  # noqa: E731
-    top = int((state.x[0, :, 2].abs() * patch_vertices(state)[0]).argmax())
+    top = int((state.x[0, :, 2].abs() * state.vertices_of(state.cell_type == 1)[0]).argmax())
     one = torch.zeros_like(sigma0)
     one[:, 3] = 1.0
     h1 = sens.vertex_height([top])

@@ -17,7 +17,7 @@ from torchvertex.errors import ConfigError, ParameterError
 from torchvertex.outcomes import ring_edges
 from torchvertex.patterning import Pattern
 from torchvertex.stability import add_z_noise, bisect_crossing, leading_eigenvalue
-from torchvertex.studies.buckling import cable_pattern, patch_vertices, stiffness_pattern
+from torchvertex.studies.buckling import cable_pattern, stiffness_pattern
 from torchvertex.tissue import RUNNING, Tissue
 
 FIRE = FireConfig(force_tol=1e-6, max_steps=30_000, dt_max=0.2)
@@ -87,7 +87,7 @@ def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def test_height_and_energy_gradient_in_T_match_finite_differences(cable_state):
     source, T, state = cable_state
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     for observable in (height, energy_observable):
         g = sens.equilibrium_gradient(state, source, T, observable)
         fd = fd_observable(state, source, T, observable, torch.ones_like(T))
@@ -101,7 +101,7 @@ def test_gradient_in_bending_and_stiffness_match_finite_differences():
     for source, theta in ((bending_source(3.0, 2), torch.tensor([0.02, 0.05], dtype=torch.float64)),
                           (stiffness_source(0.0, 2), torch.tensor([0.15, 0.25], dtype=torch.float64))):
         state = buckled(source, theta)
-        height = sens.vertex_height(patch_vertices(state))
+        height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
         assert bool((height(state, None) > 0.1).all())  # buckled: the bending and f act
         g = sens.equilibrium_gradient(state, source, theta, height)
         fd = fd_observable(state, source, theta, height, torch.ones_like(theta))
@@ -117,7 +117,7 @@ def test_per_edge_tension_gradient_and_tangent(cable_state):
     source = lambda s: sens.with_edge_values(base, ids, s)  # noqa: E731
     # one vertex's height: the largest over the patch has ties (symmetric vertices), a
     # kink an asymmetric perturbation would see
-    top = int((state.x[0, :, 2].abs() * patch_vertices(state)[0]).argmax())
+    top = int((state.x[0, :, 2].abs() * state.vertices_of(state.cell_type == 1)[0]).argmax())
     height = sens.vertex_height([top])
     g = sens.equilibrium_gradient(state, source, sigma0, height)
     assert g.grad.shape == sigma0.shape
@@ -137,7 +137,7 @@ def test_per_edge_tension_gradient_and_tangent(cable_state):
 
 def test_cg_solver_matches_dense(cable_state):
     source, T, state = cable_state
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     dense = sens.equilibrium_gradient(state, source, T, height, sens.SolveConfig("dense"))
     cg = sens.equilibrium_gradient(state, source, T, height, sens.SolveConfig("cg", cg_tol=1e-13))
     assert rel_err(cg.grad, dense.grad) <= 1e-8
@@ -198,7 +198,7 @@ def test_newton_threshold_matches_bisection_in_fewer_hessians():
 def test_run_gradient_checkpointed_equals_plain_and_finite_differences(cable_state):
     source, T, state = cable_state
     start = add_z_noise(state, 0.05)
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     v, g, end = sens.run_gradient(start, source, T, height, n_steps=24, dt=0.05)
     vc, gc, _ = sens.run_gradient(start, source, T, height, n_steps=24, dt=0.05, checkpoint_every=5)
     assert torch.equal(v, vc) and rel_err(gc, g) <= 1e-12

@@ -42,7 +42,7 @@ from torchvertex.outcomes import ring_edges
 from torchvertex.patterning import Pattern
 from torchvertex.render import section_segments
 from torchvertex.stability import add_z_noise
-from torchvertex.studies.buckling import cable_pattern, patch_vertices
+from torchvertex.studies.buckling import cable_pattern
 from torchvertex.tissue import RUNNING, Tissue
 
 HERE = Path(__file__).resolve().parent
@@ -88,7 +88,7 @@ def design_heights(out: Path, n_targets: int = 16, max_iter: int = 12) -> pd.Dat
     print(f"[{time.perf_counter() - t0:6.1f}s] T_c = {T_c:.6f} by Newton ({crit.iterations} iterations)", flush=True)
     state = buckled_state(hex_sheet(16, 19, patch_radius=2.1, batch_size=n_targets,
                                     seed=list(range(n_targets))), source(T))
-    height = sens.vertex_height(patch_vertices(state))
+    height = sens.vertex_height(state.vertices_of(state.cell_type == 1))
     history, work = [], sens.Counter()
     for it in range(max_iter + 1):  # design iterations (each batched over the 16 tissues)
         # forward mode: the tangent dx*/dT gives dh/dT and predicts the next equilibrium
@@ -173,7 +173,7 @@ def design_pattern(out: Path, max_eval: int = 80) -> pd.DataFrame:
     ring, _ = ring_edges(sheet, 1)
     ids = torch.nonzero(ring[0]).flatten()
     mid = edge_midpoints(sheet)[0, ids]
-    centre = sheet.x[0][patch_vertices(sheet)[0]].mean(0)
+    centre = sheet.x[0][sheet.vertices_of(sheet.cell_type == 1)[0]].mean(0)
     phi = torch.atan2(mid[:, 1] - centre[1], mid[:, 0] - centre[0])
     phase = torch.deg2rad(torch.tensor(phases, dtype=torch.float64)).view(-1, 1)
     true = 2.6 + 0.8 * torch.cos(phi.unsqueeze(0) - phase)
