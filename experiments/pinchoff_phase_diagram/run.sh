@@ -43,7 +43,7 @@ echo "wall time of this call: $(( $(date +%s) - start )) s"
 n=$(find "$OUT" -name job_summary.json | wc -l)
 # aggregation (also of a partial sweep: AGGREGATE=1): T_crit of pinch-off and of ring closure per (f, c)
 if [[ "$n" -ge 100 || -n "${AGGREGATE:-}" ]]; then
-  python -m torchvertex.sweep "$OUT" --by f c --where dim=3 --onset tcrit T pinched \
+  python -m torchvertex.sweep "$OUT" --by c f --where dim=3 --onset tcrit T pinched \
     --onset tcrit_closure T pinched,closed_flat,collapsed
   cp "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$HERE"/
   python "$HERE"/summarize.py "$OUT" "$HERE"
