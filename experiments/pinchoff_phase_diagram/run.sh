@@ -9,12 +9,14 @@
 # re-running this script after an interruption (or in a later session) runs only the jobs
 # still missing (an interrupted job starts again). When all 100 jobs are there it
 # aggregates with `python -m torchvertex.sweep` and copies the tables next to this script.
+# The jobs' tables (results, events, time series, job_summary.json, config, commit) are
+# committed under jobs/; their geometry files are git-ignored.
 # Usage: experiments/pinchoff_phase_diagram/run.sh [sweep dir]   (N_JOBS=2 side by side)
 #        F="0.5" C="0 0.2" experiments/pinchoff_phase_diagram/run.sh   (a subset)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=experiments/pinchoff_phase_diagram
-OUT=${1:-multirun/pinchoff_phase_diagram}
+OUT=${1:-experiments/pinchoff_phase_diagram/jobs}   # the committed jobs: a re-run continues them
 N_JOBS=${N_JOBS:-2}
 T_MAX=${T_MAX:-120}
 grid() {  # the cable tensions of stiffness $1, bracketing the onset of ring closure without T2
