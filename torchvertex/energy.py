@@ -52,6 +52,23 @@ def _has_bending(c: Value) -> bool:
     return isinstance(c, torch.Tensor) or float(c) != 0.0
 
 
+def element_terms(
+    tissue: Tissue, params: Params, x: torch.Tensor | None = None, geom: Geometry | None = None
+) -> dict[str, torch.Tensor | None]:
+    """Each term per element: ``area``, ``perimeter`` and ``tension`` (each cell's share)
+    ``[B, C]`` (0 for dead cells), ``bending`` ``[B, E]`` (None without bending)."""
+    params = params.resolve(tissue)
+    x = tissue.x if x is None else x
+    g = geometry(x, tissue.loops, tissue.loop_mask) if geom is None else geom
+    alive = tissue.cell_alive
+    return {
+        "area": area_elasticity_energy(g.area, params.a, params.A0) * alive,
+        "perimeter": perimeter_elasticity_energy(g.perimeter, params.b) * alive,
+        "tension": line_tension_energy(g.edge_length, loop_tension(tissue, params.sigma)),
+        "bending": bending_energy(g.normal, tissue, params.c) if _has_bending(params.c) else None,
+    }
+
+
 def energy_terms(
     tissue: Tissue, params: Params, x: torch.Tensor | None = None, geom: Geometry | None = None
 ) -> dict[str, torch.Tensor]:
@@ -59,19 +76,8 @@ def energy_terms(
 
     Names: ``area``, ``perimeter``, ``tension``, ``bending``.
     """
-    params = params.resolve(tissue)
-    x = tissue.x if x is None else x
-    g = geometry(x, tissue.loops, tissue.loop_mask) if geom is None else geom
-    alive = tissue.cell_alive
-    terms = {
-        "area": (area_elasticity_energy(g.area, params.a, params.A0) * alive).sum(-1),
-        "perimeter": (perimeter_elasticity_energy(g.perimeter, params.b) * alive).sum(-1),
-        "tension": line_tension_energy(g.edge_length, loop_tension(tissue, params.sigma)).sum(-1),
-    }
-    if _has_bending(params.c):
-        terms["bending"] = bending_energy(g.normal, tissue, params.c).sum(-1)
-    else:
-        terms["bending"] = torch.zeros_like(terms["area"])
+    terms = {k: v.sum(-1) for k, v in element_terms(tissue, params, x, geom).items() if v is not None}
+    terms.setdefault("bending", torch.zeros_like(terms["area"]))
     return terms
 
 

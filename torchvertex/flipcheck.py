@@ -16,22 +16,18 @@ from __future__ import annotations
 
 import torch
 
-from .energy import area_elasticity_energy, bending_energy, line_tension_energy, perimeter_elasticity_energy
-from .geometry import geometry
-from .params import Params, loop_tension
+from .energy import element_terms
+from .params import Params
 from .tissue import Tissue
 
 
 def cell_energies(tissue: Tissue, params: Params) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-cell energy ``[B, C]`` (area, perimeter and the cell's share of the line tension;
     0 for dead cells) and per-edge bending energy ``[B, E]`` of a tissue."""
-    g = geometry(tissue.x, tissue.loops, tissue.loop_mask)
-    cell = (area_elasticity_energy(g.area, params.a, params.A0)
-            + perimeter_elasticity_energy(g.perimeter, params.b)) * tissue.cell_alive
-    cell = cell + line_tension_energy(g.edge_length, loop_tension(tissue, params.sigma))
-    if isinstance(params.c, torch.Tensor) or params.c != 0:
-        bend = bending_energy(g.normal, tissue, params.c)
-    else:
+    terms = element_terms(tissue, params)
+    cell = terms["area"] + terms["perimeter"] + terms["tension"]
+    bend = terms["bending"]
+    if bend is None:
         bend = torch.zeros(tissue.batch_size, tissue.n_edges, dtype=tissue.dtype, device=tissue.device)
     return cell, bend.expand(tissue.batch_size, tissue.n_edges)
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from torchvertex.stats import junction_attempts
+
 RUN_COLUMNS = ["f", "c", "T", "seed", "outcome", "reason", "t_end", "step_end", "bud_height", "overhang",
                "neck_radius", "ring_edges", "n_t1", "n_t2", "n_t2_patch", "energy"]
 OPEN = ("max_time", "max_steps")
@@ -29,8 +31,7 @@ OPEN = ("max_time", "max_steps")
 def storm_measures(events: pd.DataFrame) -> pd.DataFrame:
     """Per tissue: kept re-extensions, distinct junctions, flip-back fraction, largest attempts."""
     moves = events[events["kind"].isin(["t1", "kept"])]
-    per = moves.groupby(["tissue", "edge"]).size()
-    g = per.groupby(level="tissue")
+    g = junction_attempts(moves, attempt=None).groupby("tissue")["attempts"]
     out = pd.DataFrame({"junctions": g.size(), "max_attempts": g.max(), "attempts": g.sum()})
     out["kept"] = moves[moves["kind"] == "kept"].groupby("tissue").size().reindex(out.index, fill_value=0)
     out["repeat_fraction"] = 1 - out["junctions"] / out["attempts"]
