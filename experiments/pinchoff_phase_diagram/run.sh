@@ -13,6 +13,7 @@
 # committed under jobs/; their geometry files are git-ignored.
 # Usage: experiments/pinchoff_phase_diagram/run.sh [sweep dir]   (N_JOBS=2 side by side)
 #        F="0.5" C="0 0.2" experiments/pinchoff_phase_diagram/run.sh   (a subset)
+#        AGGREGATE_ONLY=1 experiments/pinchoff_phase_diagram/run.sh    (the tables of the jobs there)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HERE=experiments/pinchoff_phase_diagram
@@ -38,16 +39,21 @@ run_job() {  # $1 = f, $2 = c, $3 = T
 export -f run_job
 export OUT T_MAX EXTRA
 start=$(date +%s)
-for f in ${F:-0.5 1 0.2 0.1}; do for c in ${C:-0 0.05 0.1 0.15 0.2}; do for T in $(grid "$f"); do
-  echo "$f $c $T"
-done; done; done | xargs -P "$N_JOBS" -L 1 bash -c 'run_job "$@"' _
-echo "wall time of this call: $(( $(date +%s) - start )) s"
+if [[ -z "${AGGREGATE_ONLY:-}" ]]; then
+  for f in ${F:-0.5 1 0.2 0.1}; do for c in ${C:-0 0.05 0.1 0.15 0.2}; do for T in $(grid "$f"); do
+    echo "$f $c $T"
+  done; done; done | xargs -P "$N_JOBS" -L 1 bash -c 'run_job "$@"' _
+  echo "wall time of this call: $(( $(date +%s) - start )) s"
+fi
 n=$(find "$OUT" -name job_summary.json | wc -l)
-# aggregation (also of a partial sweep: AGGREGATE=1): T_crit of pinch-off and of ring closure per (f, c)
-if [[ "$n" -ge 100 || -n "${AGGREGATE:-}" ]]; then
+# aggregation (also of a partial sweep: AGGREGATE=1 after running, AGGREGATE_ONLY=1 without
+# running): T_crit of pinch-off and of ring closure per (f, c). Remove the directory of an
+# interrupted job (no job_summary.json) first, or its finished tissues are counted.
+if [[ "$n" -ge 100 || -n "${AGGREGATE:-}${AGGREGATE_ONLY:-}" ]]; then
   python -m torchvertex.sweep "$OUT" --by c f --where dim=3 --onset tcrit T pinched \
     --onset tcrit_closure T pinched,closed_flat,collapsed
-  cp "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$HERE"/
+  mv "$OUT"/tcrit.csv "$OUT"/tcrit_closure.csv "$OUT"/phase_diagram.png "$OUT"/outcomes.png "$HERE"/
+  rm -f "$OUT"/sweep_results.parquet "$OUT"/job_status.csv "$OUT"/jobs.csv
   python "$HERE"/summarize.py "$OUT" "$HERE"
 fi
 [[ "$n" -ge 100 ]] || echo "$n of 100 jobs done; run this script again to continue"
