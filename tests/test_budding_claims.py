@@ -8,7 +8,8 @@ from __future__ import annotations
 import pytest
 
 from torchvertex.dynamics import DynamicsConfig
-from torchvertex.settings import SheetConfig
+from torchvertex.errors import ConfigError
+from torchvertex.settings import SheetConfig, TopologyConfig
 from torchvertex.studies import budding
 
 
@@ -47,3 +48,24 @@ def test_high_tension_closes_the_ring_and_pinches_off_a_bud(runs):
 
 def test_no_tissue_fails(runs):
     assert not (runs["outcome"] == "failed").any(), runs[runs["outcome"] == "failed"]
+
+
+def test_merge_after_ends_flip_flopping_junctions_as_four_fold_vertices():
+    """``topology.merge_after`` reaches the T1 pass from the budding config: at high T the
+    junctions that keep flip-flopping are merged, and the T1 count falls against the same
+    run without it."""
+    sheet = SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.3, max_sides=16)
+    dyn = DynamicsConfig(integrator="euler", dt_max=0.03, max_step=0.03, t_max=8.0, force_tol=1e-3, min_area=1e-4,
+                         record_every=50, check_every=50)
+    out = {}
+    for merge_after in (None, 2):
+        topology = TopologyConfig(min_threshold=0.05, t2_area=0.05, merge_after=merge_after)
+        cfg = budding.Config(T=(8.0,), n_seeds=2, compare_2d=False, tissue=sheet, dynamics=dyn, topology=topology,
+                             save_geometry=False)
+        out[merge_after] = budding.run(cfg)
+    assert budding.Config().topology.merge_after is None
+    merges = out[2]["events"]["kind"].eq("merge").sum()
+    assert merges > 0 and out[None]["events"]["kind"].eq("merge").sum() == 0
+    assert out[2]["results"]["n_t1"].sum() < out[None]["results"]["n_t1"].sum()
+    with pytest.raises(ConfigError, match="merge_after"):
+        TopologyConfig(merge_after=0).build()

@@ -106,6 +106,9 @@ class TopologyConfig:
         new_length_factor: new edge length over the old one.
         window_steps, flip_probability, max_angle, length_spread: the stochastic
             resolution (:class:`torchvertex.topology.StochasticResolution`).
+        merge_after: a stubborn junction that has made this many attempts is kept as a
+            four-fold vertex instead of being resolved again (``null``: never), which ends
+            its flip-flopping (:class:`torchvertex.topology.StochasticResolution`).
         max_events: T1 candidate slots per tissue and step (events that share a cell wait
             a step).
         t2_area: extrude a three-sided cell below this fraction of its A0 (or with all
@@ -125,6 +128,7 @@ class TopologyConfig:
     flip_probability: float = 0.5
     max_angle: float = 30.0
     length_spread: float = 1.0
+    merge_after: int | None = None
     max_events: int = 8
     t2_area: float | None = None
     energy_rule: bool = False
@@ -137,7 +141,8 @@ class TopologyConfig:
         rules = {k: v for k, v in dataclasses.asdict(self.pinch).items() if k != "enabled"}
         pinch = PinchCriterion(patch=patch, **rules) if self.pinch.enabled else None
         stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
-                                          max_angle=self.max_angle, length_spread=self.length_spread)
+                                          max_angle=self.max_angle, length_spread=self.length_spread,
+                                          merge_after=self.merge_after)
         return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
                       threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
                       new_length_factor=self.new_length_factor,
