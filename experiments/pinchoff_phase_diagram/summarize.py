@@ -11,6 +11,12 @@ OUT_DIR (default: this directory):
   junctions, the fraction of attempts that re-form a junction seen before (flip-backs), the
   largest number of attempts of one junction;
 * ``jobs.csv``: per job, tissues, steps, wall time and tissue-steps/s (``job_summary.json``).
+
+``python experiments/pinchoff_phase_diagram/summarize.py --ablation [DIR]`` (DIR: this
+directory) reads ``DIR/ablation/<choice>/`` and the baseline jobs of the same points in
+``DIR/jobs/`` and writes ``ablation.csv`` (one row per simulation, with its choice) and
+``ablation_summary.csv`` (per choice and c: simulations per outcome, median times, T1s,
+kept re-extensions and merges, wall time).
 """
 
 from __future__ import annotations
@@ -35,17 +41,22 @@ def storm_measures(events: pd.DataFrame) -> pd.DataFrame:
     out = pd.DataFrame({"junctions": g.size(), "max_attempts": g.max(), "attempts": g.sum()})
     out["kept"] = moves[moves["kind"] == "kept"].groupby("tissue").size().reindex(out.index, fill_value=0)
     out["repeat_fraction"] = 1 - out["junctions"] / out["attempts"]
+    out["merges"] = events[events["kind"] == "merge"].groupby("tissue").size().reindex(out.index, fill_value=0)
     return out
 
 
-def collect(sweep: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Every finished simulation (one row each) and every finished job (one row each)."""
+def collect(sweep: Path, only: tuple[str, ...] | None = None,
+            extra: tuple[str, ...] = ()) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Every finished simulation (one row each) and every finished job (one row each), of
+    the jobs named in ``only`` if given; ``extra``: more columns of the storm measures."""
     runs, jobs = [], []
     for job in sorted(p.parent for p in sweep.rglob("job_summary.json")):
+        if only is not None and job.name not in only:
+            continue
         res = pd.read_parquet(job / "results.parquet")
         storms = storm_measures(pd.read_parquet(job / "events.parquet"))
         res = res.join(storms, on="tissue").fillna({"junctions": 0, "max_attempts": 0, "attempts": 0, "kept": 0,
-                                                     "repeat_fraction": 0.0})
+                                                     "merges": 0, "repeat_fraction": 0.0})
         runs.append(res.assign(job=job.name))
         summary = json.loads((job / "job_summary.json").read_text())
         commit = (job / "commit.txt").read_text().strip() if (job / "commit.txt").exists() else ""
@@ -53,7 +64,7 @@ def collect(sweep: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
                                                                      "tissue_steps_per_second")}, "commit": commit})
     if not runs:
         raise SystemExit(f"no finished job under {sweep}")
-    cols = RUN_COLUMNS + ["kept", "junctions", "repeat_fraction", "max_attempts", "job"]
+    cols = RUN_COLUMNS + ["kept", "junctions", "repeat_fraction", "max_attempts", *extra, "job"]
     return pd.concat(runs, ignore_index=True)[cols].sort_values(["f", "c", "T", "seed"]), pd.DataFrame(jobs)
 
 
@@ -87,5 +98,31 @@ def main(sweep: Path, out: Path) -> None:
     print(f"{len(jobs)} jobs, {len(runs)} simulations, {jobs['wall_time'].sum():.0f} s of job wall time")
 
 
+ABLATION_POINTS = ("f0.5_c0.1_T5.5", "f0.5_c0.2_T5.5")
+
+
+def ablation(here: Path) -> None:
+    """``ablation.csv`` and ``ablation_summary.csv`` of ``ablation.sh``'s choices."""
+    parts = [collect(here / "jobs", ABLATION_POINTS, ("merges",))[0].assign(choice="baseline")]
+    for d in sorted(p for p in (here / "ablation").iterdir() if p.is_dir()):
+        if any(d.rglob("job_summary.json")):
+            parts.append(collect(d, ABLATION_POINTS, ("merges",))[0].assign(choice=d.name))
+    runs = pd.concat(parts, ignore_index=True)
+    cols = ["choice", "c", "seed", "outcome", "reason", "t_end", "bud_height", "overhang", "neck_radius", "n_t1",
+            "kept", "merges", "n_t2", "repeat_fraction", "max_attempts"]
+    runs[cols].to_csv(here / "ablation.csv", index=False)
+    g = runs.groupby(["choice", "c"], sort=False)
+    table = pd.crosstab([runs["choice"], runs["c"]], runs["outcome"]).reindex(g.size().index).fillna(0).astype(int)
+    pinched = runs[runs["outcome"] == "pinched"].groupby(["choice", "c"])["t_end"]
+    table["t_pinch_median"] = pinched.median().reindex(table.index)
+    for col in ("n_t1", "kept", "merges", "bud_height"):
+        table[f"{col}_median"] = g[col].median()
+    table.reset_index().to_csv(here / "ablation_summary.csv", index=False)
+    print(table.reset_index().to_string(index=False))
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).parent)
+    if sys.argv[1:2] == ["--ablation"]:
+        ablation(Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).parent)
+    else:
+        main(Path(sys.argv[1]), Path(sys.argv[2]) if len(sys.argv) > 2 else Path(__file__).parent)
