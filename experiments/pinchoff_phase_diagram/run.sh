@@ -31,6 +31,13 @@ grid() {  # the cable tensions of stiffness $1, bracketing the onset of ring clo
 }
 refine() {  # $1 = f, $2 = c: the refinement's extra cable tensions at that (f, c)
   case "$1 $2" in
+    "0.5 0"|"0.5 0.05") echo "4" ;;
+    "0.5 0.1") echo "5" ;;
+    "0.5 0.15"|"0.5 0.2") echo "5 6" ;;
+    "1 0") echo "6.5" ;;
+    "1 0.1"|"1 0.2") echo "7.75" ;;
+    "0.2 0"|"0.2 0.05"|"0.2 0.1") echo "3" ;;
+    "0.2 0.2") echo "4" ;;
     *) echo "" ;;
   esac
 }
