@@ -50,6 +50,34 @@ def test_no_tissue_fails(runs):
     assert not (runs["outcome"] == "failed").any(), runs[runs["outcome"] == "failed"]
 
 
+@pytest.fixture(scope="module")
+def stiffness_runs():
+    """The tiny sheet at f = 0.2 (T = 3, 4.5) and f = 1 (T = 3), 3 seeds, t <= 32."""
+    dyn = DynamicsConfig(integrator="euler", dt_max=0.03, max_step=0.03, t_max=32.0, force_tol=1e-3, min_area=1e-4,
+                         record_every=50, check_every=50)
+    sheet = SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.3, max_sides=16)
+    out = {}
+    for f, Ts in ((0.2, (3.0, 4.5)), (1.0, (3.0,))):
+        cfg = budding.Config(T=Ts, n_seeds=3, c=0.0, f=f, compare_2d=False, tissue=sheet, dynamics=dyn,
+                             save_geometry=False)
+        out[f] = budding.run(cfg)["results"]
+    return out
+
+
+def test_ring_closure_onset_rises_with_stiffness_and_closure_comes_sooner_at_higher_tension(stiffness_runs):
+    """The phase diagram's claims on the tiny sheet: at T = 3 the ring closes at f = 0.2 and
+    stays wide open at f = 1 (the onset of closure rises with f), and at f = 0.2 the ring
+    closes sooner at T = 4.5 than at T = 3."""
+    closed = ["pinched", "closed_flat", "collapsed"]
+    soft, stiff = stiffness_runs[0.2], stiffness_runs[1.0]
+    at3 = soft[soft["T"] == 3.0]
+    assert at3["outcome"].isin(closed).sum() >= 2
+    assert (stiff["outcome"] == "max_time").all() and (stiff["neck_radius"] > 1.0).all()
+    at45 = soft[soft["T"] == 4.5]
+    assert at45["outcome"].isin(closed).all()
+    assert at45["t_end"].max() < at3.loc[at3["outcome"].isin(closed), "t_end"].median()
+
+
 def test_merge_after_ends_flip_flopping_junctions_as_four_fold_vertices():
     """``topology.merge_after`` reaches the T1 pass from the budding config: at high T the
     junctions that keep flip-flopping are merged, and the T1 count falls against the same
