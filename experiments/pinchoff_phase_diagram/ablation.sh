@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Ablation on the f = 0.5 row at T = 5.5, c in {0.1, 0.2} (issue 15, item 4): the points
-# where bending makes buds pinch. One choice changed at a time against the phase diagram's
-# settings (whose own jobs, jobs/f0.5_c0.1_T5.5 and jobs/f0.5_c0.2_T5.5, are the baseline):
+# Ablation on the f = 0.5 row at T = 5.5, c in {0, 0.1, 0.2} (issue 15, item 4: the Fig. 6
+# case at the phase diagram's settings), where bending turns two-sided closures into
+# pinch-offs. One choice changed at a time against the phase diagram's settings (whose own
+# jobs, jobs/f0.5_c{0,0.1,0.2}_T5.5, are the baseline):
 # DESIGN.md section 8's small initial noise (z_noise 0.015, about 0.02 l0, against 0.1), no
 # T1 threshold floor (pure 2 sigma eta dt), deterministic T1 resolution, the larger step of
 # the Fig. 6 runs (dt_max = max_step = 0.03), the T2 threshold 0.1 A0 (against 0.05), and
@@ -23,7 +24,7 @@ run_choice() {  # $1 = "name|overrides": both points of the choice, one after th
   local name=${1%%|*} dir="$HERE/ablation/${1%%|*}"
   mkdir -p "$dir"
   printf '# geometry and logs stay local; the tables are committed\n*.h5\n*.npz\n*.png\n*.log\n.hydra/\n' > "$dir/.gitignore"
-  NO_AGGREGATE=1 N_JOBS=1 POINTS="0.5 0.1 5.5,0.5 0.2 5.5" EXTRA="${1#*|}" "$HERE"/run.sh "$dir" | sed "s/^/$name: /"
+  NO_AGGREGATE=1 N_JOBS=1 POINTS="0.5 0 5.5,0.5 0.1 5.5,0.5 0.2 5.5" EXTRA="${1#*|}" "$HERE"/run.sh "$dir" | sed "s/^/$name: /"
 }
 export -f run_choice
 export HERE

@@ -98,7 +98,7 @@ def main(sweep: Path, out: Path) -> None:
     print(f"{len(jobs)} jobs, {len(runs)} simulations, {jobs['wall_time'].sum():.0f} s of job wall time")
 
 
-ABLATION_POINTS = ("f0.5_c0.1_T5.5", "f0.5_c0.2_T5.5")
+ABLATION_POINTS = ("f0.5_c0_T5.5", "f0.5_c0.1_T5.5", "f0.5_c0.2_T5.5")
 
 
 def ablation(here: Path) -> None:
