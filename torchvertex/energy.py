@@ -104,7 +104,11 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells), and the loops
     *closed*, ``[B, C, K' + 1]``: each loop followed by its first vertex again, so that the
     edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
-    extra one), whatever the width; the vertex incidence then indexes the closed loops.
+    extra one), whatever the width. With the incidence tables the closed loops come
+    slot-major, ``[B, K' + 1, C]``, and the vertex incidence indexes them (each vertex's
+    positions in the cell-major order, so the sums are added in the same order): the
+    compiled kernel then loads indices and vectorises along the cells, not along the
+    ``K' + 1`` slots.
     """
     key = (tissue.loops, tissue.loop_he, tissue.face)
     versions = tuple(t._version for t in key)
@@ -132,11 +136,15 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
         B, C, K1 = value["closed"].shape
         open_slot = torch.zeros_like(value["mask"][..., :1])
         active = loop_slots_active(torch.cat([value["mask"], open_slot], -1))
-        value["vinc"] = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
+        vinc = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
+        # renumber position c·(K+1) + k as k·C + c (slot-major), keeping each vertex's order
+        value["vinc"] = torch.where(vinc < C * K1, (vinc % K1) * C + vinc // K1, vinc)
+        value["closed_t"] = value["closed"].transpose(1, 2).contiguous()
         value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
     if transposed:
-        return value["closed"], value["mask_t"], *inc, value["weights_t"], value["edge_t"]
+        closed = value["closed_t"] if with_incidence and cpu else value["closed"]
+        return closed, value["mask_t"], *inc, value["weights_t"], value["edge_t"]
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
@@ -191,19 +199,23 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
-    ``x [B, V, 3]``; ``loops [B, C, K + 1]`` closed and ``vinc [B, V, M]`` (see
-    :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
+    ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
+    ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
     interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``.
     The vector area is taken about each loop's first vertex, detached: the sum is
     origin-independent, so every derivative is unchanged.
     """
-    B, C, K1 = loops.shape
     # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
     # The closed loops end with the first vertex again: the edge out of slot k ends at slot
     # k + 1, never wrapping round to slot 0, so the gradient at a cell's closing vertex takes
     # the same path (its own slot) whether or not the cell has padding, i.e. whatever the
     # width of the batch (a wrap-around would add it to slot 0's first: other rounding).
-    xl = gather_rows(x, loops.view(B, C * K1), vinc).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
+    if vinc is None:  # cell-major loops: the native scatter backward adds in this order
+        B, C, K1 = loops.shape
+        xl = gather_rows(x, loops.view(B, C * K1)).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
+    else:
+        B, K1, C = loops.shape
+        xl = gather_rows(x, loops.view(B, K1 * C), vinc).view(B, K1, C, 3).permute(0, 3, 1, 2)
     xc = xl - xl[:, :, :1].detach()
     xr, xn = xc[:, :, :-1], xc[:, :, 1:]
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
@@ -336,22 +348,25 @@ def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float
 
 
 def _without_incidence(args: tuple) -> tuple:
-    return args[:1] + (None,) + args[2:9] + (None,) + args[10:]
+    """The eager arguments: cell-major loops ``[B, C, K + 1]``, no incidence tables."""
+    loops = args[0] if args[1] is None else args[0].transpose(1, 2).contiguous()
+    return (loops, None) + args[2:9] + (None,) + args[10:]
 
 
 def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, tuple]:
     """Eager (native scatter backward), or the compiled kernel (incidence backward) where a
     one-off timing on these shapes found it faster; returns the function and its arguments."""
-    eager = (_kernel_energy_and_forces, _without_incidence(args))
     if not compile:
-        return eager
+        return _kernel_energy_and_forces, _without_incidence(args)
     key = (str(x.device), x.dtype, x.shape[0],
            tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
     if key not in _DECISIONS:
         _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
         compiled = _best_time(_compiled_energy_and_forces, x, args)
-        _DECISIONS[key] = compiled < _best_time(eager[0], x, eager[1])
-    return (_compiled_energy_and_forces, args) if _DECISIONS[key] else eager
+        _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, _without_incidence(args))
+    if _DECISIONS[key]:
+        return _compiled_energy_and_forces, args
+    return _kernel_energy_and_forces, _without_incidence(args)
 
 
 def energy_forces_min_area(
@@ -364,7 +379,7 @@ def energy_forces_min_area(
     args = _kernel_args(tissue, params, with_incidence=compile)
     B = x.shape[0]
     if chunk_size is None:
-        chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2] - 1, x.dtype, x.device, compile)
+        chunk_size = auto_chunk_size(B, tissue.n_cells, args[2].shape[1], x.dtype, x.device, compile)
     if chunk_size >= B:
         fn, a = _pick_kernel(compile, x, args)
         return fn(x, *a)
