@@ -9,6 +9,7 @@ Each term is a small pure function returning per-cell (``[B, C]``) or per-edge
 from __future__ import annotations
 
 import math
+import platform
 import time
 
 import torch
@@ -265,12 +266,21 @@ def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Te
 
 _COMPILED: dict[str, object] = {}
 
+#: Inductor options of the compiled kernel. ``cpp.simdlen`` 256 (AVX2 width) on x86: its
+#: loops are short rows of 304 cells, 6-7 slots, 3 coordinates, and 512-bit vectors ran
+#: 1.6x slower on this AVX-512 CPU (0.17 against 0.11 ms per tissue, float64; README).
+#: No indirect-indexing asserts: every index is built from the tissue's own tables, with
+#: in-range sentinels, and eager (the default path) checks the same gathers.
+COMPILE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False}
+if platform.machine().lower() in ("x86_64", "amd64"):
+    COMPILE_OPTIONS["cpp.simdlen"] = 256
+
 
 def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`_energy_grad` ``torch.compile``-d; the batch dimension is dynamic, so chunks of
-    another size and compacted batches reuse the compiled code."""
+    """:func:`_energy_grad` ``torch.compile``-d (:data:`COMPILE_OPTIONS`); the batch dimension
+    is dynamic, so chunks of another size and compacted batches reuse the compiled code."""
     if "kernel" not in _COMPILED:
-        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None)
+        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None, options=COMPILE_OPTIONS)
     for a in (x, *args):
         if isinstance(a, torch.Tensor) and a.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(a, 0)
