@@ -204,3 +204,28 @@ def test_resolved_pattern_is_reused_only_while_the_tissue_is_unchanged():
     t1, _ = topo.transition(t, torch.tensor([[edge], [-1]]))
     p1 = pat.resolve(t1)
     assert p1 is not p0 and torch.equal(p1.sigma, pat._resolve(t1).sigma)
+
+
+def test_cached_kernel_arguments_follow_parameters_and_live_edges():
+    """The kernel arguments are cached per (topology, live edges, parameters): a parameter
+    tensor changed in place, another Params and a killed edge each rebuild them."""
+    t = _sheet(batch=2, seed=7)
+    sigma = torch.full((t.n_edges,), 0.3, dtype=t.dtype)
+    p = tv.Params(sigma=sigma, c=0.05)
+
+    def check(tissue, params):
+        for compile in (False, True):
+            e, f = tv.energy_and_forces(tissue, params, compile=compile)
+            assert torch.allclose(e, sum(tv.energy_terms(tissue, params).values()), rtol=1e-12)
+            x = tissue.x.detach().requires_grad_(True)
+            (g,) = torch.autograd.grad(sum(tv.energy_terms(tissue, params, x).values()).sum(), x)
+            assert torch.allclose(f, -g, atol=1e-10)
+
+    check(t, p)
+    assert energy_module._kernel_args(t, p) is energy_module._kernel_args(t, p)
+    sigma.mul_(2.0)
+    check(t, p)
+    check(t, tv.Params(sigma=sigma, c=0.2))
+    alive = t.edge_alive.clone()
+    alive[0, int(torch.nonzero(t.interior_edges[0]).flatten()[3])] = False
+    check(t.replace(edge_alive=alive), p)

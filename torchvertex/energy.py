@@ -154,12 +154,43 @@ def _even(n: int) -> int:
     return n + n % 2
 
 
+_ARGS_CACHE: dict[str, tuple] = {}
+
+
+def _args_key(tissue: Tissue, params: Params, topology: tuple) -> tuple:
+    """What the kernel arguments depend on beyond the cached topology: the topology tensors
+    themselves (by identity), the live edges and the parameters (by identity and version)."""
+    values = (tissue.face, tissue.edge_alive, params, *(getattr(params, n) for n in ("a", "b", "A0", "sigma", "c")))
+    return topology + values, tuple(v._version if isinstance(v, torch.Tensor) else None for v in values)
+
+
 def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -> tuple:
     """The tensors the energy kernel needs, every batched one with the batch first; the
     incidence tables (``None`` without them) are for the compiled kernel, since eager on CPU
-    measured the native scatter backward faster (README, "Speed and memory")."""
+    measured the native scatter backward faster (README, "Speed and memory").
+
+    The tuple is cached for the last (topology, live edges, parameters) seen, so a step
+    without a change rebuilds nothing; its tensors' batch dimension is marked dynamic once.
+    """
+    topology = _fitted_topology(tissue, with_incidence, transposed=True)
+    refs, versions = _args_key(tissue, params, topology)
+    hit = _ARGS_CACHE.get("last")
+    if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
+            a is b for a, b in zip(hit[0], refs)):
+        return hit[2]
+    args = _build_kernel_args(tissue, params, topology)
+    for v in args:
+        if isinstance(v, torch.Tensor) and v.dim() >= 1:
+            torch._dynamo.maybe_mark_dynamic(v, 0)
+    _ARGS_CACHE["last"] = (refs, versions, args)
+    _PICKED.clear()  # the choices held the previous tuples
+    return args
+
+
+def _build_kernel_args(tissue: Tissue, params: Params, topology: tuple) -> tuple:
+    """:func:`_kernel_args` without the cache."""
     B, C = tissue.batch_size, tissue.n_cells
-    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue, with_incidence, transposed=True)
+    loops, mask, vinc, finc, weights, edge = topology
     sigma = params.sigma
     if isinstance(sigma, torch.Tensor):
         sig = sigma.to(tissue.dtype).expand(B, tissue.n_edges)
@@ -281,10 +312,9 @@ def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.T
     is dynamic, so chunks of another size and compacted batches reuse the compiled code."""
     if "kernel" not in _COMPILED:
         _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None, options=COMPILE_OPTIONS)
-    for a in (x, *args):
-        if isinstance(a, torch.Tensor) and a.dim() >= 1:
-            torch._dynamo.maybe_mark_dynamic(a, 0)
-    return _COMPILED["kernel"](x.detach(), *args)
+    x = x.detach()
+    torch._dynamo.maybe_mark_dynamic(x, 0)  # the arguments were marked once (_kernel_args, _chunks)
+    return _COMPILED["kernel"](x, *args)
 
 
 def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
@@ -368,15 +398,27 @@ def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, t
     one-off timing on these shapes found it faster; returns the function and its arguments."""
     if not compile:
         return _kernel_energy_and_forces, _without_incidence(args)
+    picked = _PICKED.get(id(args))
+    if picked is not None and picked[0] is args:
+        return picked[1]
     key = (str(x.device), x.dtype, x.shape[0],
            tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
     if key not in _DECISIONS:
         _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
         compiled = _best_time(_compiled_energy_and_forces, x, args)
         _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, _without_incidence(args))
-    if _DECISIONS[key]:
-        return _compiled_energy_and_forces, args
-    return _kernel_energy_and_forces, _without_incidence(args)
+    choice = (_compiled_energy_and_forces, args) if _DECISIONS[key] else (
+        _kernel_energy_and_forces, _without_incidence(args))
+    if len(_PICKED) > 4096:
+        _PICKED.clear()
+    _PICKED[id(args)] = (args, choice)
+    return choice
+
+
+#: ``id(args) -> (args, (function, its arguments))``: the choice for the cached argument
+#: tuple and its chunks (held, so an id is not reused while its entry lives; emptied when
+#: :func:`_kernel_args` builds a new tuple).
+_PICKED: dict[int, tuple] = {}
 
 
 def energy_forces_min_area(
@@ -395,12 +437,32 @@ def energy_forces_min_area(
         return fn(x, *a)
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
-    for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
-        sl = slice(lo, lo + chunk_size)
-        xs, a = x[sl], tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+    for sl, a in _chunks(args, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
+        xs = x[sl]
         fn, a = _pick_kernel(compile, xs, a)
         e[sl], f[sl], min_area[sl] = fn(xs, *a)
     return e, f, min_area
+
+
+_CHUNKS: dict[str, tuple] = {}
+
+
+def _chunks(args: tuple, batch: int, chunk_size: int) -> list[tuple[slice, tuple]]:
+    """The kernel arguments cut into chunks of ``chunk_size`` tissues, cached for the last
+    ``args`` (batch dimension marked dynamic once)."""
+    hit = _CHUNKS.get("last")
+    if hit is not None and hit[0] is args and hit[1] == chunk_size:
+        return hit[2]
+    out = []
+    for lo in range(0, batch, chunk_size):
+        sl = slice(lo, lo + chunk_size)
+        a = tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+        for v in a:
+            if isinstance(v, torch.Tensor) and v.dim() >= 1:
+                torch._dynamo.maybe_mark_dynamic(v, 0)
+        out.append((sl, a))
+    _CHUNKS["last"] = (args, chunk_size, out)
+    return out
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:
