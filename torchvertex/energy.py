@@ -353,17 +353,21 @@ def energy_and_forces(
 
 
 #: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk. Compiled: about the L2 cache of
-#: a core (measured best, 32 tissues of 304 cells); eager measured no gain from cache-sized
-#: chunks on this CPU (the op count grows with the number of chunks), so its chunks only
-#: bound the memory; GPU: a memory budget.
-CHUNK_BYTES = {"eager": 1 << 23, "compiled": 3 << 19, "cuda": 1 << 28}
+#: a core, counting also two int64 indices per loop slot (the loop and its incidence entry,
+#: the same in float32 and float64; measured best: 32-48 tissues of 304 cells in either
+#: dtype, the budget gives 35 in float64 and 51 in float32); eager measured no gain from
+#: cache-sized chunks on this CPU (the op count grows with the number of chunks), so its
+#: chunks only bound the memory; GPU: a memory budget.
+CHUNK_BYTES = {"eager": 1 << 23, "compiled": 5 << 19, "cuda": 1 << 28}
 
 
 def auto_chunk_size(batch: int, n_cells: int, width: int, dtype: torch.dtype, device: torch.device,
                     compiled: bool = False) -> int:
-    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` fits :data:`CHUNK_BYTES`."""
+    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` (compiled on CPU: and its
+    int64 indices ``[chunk, C, K, 2]``) fits :data:`CHUNK_BYTES`."""
     kind = "cuda" if device.type != "cpu" else ("compiled" if compiled else "eager")
-    per_tissue = n_cells * width * 3 * torch.finfo(dtype).bits // 8
+    per_slot = 3 * torch.finfo(dtype).bits // 8 + (16 if kind == "compiled" else 0)
+    per_tissue = n_cells * width * per_slot
     return max(1, min(batch, CHUNK_BYTES[kind] // max(per_tissue, 1)))
 
 
