@@ -206,6 +206,9 @@ def _build_kernel_args(tissue: Tissue, params: Params, topology: tuple) -> tuple
         c = _batched(c, B, tissue.n_edges)
         if not isinstance(c, torch.Tensor):
             c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
+    if vinc is not None:  # the compiled kernel's indices as int32: half the index traffic
+        loops, vinc, finc = loops.int(), vinc.int(), finc.int()
+        hface = None if hface is None else hface.int()
     return (loops, vinc, mask, wsig, _batched(params.a, B, C), _batched(params.b, B, C),
             _batched(params.A0, B, C), c, hface, finc, interior)
 
@@ -233,7 +236,8 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
 
     ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
     ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
-    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``.
+    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``. The
+    index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
     The vector area is taken about each loop's first vertex, detached: the sum is
     origin-independent, so every derivative is unchanged.
     """
@@ -353,9 +357,9 @@ def energy_and_forces(
 
 
 #: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk. Compiled: about the L2 cache of
-#: a core, counting also two int64 indices per loop slot (the loop and its incidence entry,
-#: the same in float32 and float64; measured best: 32-48 tissues of 304 cells in either
-#: dtype, the budget gives 35 in float64 and 51 in float32); eager measured no gain from
+#: a core, counting also 16 bytes of index tables per loop slot (loops, vertex and cell
+#: incidence, half-edge cells; the same in float32 and float64; measured best: 32-48
+#: tissues of 304 cells in either dtype, the budget gives 35 in float64, 51 in float32); eager measured no gain from
 #: cache-sized chunks on this CPU (the op count grows with the number of chunks), so its
 #: chunks only bound the memory; GPU: a memory budget.
 CHUNK_BYTES = {"eager": 1 << 23, "compiled": 5 << 19, "cuda": 1 << 28}
@@ -363,8 +367,8 @@ CHUNK_BYTES = {"eager": 1 << 23, "compiled": 5 << 19, "cuda": 1 << 28}
 
 def auto_chunk_size(batch: int, n_cells: int, width: int, dtype: torch.dtype, device: torch.device,
                     compiled: bool = False) -> int:
-    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` (compiled on CPU: and its
-    int64 indices ``[chunk, C, K, 2]``) fits :data:`CHUNK_BYTES`."""
+    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` (compiled on CPU: and 16
+    bytes of indices per slot) fits :data:`CHUNK_BYTES`."""
     kind = "cuda" if device.type != "cpu" else ("compiled" if compiled else "eager")
     per_slot = 3 * torch.finfo(dtype).bits // 8 + (16 if kind == "compiled" else 0)
     per_tissue = n_cells * width * per_slot
@@ -392,9 +396,11 @@ def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float
 
 
 def _without_incidence(args: tuple) -> tuple:
-    """The eager arguments: cell-major loops ``[B, C, K + 1]``, no incidence tables."""
-    loops = args[0] if args[1] is None else args[0].transpose(1, 2).contiguous()
-    return (loops, None) + args[2:9] + (None,) + args[10:]
+    """The eager arguments: int64 cell-major loops ``[B, C, K + 1]``, no incidence tables."""
+    if args[1] is None:
+        return args
+    hface = None if args[8] is None else args[8].long()
+    return (args[0].transpose(1, 2).long().contiguous(), None) + args[2:8] + (hface, None) + args[10:]
 
 
 def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, tuple]:
