@@ -108,8 +108,13 @@ def test_float32_agrees_with_float64_on_the_fast_path():
     t = _sheet()
     p = tv.Params(c=0.05)
     e64, f64 = tv.energy_and_forces(t, p)
-    e32, f32 = tv.energy_and_forces(t.to(dtype=torch.float32), p)
-    assert e32.dtype == torch.float32
+    for compile in (False, True):
+        e32, f32 = tv.energy_and_forces(t.to(dtype=torch.float32), p, compile=compile)
+        assert e32.dtype == torch.float32
+        assert torch.allclose(e32.double(), e64, rtol=1e-5)
+        assert (f32.double() - f64).abs().max() < 1e-4 * max(1.0, float(f64.abs().max()))
+    t32 = t.to(dtype=torch.float32)  # the compiled kernel itself (compile=True may pick eager)
+    e32, f32, _ = energy_module._compiled_energy_and_forces(t32.x, *energy_module._kernel_args(t32, p, True))
     assert torch.allclose(e32.double(), e64, rtol=1e-5)
     assert (f32.double() - f64).abs().max() < 1e-4 * max(1.0, float(f64.abs().max()))
 
