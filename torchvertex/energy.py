@@ -9,6 +9,7 @@ Each term is a small pure function returning per-cell (``[B, C]``) or per-edge
 from __future__ import annotations
 
 import math
+import platform
 import time
 
 import torch
@@ -104,7 +105,11 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells), and the loops
     *closed*, ``[B, C, K' + 1]``: each loop followed by its first vertex again, so that the
     edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
-    extra one), whatever the width; the vertex incidence then indexes the closed loops.
+    extra one), whatever the width. With the incidence tables the closed loops come
+    slot-major, ``[B, K' + 1, C]``, and the vertex incidence indexes them (each vertex's
+    positions in the cell-major order, so the sums are added in the same order): the
+    compiled kernel then loads indices and vectorises along the cells, not along the
+    ``K' + 1`` slots.
     """
     key = (tissue.loops, tissue.loop_he, tissue.face)
     versions = tuple(t._version for t in key)
@@ -132,11 +137,15 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
         B, C, K1 = value["closed"].shape
         open_slot = torch.zeros_like(value["mask"][..., :1])
         active = loop_slots_active(torch.cat([value["mask"], open_slot], -1))
-        value["vinc"] = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
+        vinc = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
+        # renumber position c·(K+1) + k as k·C + c (slot-major), keeping each vertex's order
+        value["vinc"] = torch.where(vinc < C * K1, (vinc % K1) * C + vinc // K1, vinc)
+        value["closed_t"] = value["closed"].transpose(1, 2).contiguous()
         value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
     if transposed:
-        return value["closed"], value["mask_t"], *inc, value["weights_t"], value["edge_t"]
+        closed = value["closed_t"] if with_incidence and cpu else value["closed"]
+        return closed, value["mask_t"], *inc, value["weights_t"], value["edge_t"]
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
@@ -145,12 +154,43 @@ def _even(n: int) -> int:
     return n + n % 2
 
 
+_ARGS_CACHE: dict[str, tuple] = {}
+
+
+def _args_key(tissue: Tissue, params: Params, topology: tuple) -> tuple:
+    """What the kernel arguments depend on beyond the cached topology: the topology tensors
+    themselves (by identity), the live edges and the parameters (by identity and version)."""
+    values = (tissue.face, tissue.edge_alive, params, *(getattr(params, n) for n in ("a", "b", "A0", "sigma", "c")))
+    return topology + values, tuple(v._version if isinstance(v, torch.Tensor) else None for v in values)
+
+
 def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -> tuple:
     """The tensors the energy kernel needs, every batched one with the batch first; the
     incidence tables (``None`` without them) are for the compiled kernel, since eager on CPU
-    measured the native scatter backward faster (README, "Speed and memory")."""
+    measured the native scatter backward faster (README, "Speed and memory").
+
+    The tuple is cached for the last (topology, live edges, parameters) seen, so a step
+    without a change rebuilds nothing; its tensors' batch dimension is marked dynamic once.
+    """
+    topology = _fitted_topology(tissue, with_incidence, transposed=True)
+    refs, versions = _args_key(tissue, params, topology)
+    hit = _ARGS_CACHE.get("last")
+    if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
+            a is b for a, b in zip(hit[0], refs)):
+        return hit[2]
+    args = _build_kernel_args(tissue, params, topology)
+    for v in args:
+        if isinstance(v, torch.Tensor) and v.dim() >= 1:
+            torch._dynamo.maybe_mark_dynamic(v, 0)
+    _ARGS_CACHE["last"] = (refs, versions, args)
+    _PICKED.clear()  # the choices held the previous tuples
+    return args
+
+
+def _build_kernel_args(tissue: Tissue, params: Params, topology: tuple) -> tuple:
+    """:func:`_kernel_args` without the cache."""
     B, C = tissue.batch_size, tissue.n_cells
-    loops, mask, vinc, finc, weights, edge = _fitted_topology(tissue, with_incidence, transposed=True)
+    loops, mask, vinc, finc, weights, edge = topology
     sigma = params.sigma
     if isinstance(sigma, torch.Tensor):
         sig = sigma.to(tissue.dtype).expand(B, tissue.n_edges)
@@ -166,6 +206,9 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
         c = _batched(c, B, tissue.n_edges)
         if not isinstance(c, torch.Tensor):
             c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
+    if vinc is not None:  # the compiled kernel's indices as int32: half the index traffic
+        loops, vinc, finc = loops.int(), vinc.int(), finc.int()
+        hface = None if hface is None else hface.int()
     return (loops, vinc, mask, wsig, _batched(params.a, B, C), _batched(params.b, B, C),
             _batched(params.A0, B, C), c, hface, finc, interior)
 
@@ -191,19 +234,24 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     """Total energy ``[B]`` from plain tensors (the function autograd and compile see) and,
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
-    ``x [B, V, 3]``; ``loops [B, C, K + 1]`` closed and ``vinc [B, V, M]`` (see
-    :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
-    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``.
+    ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
+    ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
+    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``. The
+    index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
     The vector area is taken about each loop's first vertex, detached: the sum is
     origin-independent, so every derivative is unchanged.
     """
-    B, C, K1 = loops.shape
     # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
     # The closed loops end with the first vertex again: the edge out of slot k ends at slot
     # k + 1, never wrapping round to slot 0, so the gradient at a cell's closing vertex takes
     # the same path (its own slot) whether or not the cell has padding, i.e. whatever the
     # width of the batch (a wrap-around would add it to slot 0's first: other rounding).
-    xl = gather_rows(x, loops.view(B, C * K1), vinc).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
+    if vinc is None:  # cell-major loops: the native scatter backward adds in this order
+        B, C, K1 = loops.shape
+        xl = gather_rows(x, loops.view(B, C * K1)).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
+    else:
+        B, K1, C = loops.shape
+        xl = gather_rows(x, loops.view(B, K1 * C), vinc).view(B, K1, C, 3).permute(0, 3, 1, 2)
     xc = xl - xl[:, :, :1].detach()
     xr, xn = xc[:, :, :-1], xc[:, :, 1:]
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
@@ -253,16 +301,24 @@ def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Te
 
 _COMPILED: dict[str, object] = {}
 
+#: Inductor options of the compiled kernel. ``cpp.simdlen`` 256 (AVX2 width) on x86: its
+#: loops are short rows of 304 cells, 6-7 slots, 3 coordinates, and 512-bit vectors ran
+#: 1.6x slower on this AVX-512 CPU (0.17 against 0.11 ms per tissue, float64; README).
+#: No indirect-indexing asserts: every index is built from the tissue's own tables, with
+#: in-range sentinels, and eager (the default path) checks the same gathers.
+COMPILE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False}
+if platform.machine().lower() in ("x86_64", "amd64"):
+    COMPILE_OPTIONS["cpp.simdlen"] = 256
+
 
 def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`_energy_grad` ``torch.compile``-d; the batch dimension is dynamic, so chunks of
-    another size and compacted batches reuse the compiled code."""
+    """:func:`_energy_grad` ``torch.compile``-d (:data:`COMPILE_OPTIONS`); the batch dimension
+    is dynamic, so chunks of another size and compacted batches reuse the compiled code."""
     if "kernel" not in _COMPILED:
-        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None)
-    for a in (x, *args):
-        if isinstance(a, torch.Tensor) and a.dim() >= 1:
-            torch._dynamo.maybe_mark_dynamic(a, 0)
-    return _COMPILED["kernel"](x.detach(), *args)
+        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None, options=COMPILE_OPTIONS)
+    x = x.detach()
+    torch._dynamo.maybe_mark_dynamic(x, 0)  # the arguments were marked once (_kernel_args, _chunks)
+    return _COMPILED["kernel"](x, *args)
 
 
 def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
@@ -301,17 +357,21 @@ def energy_and_forces(
 
 
 #: Bytes of one ``[chunk, C, K, 3]`` loop array per chunk. Compiled: about the L2 cache of
-#: a core (measured best, 32 tissues of 304 cells); eager measured no gain from cache-sized
-#: chunks on this CPU (the op count grows with the number of chunks), so its chunks only
-#: bound the memory; GPU: a memory budget.
-CHUNK_BYTES = {"eager": 1 << 23, "compiled": 3 << 19, "cuda": 1 << 28}
+#: a core, counting also 16 bytes of index tables per loop slot (loops, vertex and cell
+#: incidence, half-edge cells; the same in float32 and float64; measured best: 32-48
+#: tissues of 304 cells in either dtype, the budget gives 35 in float64, 51 in float32); eager measured no gain from
+#: cache-sized chunks on this CPU (the op count grows with the number of chunks), so its
+#: chunks only bound the memory; GPU: a memory budget.
+CHUNK_BYTES = {"eager": 1 << 23, "compiled": 5 << 19, "cuda": 1 << 28}
 
 
 def auto_chunk_size(batch: int, n_cells: int, width: int, dtype: torch.dtype, device: torch.device,
                     compiled: bool = False) -> int:
-    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` fits :data:`CHUNK_BYTES`."""
+    """Tissues per chunk: the loop array ``[chunk, C, K, 3]`` (compiled on CPU: and 16
+    bytes of indices per slot) fits :data:`CHUNK_BYTES`."""
     kind = "cuda" if device.type != "cpu" else ("compiled" if compiled else "eager")
-    per_tissue = n_cells * width * 3 * torch.finfo(dtype).bits // 8
+    per_slot = 3 * torch.finfo(dtype).bits // 8 + (16 if kind == "compiled" else 0)
+    per_tissue = n_cells * width * per_slot
     return max(1, min(batch, CHUNK_BYTES[kind] // max(per_tissue, 1)))
 
 
@@ -336,22 +396,39 @@ def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float
 
 
 def _without_incidence(args: tuple) -> tuple:
-    return args[:1] + (None,) + args[2:9] + (None,) + args[10:]
+    """The eager arguments: int64 cell-major loops ``[B, C, K + 1]``, no incidence tables."""
+    if args[1] is None:
+        return args
+    hface = None if args[8] is None else args[8].long()
+    return (args[0].transpose(1, 2).long().contiguous(), None) + args[2:8] + (hface, None) + args[10:]
 
 
 def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, tuple]:
     """Eager (native scatter backward), or the compiled kernel (incidence backward) where a
     one-off timing on these shapes found it faster; returns the function and its arguments."""
-    eager = (_kernel_energy_and_forces, _without_incidence(args))
     if not compile:
-        return eager
+        return _kernel_energy_and_forces, _without_incidence(args)
+    picked = _PICKED.get(id(args))
+    if picked is not None and picked[0] is args:
+        return picked[1]
     key = (str(x.device), x.dtype, x.shape[0],
            tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
     if key not in _DECISIONS:
         _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
         compiled = _best_time(_compiled_energy_and_forces, x, args)
-        _DECISIONS[key] = compiled < _best_time(eager[0], x, eager[1])
-    return (_compiled_energy_and_forces, args) if _DECISIONS[key] else eager
+        _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, _without_incidence(args))
+    choice = (_compiled_energy_and_forces, args) if _DECISIONS[key] else (
+        _kernel_energy_and_forces, _without_incidence(args))
+    if len(_PICKED) > 4096:
+        _PICKED.clear()
+    _PICKED[id(args)] = (args, choice)
+    return choice
+
+
+#: ``id(args) -> (args, (function, its arguments))``: the choice for the cached argument
+#: tuple and its chunks (held, so an id is not reused while its entry lives; emptied when
+#: :func:`_kernel_args` builds a new tuple).
+_PICKED: dict[int, tuple] = {}
 
 
 def energy_forces_min_area(
@@ -364,18 +441,38 @@ def energy_forces_min_area(
     args = _kernel_args(tissue, params, with_incidence=compile)
     B = x.shape[0]
     if chunk_size is None:
-        chunk_size = auto_chunk_size(B, tissue.n_cells, args[0].shape[2] - 1, x.dtype, x.device, compile)
+        chunk_size = auto_chunk_size(B, tissue.n_cells, args[2].shape[1], x.dtype, x.device, compile)
     if chunk_size >= B:
         fn, a = _pick_kernel(compile, x, args)
         return fn(x, *a)
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
-    for lo in range(0, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
-        sl = slice(lo, lo + chunk_size)
-        xs, a = x[sl], tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+    for sl, a in _chunks(args, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
+        xs = x[sl]
         fn, a = _pick_kernel(compile, xs, a)
         e[sl], f[sl], min_area[sl] = fn(xs, *a)
     return e, f, min_area
+
+
+_CHUNKS: dict[str, tuple] = {}
+
+
+def _chunks(args: tuple, batch: int, chunk_size: int) -> list[tuple[slice, tuple]]:
+    """The kernel arguments cut into chunks of ``chunk_size`` tissues, cached for the last
+    ``args`` (batch dimension marked dynamic once)."""
+    hit = _CHUNKS.get("last")
+    if hit is not None and hit[0] is args and hit[1] == chunk_size:
+        return hit[2]
+    out = []
+    for lo in range(0, batch, chunk_size):
+        sl = slice(lo, lo + chunk_size)
+        a = tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+        for v in a:
+            if isinstance(v, torch.Tensor) and v.dim() >= 1:
+                torch._dynamo.maybe_mark_dynamic(v, 0)
+        out.append((sl, a))
+    _CHUNKS["last"] = (args, chunk_size, out)
+    return out
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:
