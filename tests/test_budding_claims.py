@@ -52,15 +52,15 @@ def test_no_tissue_fails(runs):
 
 @pytest.fixture(scope="module")
 def stiffness_runs():
-    """The tiny sheet at f = 0.2 (T = 3, 4.5) and f = 1 (T = 3), 3 seeds, t <= 32."""
+    """The tiny sheet at f = 0.2 (T = 3, 4.5), f = 1 (T = 3) and f = 0.2, c = 0.2 (T = 3), 3 seeds, t <= 32."""
     dyn = DynamicsConfig(integrator="euler", dt_max=0.03, max_step=0.03, t_max=32.0, force_tol=1e-3, min_area=1e-4,
                          record_every=50, check_every=50)
     sheet = SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.3, max_sides=16)
     out = {}
-    for f, Ts in ((0.2, (3.0, 4.5)), (1.0, (3.0,))):
-        cfg = budding.Config(T=Ts, n_seeds=3, c=0.0, f=f, compare_2d=False, tissue=sheet, dynamics=dyn,
+    for f, c, Ts in ((0.2, 0.0, (3.0, 4.5)), (1.0, 0.0, (3.0,)), (0.2, 0.2, (3.0,))):
+        cfg = budding.Config(T=Ts, n_seeds=3, c=c, f=f, compare_2d=False, tissue=sheet, dynamics=dyn,
                              save_geometry=False)
-        out[f] = budding.run(cfg)["results"]
+        out[f if c == 0 else (f, c)] = budding.run(cfg)["results"]
     return out
 
 
@@ -76,6 +76,29 @@ def test_ring_closure_onset_rises_with_stiffness_and_closure_comes_sooner_at_hig
     at45 = soft[soft["T"] == 4.5]
     assert at45["outcome"].isin(closed).all()
     assert at45["t_end"].max() < at3.loc[at3["outcome"].isin(closed), "t_end"].median()
+
+
+def test_ring_closure_onset_rises_with_bending(stiffness_runs):
+    """At f = 0.2, T = 3 the ring closes without bending and stays open with c = 0.2."""
+    closed = ["pinched", "closed_flat", "collapsed"]
+    flat = stiffness_runs[0.2]
+    assert flat.loc[flat["T"] == 3.0, "outcome"].isin(closed).sum() >= 2
+    bent = stiffness_runs[(0.2, 0.2)]
+    assert (bent["outcome"] == "max_time").all() and (bent["neck_radius"] > 1.0).all()
+
+
+def test_high_tension_with_stiff_bending_crushes_the_patch_in_the_plane():
+    """The phase diagram's in-plane collapse: at a high T, c = 0.2 crushes the patch flat
+    (T2s extrude its cells, no bud), while c = 0 closes the ring out of the plane."""
+    sheet = SheetConfig(nx=10, ny=11, patch_radius=2.1, z_noise=0.3, max_sides=16)
+    dyn = DynamicsConfig(integrator="euler", dt_max=0.03, max_step=0.03, t_max=10.0, force_tol=1e-3, min_area=1e-4,
+                         record_every=50, check_every=50)
+    out = {c: budding.run(budding.Config(T=(8.0,), n_seeds=3, c=c, f=0.5, compare_2d=False, tissue=sheet,
+                                         dynamics=dyn, save_geometry=False))["results"] for c in (0.0, 0.2)}
+    assert (out[0.2]["outcome"] == "collapsed").all()
+    assert (out[0.2]["bud_height"] < 0.05).all() and (out[0.2]["n_t2"] > 0).all()
+    assert out[0.0]["outcome"].isin(["pinched", "closed_flat"]).all()
+    assert (out[0.0]["bud_height"] > 0.5).all()
 
 
 def test_merge_after_ends_flip_flopping_junctions_as_four_fold_vertices():
