@@ -178,12 +178,18 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
     if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
             a is b for a, b in zip(hit[0], refs)):
         return hit[2]
-    args = _build_kernel_args(tissue, params, topology)
+    args = _mark_batch_dynamic(_build_kernel_args(tissue, params, topology))
+    _ARGS_CACHE["last"] = (refs, versions, args)
+    _PICKED.clear()  # the choices held the previous tuples
+    return args
+
+
+def _mark_batch_dynamic(args: tuple) -> tuple:
+    """``args``, each tensor's batch dimension marked dynamic for ``torch.compile`` (once per
+    cached tuple, so chunks and compacted batches reuse the compiled code)."""
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
-    _ARGS_CACHE["last"] = (refs, versions, args)
-    _PICKED.clear()  # the choices held the previous tuples
     return args
 
 
@@ -466,11 +472,7 @@ def _chunks(args: tuple, batch: int, chunk_size: int) -> list[tuple[slice, tuple
     out = []
     for lo in range(0, batch, chunk_size):
         sl = slice(lo, lo + chunk_size)
-        a = tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
-        for v in a:
-            if isinstance(v, torch.Tensor) and v.dim() >= 1:
-                torch._dynamo.maybe_mark_dynamic(v, 0)
-        out.append((sl, a))
+        out.append((sl, _mark_batch_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args))))
     _CHUNKS["last"] = (args, chunk_size, out)
     return out
 
