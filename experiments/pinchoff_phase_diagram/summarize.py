@@ -10,13 +10,18 @@ OUT_DIR (default: this directory):
 * ``t1_by_outcome.csv``: T1 statistics per outcome — T1s, ``kept`` re-extensions, distinct
   junctions, the fraction of attempts that re-form a junction seen before (flip-backs), the
   largest number of attempts of one junction;
-* ``jobs.csv``: per job, tissues, steps, wall time and tissue-steps/s (``job_summary.json``).
+* ``jobs.csv``: per job, tissues, steps, wall time and tissue-steps/s (``job_summary.json``);
+* ``onsets.csv`` (when OUT_DIR holds ``torchvertex.sweep``'s ``tcrit.csv`` and
+  ``tcrit_closure.csv``, as ``run.sh`` leaves it): per (f, c), the T values run, the onsets
+  of ring closure and of pinch-off with their intervals, whether the pinch-off fraction is
+  monotone in T, the outcome counts, and the runs still open at the end (in all and at
+  T >= the closure onset) — the README's table.
 
 ``python experiments/pinchoff_phase_diagram/summarize.py --ablation [DIR]`` (DIR: this
 directory) reads ``DIR/ablation/<choice>/`` and the baseline jobs of the same points in
 ``DIR/jobs/`` and writes ``ablation.csv`` (one row per simulation, with its choice) and
 ``ablation_summary.csv`` (per choice and c: simulations per outcome, median times, T1s,
-kept re-extensions and merges, wall time).
+kept re-extensions and merges, bud height).
 """
 
 from __future__ import annotations
@@ -45,10 +50,9 @@ def storm_measures(events: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def collect(sweep: Path, only: tuple[str, ...] | None = None,
-            extra: tuple[str, ...] = ()) -> tuple[pd.DataFrame, pd.DataFrame]:
+def collect(sweep: Path, only: tuple[str, ...] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Every finished simulation (one row each) and every finished job (one row each), of
-    the jobs named in ``only`` if given; ``extra``: more columns of the storm measures."""
+    the jobs named in ``only`` if given."""
     runs, jobs = [], []
     for job in sorted(p.parent for p in sweep.rglob("job_summary.json")):
         if only is not None and job.name not in only:
@@ -64,7 +68,7 @@ def collect(sweep: Path, only: tuple[str, ...] | None = None,
                                                                      "tissue_steps_per_second")}, "commit": commit})
     if not runs:
         raise SystemExit(f"no finished job under {sweep}")
-    cols = RUN_COLUMNS + ["kept", "junctions", "repeat_fraction", "max_attempts", *extra, "job"]
+    cols = RUN_COLUMNS + ["kept", "junctions", "repeat_fraction", "max_attempts", "merges", "job"]
     return pd.concat(runs, ignore_index=True)[cols].sort_values(["f", "c", "T", "seed"]), pd.DataFrame(jobs)
 
 
@@ -86,12 +90,34 @@ def t1_by_outcome(runs: pd.DataFrame) -> pd.DataFrame:
     return out.reset_index()
 
 
+def onset_table(runs: pd.DataFrame, out: Path) -> pd.DataFrame:
+    """Per (f, c): the onsets of ``tcrit_closure.csv`` and ``tcrit.csv`` in ``out`` beside
+    the outcome counts, the monotonicity of the pinch-off fraction in T and the open runs."""
+    keep = ["f", "c", "T_crit", "T_crit_lo", "T_crit_hi"]
+    close = pd.read_csv(out / "tcrit_closure.csv")[keep].rename(columns=lambda k: k.replace("T_crit", "T_close"))
+    pinch = pd.read_csv(out / "tcrit.csv")[keep].rename(columns=lambda k: k.replace("T_crit", "T_pinch"))
+    runs = runs.merge(close, on=["f", "c"])
+    rows = []
+    for (f, c), g in runs.groupby(["f", "c"]):
+        frac = g.groupby("T")["outcome"].apply(lambda o: (o == "pinched").mean())
+        is_open = g["outcome"].isin(OPEN)
+        rows.append({"f": f, "c": c, "T_values": " ".join(f"{t:g}" for t in frac.index),
+                     "pinch_fraction_monotone": bool(frac.is_monotonic_increasing),
+                     **{k: int((g["outcome"] == k).sum()) for k in ("pinched", "closed_flat", "collapsed")},
+                     "open_at_end": int(is_open.sum()),
+                     "open_above_onset": int((is_open & (g["T"] >= g["T_close"])).sum())})
+    table = pd.DataFrame(rows).merge(close, on=["f", "c"]).merge(pinch, on=["f", "c"])
+    return table.sort_values(["f", "c"], ascending=[False, True])
+
+
 def main(sweep: Path, out: Path) -> None:
     runs, jobs = collect(sweep)
     runs.to_csv(out / "runs.csv", index=False)
     outcome_table(runs).to_csv(out / "outcomes.csv", index=False)
     t1_by_outcome(runs).to_csv(out / "t1_by_outcome.csv", index=False)
     jobs.to_csv(out / "jobs.csv", index=False)
+    if (out / "tcrit.csv").exists() and (out / "tcrit_closure.csv").exists():
+        onset_table(runs, out).to_csv(out / "onsets.csv", index=False)
     print(outcome_table(runs).to_string(index=False))
     print(t1_by_outcome(runs)[["outcome", "runs", "n_t1_median", "kept_median", "repeat_fraction_median"]]
           .to_string(index=False))
@@ -103,10 +129,10 @@ ABLATION_POINTS = ("f0.5_c0_T5.5", "f0.5_c0.1_T5.5", "f0.5_c0.2_T5.5")
 
 def ablation(here: Path) -> None:
     """``ablation.csv`` and ``ablation_summary.csv`` of ``ablation.sh``'s choices."""
-    parts = [collect(here / "jobs", ABLATION_POINTS, ("merges",))[0].assign(choice="baseline")]
+    parts = [collect(here / "jobs", ABLATION_POINTS)[0].assign(choice="baseline")]
     for d in sorted(p for p in (here / "ablation").iterdir() if p.is_dir()):
         if any(d.rglob("job_summary.json")):
-            parts.append(collect(d, ABLATION_POINTS, ("merges",))[0].assign(choice=d.name))
+            parts.append(collect(d, ABLATION_POINTS)[0].assign(choice=d.name))
     runs = pd.concat(parts, ignore_index=True)
     cols = ["choice", "c", "seed", "outcome", "reason", "t_end", "bud_height", "overhang", "neck_radius", "n_t1",
             "kept", "merges", "n_t2", "repeat_fraction", "max_attempts"]
