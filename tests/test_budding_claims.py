@@ -60,7 +60,7 @@ def stiffness_runs():
     for f, c, Ts in ((0.2, 0.0, (3.0, 4.5)), (1.0, 0.0, (3.0,)), (0.2, 0.2, (3.0,))):
         cfg = budding.Config(T=Ts, n_seeds=3, c=c, f=f, compare_2d=False, tissue=sheet, dynamics=dyn,
                              save_geometry=False)
-        out[f if c == 0 else (f, c)] = budding.run(cfg)["results"]
+        out[f, c] = budding.run(cfg)["results"]
     return out
 
 
@@ -69,7 +69,7 @@ def test_ring_closure_onset_rises_with_stiffness_and_closure_comes_sooner_at_hig
     stays wide open at f = 1 (the onset of closure rises with f), and at f = 0.2 the ring
     closes sooner at T = 4.5 than at T = 3."""
     closed = ["pinched", "closed_flat", "collapsed"]
-    soft, stiff = stiffness_runs[0.2], stiffness_runs[1.0]
+    soft, stiff = stiffness_runs[0.2, 0.0], stiffness_runs[1.0, 0.0]
     at3 = soft[soft["T"] == 3.0]
     assert at3["outcome"].isin(closed).sum() >= 2
     assert (stiff["outcome"] == "max_time").all() and (stiff["neck_radius"] > 1.0).all()
@@ -81,9 +81,9 @@ def test_ring_closure_onset_rises_with_stiffness_and_closure_comes_sooner_at_hig
 def test_ring_closure_onset_rises_with_bending(stiffness_runs):
     """At f = 0.2, T = 3 the ring closes without bending and stays open with c = 0.2."""
     closed = ["pinched", "closed_flat", "collapsed"]
-    flat = stiffness_runs[0.2]
+    flat = stiffness_runs[0.2, 0.0]
     assert flat.loc[flat["T"] == 3.0, "outcome"].isin(closed).sum() >= 2
-    bent = stiffness_runs[(0.2, 0.2)]
+    bent = stiffness_runs[0.2, 0.2]
     assert (bent["outcome"] == "max_time").all() and (bent["neck_radius"] > 1.0).all()
 
 
