@@ -133,15 +133,10 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
                  "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
                  "edge_t": (he.clamp_min(0) >> 1).transpose(1, 2).contiguous()}
     _TOPOLOGY_CACHE["last"] = (key, versions, value)
-    if with_incidence and cpu and "vinc" not in value:
-        B, C, K1 = value["closed"].shape
-        open_slot = torch.zeros_like(value["mask"][..., :1])
-        active = loop_slots_active(torch.cat([value["mask"], open_slot], -1))
-        vinc = incidence(value["closed"].view(B, C * K1), active.view(B, C * K1), tissue.n_vertices)
-        # renumber position c·(K+1) + k as k·C + c (slot-major), keeping each vertex's order
-        value["vinc"] = torch.where(vinc < C * K1, (vinc % K1) * C + vinc // K1, vinc)
-        value["closed_t"] = value["closed"].transpose(1, 2).contiguous()
-        value["finc"] = torch.where(value["mask"], value["he"], tissue.face.shape[1])
+    if with_incidence and cpu:
+        if "compiled" not in value:
+            value["compiled"] = _compiled_topology(tissue, value)
+        value = value["compiled"]
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
     if transposed:
         closed = value["closed_t"] if with_incidence and cpu else value["closed"]
@@ -149,9 +144,42 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
+def _compiled_topology(tissue: Tissue, fitted: dict) -> dict:
+    """The compiled kernel's tables: :func:`_fitted_topology`'s, padded to the width
+    :func:`_bucket` of theirs (few widths, so few compiled variants while T1s change the
+    widest cell), with the incidence tables (their width bucketed the same way)."""
+    K = fitted["mask"].shape[-1]
+    pad = min(_bucket(K), tissue.max_sides) - K
+    B, C = tissue.batch_size, tissue.n_cells
+    mask = torch.cat([fitted["mask"], fitted["mask"].new_zeros(B, C, pad)], -1)
+    he = torch.cat([fitted["he"], fitted["he"].new_full((B, C, pad), -1)], -1)
+    weights = torch.cat([fitted["weights"], fitted["weights"].new_zeros(B, C, pad)], -1)
+    loops = torch.cat([fitted["loops"], fitted["loops"][..., :1].expand(B, C, pad)], -1)
+    closed = torch.cat([loops, loops[..., :1]], -1)
+    K1 = closed.shape[-1]
+    open_slot = torch.zeros_like(mask[..., :1])
+    active = loop_slots_active(torch.cat([mask, open_slot], -1))
+    vinc = incidence(closed.view(B, C * K1), active.view(B, C * K1), tissue.n_vertices, lambda m: _bucket(max(m, 6)))
+    edge = he.clamp_min(0) >> 1
+    # renumber position c·(K+1) + k as k·C + c (slot-major), keeping each vertex's order
+    return {"loops": loops, "closed": closed, "mask": mask, "he": he, "weights": weights, "edge": edge,
+            "vinc": torch.where(vinc < C * K1, (vinc % K1) * C + vinc // K1, vinc),
+            "closed_t": closed.transpose(1, 2).contiguous(), "finc": torch.where(mask, he, tissue.face.shape[1]),
+            "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
+            "edge_t": edge.transpose(1, 2).contiguous()}
+
+
 def _even(n: int) -> int:
-    """``n`` rounded up to even: few distinct widths, so few compiled variants."""
+    """``n`` rounded up to even: few distinct widths (eager)."""
     return n + n % 2
+
+
+def _bucket(n: int) -> int:
+    """``n`` rounded up to even up to 8, to a multiple of 4 above (6, 8, 12, 16, …): the
+    compiled kernel's widths, few enough that T1s changing the widest cell of a batch
+    rarely ask for a new compiled variant."""
+    n = _even(n)
+    return n if n <= 8 else -(-n // 4) * 4
 
 
 _ARGS_CACHE: dict[str, tuple] = {}
