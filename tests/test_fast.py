@@ -234,3 +234,31 @@ def test_cached_kernel_arguments_follow_parameters_and_live_edges():
     alive = t.edge_alive.clone()
     alive[0, int(torch.nonzero(t.interior_edges[0]).flatten()[3])] = False
     check(t.replace(edge_alive=alive), p)
+
+
+def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
+    """The compiled kernel's vertex incidence, built by walking round each vertex, holds for
+    every vertex the same closed-loop slots as :func:`incidence` (a sort), after T1s, merges
+    and T2s (dead cells, dead edges, four-fold vertices)."""
+    from torchvertex import topology as topo
+    from torchvertex.extrusion import extrude
+
+    gen = torch.Generator().manual_seed(1)
+    t = tv.hex_sheet(6, 6, batch_size=3, seed=[0, 1, 2], z_noise=0.1)
+    for r in range(12):
+        score = torch.rand(t.edge_alive.shape, generator=gen, dtype=torch.float64)
+        score = score.masked_fill(~topo.eligible_edges(t), -1)
+        top = score.topk(3, dim=1)
+        t, _ = topo.transition(t, torch.where(top.values > 0, top.indices, -1),
+                               policy="merge" if r % 4 == 3 else "intercalate")
+        t, _, _ = extrude(t, t.sides == 3, max_events=2)
+    assert int(t.n_t2.sum()) > 0 and not bool(t.vertex_alive.all())
+    v = energy_module._compiled_topology(t)
+    B, K1, C = v["closed_t"].shape
+    active = loop_slots_active(torch.cat([v["mask"], torch.zeros_like(v["mask"][..., :1])], -1))
+    ref = incidence(v["closed"].reshape(B, C * K1), active.reshape(B, C * K1), t.n_vertices)
+    ref = torch.where(ref < C * K1, (ref % K1) * C + ref // K1, K1 * C)
+    for b in range(B):
+        for i in range(t.n_vertices):
+            walked = sorted(int(n) for n in v["vinc"][b, i] if n < K1 * C)
+            assert walked == sorted(int(n) for n in ref[b, i] if n < K1 * C), (b, i)

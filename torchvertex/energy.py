@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 import platform
 import time
+from collections.abc import Callable
 
 import torch
 
 from .geometry import Geometry, geometry
-from .kernels import gather_rows, incidence, live_width, loop_slots_active, norm
+from .kernels import gather_rows, live_width, norm
 from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, loop_tension, tension_weights
 from .tissue import Tissue
@@ -111,32 +112,11 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     compiled kernel then loads indices and vectorises along the cells, not along the
     ``K' + 1`` slots.
     """
-    key = (tissue.loops, tissue.loop_he, tissue.face)
-    versions = tuple(t._version for t in key)
-    hit = _TOPOLOGY_CACHE.get("last")
     cpu = tissue.device.type == "cpu"
-    value = None
-    if hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices:
-        if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
-            value = hit[2]
-        elif cpu and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
-                         for a, b in zip(hit[0], key)):
-            value = hit[2]
-    if value is None:
-        mask = tissue.loop_mask
-        K = min(_even(live_width(mask)), tissue.max_sides) if cpu else tissue.max_sides
-        mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
-        weights = tension_weights(tissue)[..., :K]
-        loops = tissue.loops[..., :K].long()
-        value = {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
-                 "weights": weights.contiguous(), "edge": he.clamp_min(0) >> 1, "n_vertices": tissue.n_vertices,
-                 "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
-                 "edge_t": (he.clamp_min(0) >> 1).transpose(1, 2).contiguous()}
-    _TOPOLOGY_CACHE["last"] = (key, versions, value)
     if with_incidence and cpu:
-        if "compiled" not in value:
-            value["compiled"] = _compiled_topology(tissue, value)
-        value = value["compiled"]
+        value = _cached_topology(tissue, "compiled", _compiled_topology)
+    else:
+        value = _cached_topology(tissue, "eager", _eager_topology)
     inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
     if transposed:
         closed = value["closed_t"] if with_incidence and cpu else value["closed"]
@@ -144,29 +124,86 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: b
     return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
 
 
-def _compiled_topology(tissue: Tissue, fitted: dict) -> dict:
-    """The compiled kernel's tables: :func:`_fitted_topology`'s, padded to the width
-    :func:`_bucket` of theirs (few widths, so few compiled variants while T1s change the
-    widest cell), with the incidence tables (their width bucketed the same way)."""
-    K = fitted["mask"].shape[-1]
-    pad = min(_bucket(K), tissue.max_sides) - K
-    B, C = tissue.batch_size, tissue.n_cells
-    mask = torch.cat([fitted["mask"], fitted["mask"].new_zeros(B, C, pad)], -1)
-    he = torch.cat([fitted["he"], fitted["he"].new_full((B, C, pad), -1)], -1)
-    weights = torch.cat([fitted["weights"], fitted["weights"].new_zeros(B, C, pad)], -1)
-    loops = torch.cat([fitted["loops"], fitted["loops"][..., :1].expand(B, C, pad)], -1)
-    closed = torch.cat([loops, loops[..., :1]], -1)
-    K1 = closed.shape[-1]
-    open_slot = torch.zeros_like(mask[..., :1])
-    active = loop_slots_active(torch.cat([mask, open_slot], -1))
-    vinc = incidence(closed.view(B, C * K1), active.view(B, C * K1), tissue.n_vertices, lambda m: _bucket(max(m, 6)))
+def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict]) -> dict:
+    """``build(tissue)``, cached for the last topology of each ``kind``: recognised by the
+    identity and version of its tables, or on CPU by comparing them."""
+    key = (tissue.loops, tissue.loop_he, tissue.face)
+    versions = tuple(t._version for t in key)
+    hit = _TOPOLOGY_CACHE.get(kind)
+    value = None
+    if hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices:
+        if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
+            value = hit[2]
+        elif tissue.device.type == "cpu" and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
+                                                 for a, b in zip(hit[0], key)):
+            value = hit[2]
+    if value is None:
+        value = build(tissue)
+    _TOPOLOGY_CACHE[kind] = (key, versions, value)
+    return value
+
+
+def _eager_topology(tissue: Tissue) -> dict:
+    """:func:`_fitted_topology`'s tables for eager: width ``K'`` (``max_sides`` off the CPU)."""
+    mask = tissue.loop_mask
+    K = min(_even(live_width(mask)), tissue.max_sides) if tissue.device.type == "cpu" else tissue.max_sides
+    mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
+    weights = tension_weights(tissue)[..., :K]
+    loops = tissue.loops[..., :K].long()
     edge = he.clamp_min(0) >> 1
-    # renumber position c·(K+1) + k as k·C + c (slot-major), keeping each vertex's order
+    return {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
+            "weights": weights.contiguous(), "edge": edge, "n_vertices": tissue.n_vertices,
+            "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
+            "edge_t": edge.transpose(1, 2).contiguous()}
+
+
+def _compiled_topology(tissue: Tissue) -> dict:
+    """The compiled kernel's tables (CPU): the loops cut to the width :func:`_bucket` of the
+    live one (few widths, so few compiled variants while T1s change the widest cell), closed
+    and slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
+    half-edge incidence ``finc [B, C, K]`` (sentinel ``H``)."""
+    K = min(_bucket(live_width(tissue.loop_mask)), tissue.max_sides)
+    mask, he = tissue.loop_mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
+    weights = tension_weights(tissue)[..., :K]
+    loops = tissue.loops[..., :K].long()
+    closed = torch.cat([loops, loops[..., :1]], -1)
+    edge = he.clamp_min(0) >> 1
     return {"loops": loops, "closed": closed, "mask": mask, "he": he, "weights": weights, "edge": edge,
-            "vinc": torch.where(vinc < C * K1, (vinc % K1) * C + vinc // K1, vinc),
+            "n_vertices": tissue.n_vertices, "vinc": _vertex_incidence(tissue, he, mask),
             "closed_t": closed.transpose(1, 2).contiguous(), "finc": torch.where(mask, he, tissue.face.shape[1]),
             "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
             "edge_t": edge.transpose(1, 2).contiguous()}
+
+
+def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``[B, V, M]`` each vertex's positions ``k·C + c`` in the closed slot-major loops
+    ``[B, K + 1, C]`` that may carry a gradient (sentinel ``(K + 1)·C``), found by walking
+    round the vertex instead of sorting: for each live half-edge leaving it, its slot in its
+    cell's loop and, where that is slot 0, the closing slot ``sides·C + c`` that repeats the
+    first vertex. ``M`` is twice the largest number of live half-edges leaving a vertex (a
+    host sync), at least 6. Entries come in walk order from the vertex's lowest half-edge:
+    a fixed order per tissue, so a tissue's forces do not depend on its batch."""
+    B, C, K = he.shape
+    H, V, dev = tissue.face.shape[1], tissue.n_vertices, he.device
+    cell = torch.arange(C, device=dev).view(1, C, 1)
+    dest = torch.where(mask, he, H).view(B, C * K)
+    pos = torch.full((B, H + 1), (K + 1) * C, dtype=torch.long, device=dev)
+    close = pos.clone()
+    pos.scatter_(1, dest, (torch.arange(K, device=dev).view(1, 1, K) * C + cell).expand(B, C, K).reshape(B, C * K))
+    close.scatter_(1, dest[:, ::K], (mask.sum(-1, keepdim=True) * C + cell[..., 0:1]).view(B, C))
+    pos[:, H], close[:, H] = (K + 1) * C, (K + 1) * C  # the padded slots' dump: the sentinel again
+    org = torch.where(tissue.edge_alive.repeat_interleave(2, dim=1), tissue.origin.long(), V)
+    first = torch.full((B, V + 1), H, dtype=torch.long, device=dev)
+    first = first.scatter_reduce_(1, org, torch.arange(H, device=dev).expand(B, H), "amin")[:, :V]
+    valence = torch.zeros(B, V + 1, dtype=torch.long, device=dev).scatter_add_(1, org, torch.ones_like(org))
+    nxt = torch.cat([tissue.next.long(), torch.full((B, 2), H, dtype=torch.long, device=dev)], 1)
+    h, done, cols = first, first >= H, []
+    for _ in range(max(int(valence[:, :V].amax()), 3)):  # round a vertex (its valence), not over vertices
+        at = torch.where(done, H, h)
+        cols += [pos.gather(1, at), close.gather(1, at)]
+        h = nxt.gather(1, at ^ 1)
+        done = done | (h == first)
+    return torch.stack(cols, -1)
 
 
 def _even(n: int) -> int:

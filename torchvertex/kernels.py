@@ -14,8 +14,6 @@ padded loop slots past a cell's closing slot): the sum is then still exact.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 
 
@@ -113,23 +111,21 @@ def slot_sum(v: torch.Tensor) -> torch.Tensor:
     return out + (s - s.detach())
 
 
-def incidence(index: torch.Tensor, active: torch.Tensor, n_rows: int,
-              width: Callable[[int], int] | None = None) -> torch.Tensor:
+def incidence(index: torch.Tensor, active: torch.Tensor, n_rows: int) -> torch.Tensor:
     """``[B, R, M]`` the positions ``n`` with ``index[b, n] == r`` and ``active[b, n]``, for
-    every row ``r < n_rows``, padded with ``N`` (``M`` the largest count rounded up to even,
-    or by ``width``; a host sync).
+    every row ``r < n_rows``, padded with ``N`` (``M`` the largest count rounded up to even;
+    a host sync).
 
     Args:
         index: ``[B, N]`` int64 row of each position.
         active: ``[B, N]`` bool, positions whose gradient may be non-zero.
-        width: ``M`` from the largest count (few distinct widths: few compiled variants).
     """
     B, N = index.shape
     key = torch.where(active, index, n_rows)
     counts = torch.zeros(B, n_rows + 1, dtype=torch.long, device=index.device)
     counts.scatter_add_(1, key, torch.ones_like(key))
     M = int(counts[:, :n_rows].amax())
-    M = max(M + M % 2 if width is None else width(M), 2)  # even: few distinct shapes for torch.compile
+    M = max(M + M % 2, 2)  # even: few distinct shapes for torch.compile
     order = key.argsort(dim=1, stable=True)
     skey = key.gather(1, order)
     start = counts.cumsum(1) - counts
