@@ -158,11 +158,11 @@ def _eager_topology(tissue: Tissue) -> dict:
 
 
 def _compiled_topology(tissue: Tissue) -> dict:
-    """The compiled kernel's tables (CPU): the loops cut to the width :func:`_bucket` of the
-    live one (few widths, so few compiled variants while T1s change the widest cell), closed
-    and slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
+    """The compiled kernel's tables (CPU): the loops cut to the live width (as for eager; the
+    width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
+    slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
     half-edge incidence ``finc [B, C, K]`` (sentinel ``H``)."""
-    K = min(_bucket(live_width(tissue.loop_mask)), tissue.max_sides)
+    K = min(_even(live_width(tissue.loop_mask)), tissue.max_sides)
     mask, he = tissue.loop_mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
     weights = tension_weights(tissue)[..., :K]
     loops = tissue.loops[..., :K].long()
@@ -207,16 +207,8 @@ def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> t
 
 
 def _even(n: int) -> int:
-    """``n`` rounded up to even: few distinct widths (eager)."""
+    """``n`` rounded up to even: few distinct widths."""
     return n + n % 2
-
-
-def _bucket(n: int) -> int:
-    """``n`` rounded up to even up to 8, to a multiple of 4 above (6, 8, 12, 16, …): the
-    compiled kernel's widths, few enough that T1s changing the widest cell of a batch
-    rarely ask for a new compiled variant."""
-    n = _even(n)
-    return n if n <= 8 else -(-n // 4) * 4
 
 
 _ARGS_CACHE: dict[str, tuple] = {}
@@ -243,18 +235,26 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -
     if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
             a is b for a, b in zip(hit[0], refs)):
         return hit[2]
-    args = _mark_batch_dynamic(_build_kernel_args(tissue, params, topology))
+    args = _mark_dynamic(_build_kernel_args(tissue, params, topology))
     _ARGS_CACHE["last"] = (refs, versions, args)
     _PICKED.clear()  # the choices held the previous tuples
     return args
 
 
-def _mark_batch_dynamic(args: tuple) -> tuple:
+def _mark_dynamic(args: tuple) -> tuple:
     """``args``, each tensor's batch dimension marked dynamic for ``torch.compile`` (once per
-    cached tuple, so chunks and compacted batches reuse the compiled code)."""
+    cached tuple, so chunks and compacted batches reuse the compiled code) and, in the
+    compiled kernel's arguments, the slot and incidence widths too: one compiled graph
+    serves every loop width that T1s bring, and the sums over slots are then one loop
+    over the slots per vector of cells in the generated code, so trailing zero slots change
+    no bit (``tests/test_fast.py``)."""
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
+    if args[1] is not None:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig [B, K, C], finc [B, C, K]
+        for i, dim in ((0, 1), (1, 2), (2, 1), (3, 1), (9, 2)):
+            if isinstance(args[i], torch.Tensor):
+                torch._dynamo.maybe_mark_dynamic(args[i], dim)
     return args
 
 
@@ -293,8 +293,13 @@ def slot_sum(v: torch.Tensor) -> torch.Tensor:
     vectorised reduction would add them in a width-dependent order and change the last
     bit; added one slot after the other, trailing zeros change nothing, so a tissue's
     energy and forces are the same bits whatever batch it is in. With the slot axis
-    outside the cells every slot is a contiguous ``[..., C]`` slice.
+    outside the cells every slot is a contiguous ``[..., C]`` slice. Inside ``torch.compile``
+    it is a plain sum: the slot axis is a dynamic dimension there, and the generated code
+    runs that reduction as one loop over the slots per vector of cells, the same order
+    (``tests/test_fast.py`` checks the bits).
     """
+    if torch.compiler.is_compiling():  # the slot axis is dynamic there (_mark_dynamic)
+        return v.sum(-2)
     return kernel_slot_sum(v)
 
 
@@ -537,7 +542,7 @@ def _chunks(args: tuple, batch: int, chunk_size: int) -> list[tuple[slice, tuple
     out = []
     for lo in range(0, batch, chunk_size):
         sl = slice(lo, lo + chunk_size)
-        out.append((sl, _mark_batch_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args))))
+        out.append((sl, _mark_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args))))
     _CHUNKS["last"] = (args, chunk_size, out)
     return out
 
