@@ -49,8 +49,9 @@ Policies (per run, or one per tissue) are ``"intercalate"``, ``"merge"`` and
 ``"stochastic"`` (see :class:`StochasticResolution` for what the noise does).
 
 The package is split by concern: :mod:`.kernel` (eligibility and the batched resolution),
-:mod:`.t1pass` (the pass, its event log and :func:`transition`), :mod:`.invariants` (mesh
-checks); pinch-off and collapse detection live in :mod:`torchvertex.outcomes`.
+:mod:`.t1pass` (the pass, its event log and :func:`transition`), :mod:`.compiled` (the
+detection and the kernel ``torch.compile``-d, ``T1Pass(compile=True)``), :mod:`.invariants`
+(mesh checks); pinch-off and collapse detection live in :mod:`torchvertex.outcomes`.
 """
 
 from ..outcomes import NoPatchError, PinchCriterion

@@ -15,6 +15,7 @@ import torch
 from .. import rng
 from ..errors import ConfigError
 from ..flipcheck import raises_energy
+from ..geometry import edge_lengths
 from ..halfedge import (
     compact,
     gather_at,
@@ -100,6 +101,27 @@ def eligible_edges(tissue: Tissue) -> torch.Tensor:
     ok_v = tissue.free.any(-1) & ~tissue.boundary_vertex
     ok_h = (face >= 0) & (tissue.sides.gather(1, face.clamp_min(0)) >= 4) & ok_v.gather(1, origin)
     return tissue.edge_alive & ok_h.view(B, -1, 2).all(-1)
+
+
+def t1_thresholds(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor: float,
+                  min_threshold: float) -> torch.Tensor:
+    """``[B, E]`` T1 length of every edge: ``threshold``, or ``factor · |σ| · Δt`` (``sigma``
+    broadcast to ``[B, E]``, ``factor = threshold_factor · mobility``) not below ``min_threshold``."""
+    B, E = tissue.batch_size, tissue.n_edges
+    if threshold is not None:
+        return torch.full((B, E), float(threshold), dtype=tissue.dtype, device=tissue.device)
+    sigma = sigma.to(dtype=tissue.dtype, device=tissue.device).abs().expand(B, E)
+    return (factor * sigma * tissue.dt.unsqueeze(1)).clamp_min(min_threshold)
+
+
+def detect(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor: float, min_threshold: float
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Edge lengths, thresholds (:func:`t1_thresholds`) and the short eligible edges of the
+    running tissues, all ``[B, E]``: step 1 of the pass and the filter of step 2."""
+    length = edge_lengths(tissue)
+    limit = t1_thresholds(tissue, sigma, threshold, factor, min_threshold)
+    short = (length < limit) & (tissue.status == RUNNING).unsqueeze(1) & eligible_edges(tissue)
+    return length, limit, short
 
 
 def resolve(

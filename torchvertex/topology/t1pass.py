@@ -18,8 +18,9 @@ from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue
+from .compiled import detect_compiled, resolve_compiled
 from .invariants import check_topology, euler_characteristic
-from .kernel import KIND_T2, KINDS, POLICIES, StochasticResolution, eligible_edges, resolve
+from .kernel import KIND_T2, KINDS, POLICIES, StochasticResolution, eligible_edges, resolve, t1_thresholds
 
 _LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
                 "cell", "cell_type", "nb_a", "nb_b", "nb_c")
@@ -85,6 +86,11 @@ class T1Pass:
         log_capacity: rows of the on-device event buffer between flushes.
         flush_every: calls between flushes of the event buffer to the host (the pass's only
             host sync; overflowing rows are counted and reported with a warning).
+        compile: run the detection (edge lengths, thresholds, eligibility) and the T1 kernel
+            ``torch.compile``-d (:mod:`torchvertex.topology.compiled`; the kernel stays eager
+            with the energy rule): the same topology and event log, positions to rounding.
+            The first call compiles (about a minute on a CPU; seconds once inductor's
+            on-disk cache holds the code), then the budding job's pass is several times faster.
     Raises:
         ThresholdError, UnknownPolicyError, NoPatchError, ConfigError: bad settings.
     """
@@ -110,6 +116,7 @@ class T1Pass:
         skip_idle: bool | None = None,
         log_capacity: int = 1 << 16,
         flush_every: int = 100,
+        compile: bool = False,
     ) -> None:
         self.policies = _policy_codes(policy)
         for name, v in (("threshold_factor", threshold_factor), ("mobility", mobility),
@@ -148,6 +155,7 @@ class T1Pass:
         self.skip_idle = skip_idle
         self.log_capacity = log_capacity
         self.flush_every = flush_every
+        self.compile = bool(compile)
         self.reset()
 
     def reset(self) -> None:
@@ -204,11 +212,8 @@ class T1Pass:
 
     def thresholds(self, tissue: Tissue, params: Params) -> torch.Tensor:
         """``[B, E]`` T1 length threshold of every edge."""
-        B, E = tissue.batch_size, tissue.n_edges
-        if self.threshold is not None:
-            return torch.full((B, E), float(self.threshold), dtype=tissue.dtype, device=tissue.device)
-        sigma = torch.as_tensor(params.sigma, dtype=tissue.dtype, device=tissue.device).abs().expand(B, E)
-        return (self.threshold_factor * self.mobility * sigma * tissue.dt.unsqueeze(1)).clamp_min(self.min_threshold)
+        sigma = torch.as_tensor(params.sigma, dtype=tissue.dtype, device=tissue.device)
+        return t1_thresholds(tissue, sigma, self.threshold, self.threshold_factor * self.mobility, self.min_threshold)
 
     def __call__(self, tissue: Tissue, params: Params) -> Tissue:
         """Detect and resolve the topology changes of every tissue; returns the new batch."""
@@ -218,16 +223,22 @@ class T1Pass:
             self._validated = signature
             if self.debug:
                 self._euler = euler_characteristic(tissue)
-        length = edge_lengths(tissue)
-        threshold = self.thresholds(tissue, params)
-        short = (length < threshold) & (tissue.status == RUNNING).unsqueeze(1)
         skip = tissue.device.type == "cpu" if self.skip_idle is None else self.skip_idle
-        if not (skip and not bool(short.any())):  # (no short edge at all: eligibility need not be known)
-            short = short & eligible_edges(tissue)
+        if self.compile:
+            sigma = torch.as_tensor(params.sigma, dtype=tissue.dtype, device=tissue.device)
+            length, threshold, short = detect_compiled(tissue, sigma, self.threshold,
+                                                       self.threshold_factor * self.mobility, self.min_threshold)
+        else:
+            length = edge_lengths(tissue)
+            threshold = self.thresholds(tissue, params)
+            short = (length < threshold) & (tissue.status == RUNNING).unsqueeze(1)
+            if not (skip and not bool(short.any())):  # (no short edge at all: eligibility need not be known)
+                short = short & eligible_edges(tissue)
         if not (skip and not bool(short.any())):
-            tissue, log, capacity, rejected = resolve(
-                tissue, short, length, self.policy_codes(tissue), self.new_length_factor, self.stochastic,
-                self.max_events, self.rounds, self.max_valence, self.energy_rule)
+            args = (tissue, short, length, self.policy_codes(tissue), self.new_length_factor, self.stochastic,
+                    self.max_events, self.rounds, self.max_valence)
+            compiled = self.compile and self.energy_rule is None
+            tissue, log, capacity, rejected = resolve_compiled(*args) if compiled else resolve(*args, self.energy_rule)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
             if self.energy_rule is not None:
