@@ -117,6 +117,9 @@ class TopologyConfig:
             edge rescaled to the same length (VertAX's rule against flip-flopping junctions;
             :mod:`torchvertex.flipcheck`).
         pinch: pinch-off / collapse detection.
+        compile: run the pass's detection and T1 kernel ``torch.compile``-d (``T1Pass(compile=...)``,
+            :mod:`torchvertex.topology.compiled`); ``null`` (default): as the study's
+            ``dynamics.compile`` (the ``compile`` argument of :meth:`build`).
     """
 
     policy: str = "stochastic"
@@ -133,9 +136,11 @@ class TopologyConfig:
     t2_area: float | None = None
     energy_rule: bool = False
     pinch: PinchConfig = field(default_factory=PinchConfig)
+    compile: bool | None = None
 
-    def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch") -> Any:
-        """The :class:`torchvertex.topology.T1Pass` these settings describe."""
+    def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch", compile: bool = False) -> Any:
+        """The :class:`torchvertex.topology.T1Pass` these settings describe (``compile``: its
+        ``compile`` where :attr:`compile` is ``None``)."""
         from .topology import PinchCriterion, StochasticResolution, T1Pass
 
         rules = {k: v for k, v in dataclasses.asdict(self.pinch).items() if k != "enabled"}
@@ -147,7 +152,8 @@ class TopologyConfig:
                       threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
                       new_length_factor=self.new_length_factor,
                       stochastic=stochastic, pattern=pattern, pinch=pinch, t2_area=self.t2_area,
-                      energy_rule=self.energy_rule, max_events=self.max_events)
+                      energy_rule=self.energy_rule, max_events=self.max_events,
+                      compile=compile if self.compile is None else self.compile)
 
 
 def torch_dtype(name: str, key: str = "experiment.dtype") -> Any:

@@ -25,7 +25,8 @@ event, never an outcome.
 Study defaults (:class:`Config`): ``dt_max = 0.01``, ``max_step = 0.02``, the T1 threshold
 floor ``topology.min_threshold = 0.05`` and loops 16 wide; ``conf/experiment/budding.yaml``
 (the default main job, on the tiny sheet) sets ``dt_max = max_step = 0.03``. Why these
-values: ``experiments/pinchoff_phase_diagram/README.md``.
+values: ``experiments/pinchoff_phase_diagram/README.md``. ``dynamics.compile`` compiles the
+topology pass too (``topology.compile: null`` follows it; :mod:`torchvertex.topology.compiled`).
 
 Files in ``out_dir``: the standard outputs of :func:`torchvertex.runner.run_ensemble`
 (``results.parquet``, ``timeseries.parquet``, ``events.parquet``, ``final_geometry.npz``,
@@ -202,7 +203,7 @@ def ensemble_of(config: Config) -> Ensemble:
     n_patch = int((tissue.cell_type[0] == TYPES.index("patch")).sum())
     table = table.assign(c=config.c, f=config.f, noise=config.noise, nx=config.tissue.nx, ny=config.tissue.ny,
                          patch_radius=config.tissue.patch_radius, n_patch=n_patch)
-    topo = config.topology.build(config.dynamics.mobility, pat, patch="patch")
+    topo = config.topology.build(config.dynamics.mobility, pat, patch="patch", compile=config.dynamics.compile)
     return Ensemble(tissue, pat, table, topology=topo, measures=measures(config))
 
 
