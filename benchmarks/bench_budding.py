@@ -31,8 +31,10 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def job(steps: int, seeds: int, compile: bool):
-    """The budding config of the benchmark (``max_steps = steps``)."""
+def job(steps: int, seeds: int, compile: bool, topology_compile: str = "follow"):
+    """The budding config of the benchmark (``max_steps = steps``); ``topology_compile``
+    ``on``/``off`` sets ``topology.compile`` (``follow``: the study's default, which follows
+    ``dynamics.compile``; code without that setting, e.g. the base, ignores it)."""
     from torchvertex.config import SheetConfig
     from torchvertex.studies import budding
 
@@ -40,9 +42,12 @@ def job(steps: int, seeds: int, compile: bool):
     dyn = dataclasses.replace(base.dynamics, t_max=40.0, max_steps=steps, check_every=50)
     if compile:
         dyn = dataclasses.replace(dyn, compile=True)
+    topo = base.topology
+    if topology_compile != "follow" and "compile" in {f.name for f in dataclasses.fields(topo)}:
+        topo = dataclasses.replace(topo, compile=topology_compile == "on")
     return budding.Config(T=(5.5,), seed=0, n_seeds=seeds, c=0.0, f=0.5, compare_2d=True, save_geometry=False,
                           tissue=SheetConfig(nx=20, ny=23, patch_radius=3.1, z_noise=0.1, max_sides=16),
-                          dynamics=dyn)
+                          dynamics=dyn, topology=topo)
 
 
 def fingerprint(out: dict) -> dict:
@@ -67,7 +72,7 @@ def worker(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     from torchvertex.studies import budding
 
-    cfg = job(args.steps, args.seeds, args.compile)
+    cfg = job(args.steps, args.seeds, args.compile, args.topology_compile)
     t0, c0 = time.perf_counter(), time.process_time()
     out = budding.run(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -98,6 +103,8 @@ def _phases():
               ("  pass: T1 kernel (resolve)", t1pass, kernel), ("  pass: eligible_edges", t1pass,
                                                                    "eligible_edges"),
               ("  pass: edge_lengths", t1pass, "edge_lengths"), ("  pass: thresholds", topology.T1Pass, "thresholds"),
+              ("  pass: detection (compiled)", t1pass, "detect_compiled"),
+              ("  pass: T1 kernel (compiled)", t1pass, "resolve_compiled"),
               ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
               ("  pass: pinch detection", outcomes.PinchCriterion, "apply")]
     return [(label, owner, name) for label, owner, name in owners if hasattr(owner, name)]
@@ -111,8 +118,9 @@ def profile_job(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     from torchvertex.studies import budding
 
-    cfg = job(args.profile_steps, args.seeds, args.compile)
-    budding.run(job(20, args.seeds, args.compile))  # warm-up
+    cfg = job(args.profile_steps, args.seeds, args.compile, args.topology_compile)
+    compiled = args.compile or args.topology_compile == "on"  # warm-up: compile every kernel the job runs
+    budding.run(job(args.profile_steps if compiled else 20, args.seeds, args.compile, args.topology_compile))
     spent: dict[str, float] = {}
     saved = []
     for label, owner, name in _phases():
@@ -151,7 +159,7 @@ def spawn(path: Path | None, args: argparse.Namespace) -> dict:
     if path is not None:
         env["PYTHONPATH"] = str(path)
     cmd = [sys.executable, str(HERE / "bench_budding.py"), "--worker", "--steps", str(args.steps), "--seeds",
-           str(args.seeds)] + (["--compile"] if args.compile else [])
+           str(args.seeds), "--topology-compile", args.topology_compile] + (["--compile"] if args.compile else [])
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd="/")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -163,7 +171,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile-steps", type=int, default=300)
-    ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--compile", action="store_true", help="dynamics.compile (the energy; the pass follows it)")
+    ap.add_argument("--topology-compile", choices=("follow", "on", "off"), default="follow",
+                    help="topology.compile: on/off, or follow dynamics.compile (default)")
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
