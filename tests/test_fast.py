@@ -265,8 +265,9 @@ def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
 
 
 def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
-    """The compiled kernel too gives a tissue the same bits alone (loop width 6) and beside
-    a tissue with a 7-sided cell (width 8): its sums over slots add trailing zeros only."""
+    """With dynamic widths (the default of runs with a topology pass) the compiled kernel
+    too gives a tissue the same bits alone (loop width 6) and beside a tissue with a
+    7-sided cell (width 8), from one graph; with a graph per width it does not."""
     from torchvertex import topology as topo
 
     t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
@@ -274,9 +275,13 @@ def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
         edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
         t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
     p = tv.Params(c=0.1)
-    both = energy_module._kernel_args(t, p, with_incidence=True)
-    e_b, f_b, _ = energy_module._compiled_energy_and_forces(t.x, *both)
-    alone = energy_module._kernel_args(t.select([0]), p, with_incidence=True)
+    both = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
+    e_b, f_b, _ = energy_module._compiled_any_width(t.x, *both)
+    alone = energy_module._kernel_args(t.select([0]), p, with_incidence=True, dynamic_widths=True)
     assert alone[0].shape[1] < both[0].shape[1]
-    e_1, f_1, _ = energy_module._compiled_energy_and_forces(t.x[:1], *alone)
+    e_1, f_1, _ = energy_module._compiled_any_width(t.x[:1], *alone)
     assert torch.equal(e_b[0], e_1[0]) and torch.equal(f_b[0], f_1[0])
+    with torch._dynamo.config.patch(error_on_recompile=True):  # one graph for both widths
+        energy_module._compiled_any_width(t.x, *both)
+    e_s, f_s = tv.energy_and_forces(t, p, compile=True, dynamic_widths=True)
+    assert torch.equal(e_s, e_b) or torch.allclose(f_s, f_b, atol=1e-12)  # (compile may pick eager)

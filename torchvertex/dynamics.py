@@ -74,7 +74,10 @@ class DynamicsConfig:
 
     ``dt0`` is the first step of the heun integrator; ``None`` keeps each tissue's own
     ``dt`` (constructors start at 1e-3), so a run resumed from a saved state continues
-    exactly. ``compile``/``chunk_size`` are passed to :func:`~torchvertex.energy_and_forces`.
+    exactly. ``compile``/``chunk_size``/``dynamic_widths`` are passed to
+    :func:`~torchvertex.energy_and_forces`; ``dynamic_widths=None`` (default) takes dynamic
+    widths in a run with a topology pass (one compiled graph for every loop width, forces
+    independent of the batch) and a graph per width otherwise.
     ``area_outcome`` is the status of a tissue in which a cell's area fell below
     ``min_area``: ``"failed"``, or ``"collapsed"`` where a crushed cell is a result of the
     study (a patch crushed by its cable, DESIGN.md §8); the reason is "cell area collapsed"
@@ -104,6 +107,7 @@ class DynamicsConfig:
     check_every: int = 100
     compile: bool = False
     chunk_size: int | None = None
+    dynamic_widths: bool | None = None
 
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
@@ -136,7 +140,8 @@ def evaluate(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalF
              x: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Energy ``[B]``, masked force and velocity ``η (f + f_ext)`` ``[B, V, 3]`` at ``x``,
     and the smallest cell area ``[B]`` (a by-product of the same evaluation)."""
-    e, f, min_area = energy_forces_min_area(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size)
+    e, f, min_area = energy_forces_min_area(tissue, params, x, compile=cfg.compile, chunk_size=cfg.chunk_size,
+                                            dynamic_widths=bool(cfg.dynamic_widths))
     if ext is not None:
         f = f + _external(ext, tissue)
     f = f.mul_(tissue.free)  # f is this evaluation's own tensor: masked in place
@@ -350,6 +355,8 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
     """:func:`integrate`, also returning the energy ``[B]`` and force ``[B, V, 3]`` at the end."""
     tissue, stiffness, t_mark, stop_step = state.tissue, state.stiffness, state.t_mark, state.stop_step
     quiet = getattr(source, "quiet_after", None)
+    if cfg.dynamic_widths is None:
+        cfg = dataclasses.replace(cfg, dynamic_widths=topology is not None)
     if state.cache is not None and state.cache[0] is source:
         params, e, f, v = state.cache[1:]
     else:

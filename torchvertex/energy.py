@@ -221,37 +221,44 @@ def _args_key(tissue: Tissue, params: Params, topology: tuple) -> tuple:
     return topology + values, tuple(v._version if isinstance(v, torch.Tensor) else None for v in values)
 
 
-def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False) -> tuple:
+def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False, dynamic_widths: bool = False
+                 ) -> tuple:
     """The tensors the energy kernel needs, every batched one with the batch first; the
     incidence tables (``None`` without them) are for the compiled kernel, since eager on CPU
     measured the native scatter backward faster (README, "Speed and memory").
 
     The tuple is cached for the last (topology, live edges, parameters) seen, so a step
-    without a change rebuilds nothing; its tensors' batch dimension is marked dynamic once.
+    without a change rebuilds nothing; its tensors' batch dimension (and with
+    ``dynamic_widths`` their widths, :func:`_mark_dynamic`) is marked dynamic once.
     """
     topology = _fitted_topology(tissue, with_incidence, transposed=True)
     refs, versions = _args_key(tissue, params, topology)
-    hit = _ARGS_CACHE.get("last")
+    kind = "dynamic" if dynamic_widths and with_incidence else "static"
+    hit = _ARGS_CACHE.get(kind)
     if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
             a is b for a, b in zip(hit[0], refs)):
         return hit[2]
-    args = _mark_dynamic(_build_kernel_args(tissue, params, topology))
-    _ARGS_CACHE["last"] = (refs, versions, args)
+    built = _build_kernel_args(tissue, params, topology)
+    if kind == "dynamic":  # other tensor objects than the static tuple's: the marks are theirs
+        built = tuple(v.clone() if isinstance(v, torch.Tensor) else v for v in built)
+    args = _mark_dynamic(built, kind == "dynamic")
+    _ARGS_CACHE[kind] = (refs, versions, args)
     _PICKED.clear()  # the choices held the previous tuples
     return args
 
 
-def _mark_dynamic(args: tuple) -> tuple:
+def _mark_dynamic(args: tuple, widths: bool = False) -> tuple:
     """``args``, each tensor's batch dimension marked dynamic for ``torch.compile`` (once per
-    cached tuple, so chunks and compacted batches reuse the compiled code) and, in the
-    compiled kernel's arguments, the slot and incidence widths too: one compiled graph
-    serves every loop width that T1s bring, and the sums over slots are then one loop
-    over the slots per vector of cells in the generated code, so trailing zero slots change
-    no bit (``tests/test_fast.py``)."""
+    cached tuple, so chunks and compacted batches reuse the compiled code) and, with
+    ``widths`` (the compiled kernel's arguments), the slot and incidence widths too: one
+    compiled graph then serves every loop width that T1s bring, and its sums over slots
+    run as one loop over the slots per vector of cells, so trailing zero slots change no
+    bit (``tests/test_fast.py``). A graph per width (static) is about 20 % faster at a
+    fixed width but not batch-invariant."""
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
-    if args[1] is not None:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig [B, K, C], finc [B, C, K]
+    if widths:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig [B, K, C], finc [B, C, K]
         for i, dim in ((0, 1), (1, 2), (2, 1), (3, 1), (9, 2)):
             if isinstance(args[i], torch.Tensor):
                 torch._dynamo.maybe_mark_dynamic(args[i], dim)
@@ -397,6 +404,22 @@ def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.T
     return _COMPILED["kernel"](x, *args)
 
 
+def _energy_grad_any_width(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_energy_grad` under its own name: the graphs compiled with dynamic widths are
+    cached apart from the per-width ones."""
+    return _energy_grad(x, *args)
+
+
+def _compiled_any_width(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_compiled_energy_and_forces` for arguments marked with dynamic widths
+    (:func:`_mark_dynamic`): one graph for every loop width."""
+    if "any_width" not in _COMPILED:
+        _COMPILED["any_width"] = torch.compile(_energy_grad_any_width, dynamic=None, options=COMPILE_OPTIONS)
+    x = x.detach()
+    torch._dynamo.maybe_mark_dynamic(x, 0)
+    return _COMPILED["any_width"](x, *args)
+
+
 def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
     return _kernel(x, *_kernel_args(tissue, params))
 
@@ -412,7 +435,7 @@ def energy(
 
 def energy_and_forces(
     tissue: Tissue, params: Params, x: torch.Tensor | None = None, compile: bool = False,
-    chunk_size: int | None = None,
+    chunk_size: int | None = None, dynamic_widths: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Energy ``[B]`` and forces ``−∂E/∂x`` ``[B, V, 3]`` from one autograd call.
 
@@ -426,9 +449,13 @@ def energy_and_forces(
         chunk_size: evaluate the batch in chunks of this many tissues (one autograd call
             per chunk); ``None`` picks a chunk whose loop arrays fit in cache (CPU) or in a
             memory budget (GPU), see :func:`auto_chunk_size`.
+        dynamic_widths: with ``compile``, one compiled graph for every loop width (CPU):
+            no recompiles when T1s change the widest cell, and a tissue's forces the same
+            bits in any batch; about 20 % slower than a graph per width at a fixed width.
+            :func:`~torchvertex.simulate` sets it when the run has a topology pass.
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
-    e, f, _ = energy_forces_min_area(tissue, params, x, compile, chunk_size)
+    e, f, _ = energy_forces_min_area(tissue, params, x, compile, chunk_size, dynamic_widths)
     return e, f
 
 
@@ -479,7 +506,8 @@ def _without_incidence(args: tuple) -> tuple:
     return (args[0].transpose(1, 2).long().contiguous(), None) + args[2:8] + (hface, None) + args[10:]
 
 
-def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, tuple]:
+def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple, dynamic_widths: bool = False
+                 ) -> tuple[object, tuple]:
     """Eager (native scatter backward), or the compiled kernel (incidence backward) where a
     one-off timing on these shapes found it faster; returns the function and its arguments."""
     if not compile:
@@ -487,14 +515,14 @@ def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple) -> tuple[object, t
     picked = _PICKED.get(id(args))
     if picked is not None and picked[0] is args:
         return picked[1]
-    key = (str(x.device), x.dtype, x.shape[0],
+    compiled_fn = _compiled_any_width if dynamic_widths and args[1] is not None else _compiled_energy_and_forces
+    key = (str(x.device), x.dtype, x.shape[0], compiled_fn.__name__,
            tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
     if key not in _DECISIONS:
-        _compiled_energy_and_forces(x, *args)  # compiles (or loads the cached code)
-        compiled = _best_time(_compiled_energy_and_forces, x, args)
+        compiled_fn(x, *args)  # compiles (or loads the cached code)
+        compiled = _best_time(compiled_fn, x, args)
         _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, _without_incidence(args))
-    choice = (_compiled_energy_and_forces, args) if _DECISIONS[key] else (
-        _kernel_energy_and_forces, _without_incidence(args))
+    choice = (compiled_fn, args) if _DECISIONS[key] else (_kernel_energy_and_forces, _without_incidence(args))
     if len(_PICKED) > 4096:
         _PICKED.clear()
     _PICKED[id(args)] = (args, choice)
@@ -509,23 +537,24 @@ _PICKED: dict[int, tuple] = {}
 
 def energy_forces_min_area(
     tissue: Tissue, params: Params, x: torch.Tensor | None = None, compile: bool = False,
-    chunk_size: int | None = None,
+    chunk_size: int | None = None, dynamic_widths: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`energy_and_forces` plus the smallest cell area ``[B]`` of each tissue."""
     params = params.resolve(tissue)
     x = tissue.x if x is None else x
-    args = _kernel_args(tissue, params, with_incidence=compile)
+    dynamic_widths = bool(compile and dynamic_widths)
+    args = _kernel_args(tissue, params, with_incidence=compile, dynamic_widths=dynamic_widths)
     B = x.shape[0]
     if chunk_size is None:
         chunk_size = auto_chunk_size(B, tissue.n_cells, args[2].shape[1], x.dtype, x.device, compile)
     if chunk_size >= B:
-        fn, a = _pick_kernel(compile, x, args)
+        fn, a = _pick_kernel(compile, x, args, dynamic_widths)
         return fn(x, *a)
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
-    for sl, a in _chunks(args, B, chunk_size):  # fixed-size chunks of the batch, for cache locality
+    for sl, a in _chunks(args, B, chunk_size, dynamic_widths):  # fixed-size chunks, for cache locality
         xs = x[sl]
-        fn, a = _pick_kernel(compile, xs, a)
+        fn, a = _pick_kernel(compile, xs, a, dynamic_widths)
         e[sl], f[sl], min_area[sl] = fn(xs, *a)
     return e, f, min_area
 
@@ -533,16 +562,16 @@ def energy_forces_min_area(
 _CHUNKS: dict[str, tuple] = {}
 
 
-def _chunks(args: tuple, batch: int, chunk_size: int) -> list[tuple[slice, tuple]]:
+def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False) -> list[tuple[slice, tuple]]:
     """The kernel arguments cut into chunks of ``chunk_size`` tissues, cached for the last
-    ``args`` (batch dimension marked dynamic once)."""
+    ``args`` (batch dimension, and with ``widths`` the widths, marked dynamic once)."""
     hit = _CHUNKS.get("last")
     if hit is not None and hit[0] is args and hit[1] == chunk_size:
         return hit[2]
     out = []
     for lo in range(0, batch, chunk_size):
         sl = slice(lo, lo + chunk_size)
-        out.append((sl, _mark_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args))))
+        out.append((sl, _mark_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args), widths)))
     _CHUNKS["last"] = (args, chunk_size, out)
     return out
 
