@@ -4,7 +4,12 @@ Runs the Fig. 6 budding job (DESIGN.md §8 sheet, 20 x 23 hexagons, 34-cell patc
 T = 5.5, c = 0, ``--seeds`` seeds with their 2D twins, T1 storms and T2s) for ``--steps``
 steps through :func:`torchvertex.studies.budding.run`, alternately with the code of
 ``--base`` (a checkout of the base commit, imported through ``PYTHONPATH`` in a subprocess)
-and with this checkout, ``--repeats`` times each, one thread. It prints the tissue-steps/s
+and with this checkout, ``--repeats`` times each, ``--threads`` torch threads (one by
+default). ``--compile`` runs this checkout with ``dynamics.compile=true`` (the energy
+kernel with dynamic widths and the compiled T1 pass; their compile or cache load counts in
+the job's time) and the base with the study's default, eager: the base's compiled kernel
+recompiled at every loop width (5x slower). ``--warm`` times a second run of the job in
+the same process (both codes), i.e. without the one-off compile. It prints the tissue-steps/s
 of every run, the ratio of the best runs (of wall time, and of the process's CPU time, which a loaded
 machine disturbs less), whether the two codes give bit-identical final
 positions, clocks, counters and event logs, and the profile of this code's job (the share of
@@ -13,6 +18,7 @@ the topology pass, and the top ops by self time).
     git worktree add /tmp/base 41e3ee5
     python benchmarks/bench_budding.py --base /tmp/base                # 8 tissues, 600 steps
     python benchmarks/bench_budding.py --base /tmp/base --steps 2000   # with T2s
+    python benchmarks/bench_budding.py --base /tmp/base --steps 3000 --compile --no-profile
     PYTHONPATH=/tmp/base python benchmarks/bench_budding.py --repeats 0   # the base code's profile
 """
 
@@ -69,10 +75,12 @@ def worker(args: argparse.Namespace) -> None:
     """One job in this process; prints one JSON line."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     from torchvertex.studies import budding
 
     cfg = job(args.steps, args.seeds, args.compile, args.topology_compile)
+    if args.warm:  # the same job once before, untimed: compiles (or cache loads) and first calls done
+        budding.run(cfg)
     t0, c0 = time.perf_counter(), time.process_time()
     out = budding.run(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -115,7 +123,7 @@ def profile_job(args: argparse.Namespace) -> None:
     import torch
     from torch.profiler import profile
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     from torchvertex.studies import budding
 
     cfg = job(args.profile_steps, args.seeds, args.compile, args.topology_compile)
@@ -154,12 +162,15 @@ def profile_job(args: argparse.Namespace) -> None:
     print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=18, max_name_column_width=44))
 
 
-def spawn(path: Path | None, args: argparse.Namespace) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    if path is not None:
-        env["PYTHONPATH"] = str(path)
+def spawn(path: Path, args: argparse.Namespace, compile: bool) -> dict:
+    """One job in a subprocess: the base code (``path``) runs the study's default config
+    (eager: its compiled kernel recompiled at every loop width), this code with ``--compile``
+    if given."""
+    threads = str(args.threads)
+    env = dict(os.environ, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, PYTHONPATH=str(path))
     cmd = [sys.executable, str(HERE / "bench_budding.py"), "--worker", "--steps", str(args.steps), "--seeds",
-           str(args.seeds), "--topology-compile", args.topology_compile] + (["--compile"] if args.compile else [])
+           str(args.seeds), "--threads", threads, "--topology-compile", args.topology_compile] + (
+        ["--compile"] if compile else []) + (["--warm"] if args.warm else [])
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd="/")
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -171,7 +182,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--profile-steps", type=int, default=300)
-    ap.add_argument("--compile", action="store_true", help="dynamics.compile (the energy; the pass follows it)")
+    ap.add_argument("--compile", action="store_true",
+                    help="dynamics.compile for this code (the energy; the pass follows it); the base runs eager")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of each job")
+    ap.add_argument("--warm", action="store_true",
+                    help="time a second run of the job in its process (both codes): the rate after the one-off "
+                         "compile and first calls, as later jobs of a sweep run in one process see it")
     ap.add_argument("--topology-compile", choices=("follow", "on", "off"), default="follow",
                     help="topology.compile: on/off, or follow dynamics.compile (default)")
     ap.add_argument("--no-profile", action="store_true")
@@ -181,13 +197,13 @@ def main() -> None:
         worker(args)
         return
     print(f"budding job: 20 x 23 sheet, f = 0.5, T = 5.5, c = 0, {args.seeds} seeds + 2D twins, {args.steps} steps, "
-          f"1 thread; load average {os.getloadavg()[0]:.2f}")
+          f"{args.threads} thread(s); load average {os.getloadavg()[0]:.2f}")
     runs: dict[str, list[dict]] = {"base": [], "this": []}
     for _ in range(args.repeats):
         for name, path in (("base", args.base), ("this", HERE.parent)):
             if name == "base" and path is None:
                 continue
-            r = spawn(path, args)
+            r = spawn(path, args, args.compile and name == "this")
             runs[name].append(r)
             print(f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
                   f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s "
