@@ -239,8 +239,8 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False, d
             a is b for a, b in zip(hit[0], refs)):
         return hit[2]
     built = _build_kernel_args(tissue, params, topology)
-    if kind == "dynamic":  # other tensor objects than the static tuple's: the marks are theirs
-        built = tuple(v.clone() if isinstance(v, torch.Tensor) else v for v in built)
+    if kind == "dynamic":  # other tensor objects (views) than the static tuple's: the marks are theirs
+        built = tuple(v.view(v.shape) if isinstance(v, torch.Tensor) else v for v in built)
     args = _mark_dynamic(built, kind == "dynamic")
     _ARGS_CACHE[kind] = (refs, versions, args)
     _PICKED.clear()  # the choices held the previous tuples
