@@ -162,17 +162,10 @@ def _compiled_topology(tissue: Tissue) -> dict:
     width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
     slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
     half-edge incidence ``finc [B, C, K]`` (sentinel ``H``)."""
-    K = min(_even(live_width(tissue.loop_mask)), tissue.max_sides)
-    mask, he = tissue.loop_mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
-    weights = tension_weights(tissue)[..., :K]
-    loops = tissue.loops[..., :K].long()
-    closed = torch.cat([loops, loops[..., :1]], -1)
-    edge = he.clamp_min(0) >> 1
-    return {"loops": loops, "closed": closed, "mask": mask, "he": he, "weights": weights, "edge": edge,
-            "n_vertices": tissue.n_vertices, "vinc": _vertex_incidence(tissue, he, mask),
-            "closed_t": closed.transpose(1, 2).contiguous(), "finc": torch.where(mask, he, tissue.face.shape[1]),
-            "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
-            "edge_t": edge.transpose(1, 2).contiguous()}
+    value = _eager_topology(tissue)
+    mask, he = value["mask"], value["he"]
+    return dict(value, vinc=_vertex_incidence(tissue, he, mask), closed_t=value["closed"].transpose(1, 2).contiguous(),
+                finc=torch.where(mask, he, tissue.face.shape[1]))
 
 
 def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -233,7 +226,7 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False, d
     """
     topology = _fitted_topology(tissue, with_incidence, transposed=True)
     refs, versions = _args_key(tissue, params, topology)
-    kind = "dynamic" if dynamic_widths and with_incidence else "static"
+    kind = "dynamic" if dynamic_widths and topology[2] is not None else "static"  # widths: CPU tables only
     hit = _ARGS_CACHE.get(kind)
     if hit is not None and hit[1] == versions and len(hit[0]) == len(refs) and all(
             a is b for a, b in zip(hit[0], refs)):
@@ -397,11 +390,17 @@ if platform.machine().lower() in ("x86_64", "amd64"):
 def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_energy_grad` ``torch.compile``-d (:data:`COMPILE_OPTIONS`); the batch dimension
     is dynamic, so chunks of another size and compacted batches reuse the compiled code."""
-    if "kernel" not in _COMPILED:
-        _COMPILED["kernel"] = torch.compile(_energy_grad, dynamic=None, options=COMPILE_OPTIONS)
+    return _run_compiled(_energy_grad, x, args)
+
+
+def _run_compiled(fn: Callable, x: torch.Tensor, args: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``fn(x, *args)`` through its ``torch.compile``-d wrapper (made once per function), with
+    ``x``'s batch dimension marked dynamic (the arguments were marked once: _kernel_args, _chunks)."""
+    if fn.__name__ not in _COMPILED:
+        _COMPILED[fn.__name__] = torch.compile(fn, dynamic=None, options=COMPILE_OPTIONS)
     x = x.detach()
-    torch._dynamo.maybe_mark_dynamic(x, 0)  # the arguments were marked once (_kernel_args, _chunks)
-    return _COMPILED["kernel"](x, *args)
+    torch._dynamo.maybe_mark_dynamic(x, 0)
+    return _COMPILED[fn.__name__](x, *args)
 
 
 def _energy_grad_any_width(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -413,11 +412,7 @@ def _energy_grad_any_width(x: torch.Tensor, *args: object) -> tuple[torch.Tensor
 def _compiled_any_width(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_compiled_energy_and_forces` for arguments marked with dynamic widths
     (:func:`_mark_dynamic`): one graph for every loop width."""
-    if "any_width" not in _COMPILED:
-        _COMPILED["any_width"] = torch.compile(_energy_grad_any_width, dynamic=None, options=COMPILE_OPTIONS)
-    x = x.detach()
-    torch._dynamo.maybe_mark_dynamic(x, 0)
-    return _COMPILED["any_width"](x, *args)
+    return _run_compiled(_energy_grad_any_width, x, args)
 
 
 def _total(x: torch.Tensor, tissue: Tissue, params: Params) -> torch.Tensor:
