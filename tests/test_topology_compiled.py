@@ -8,7 +8,6 @@ from test_extrusion import CENTRE, cable_on, triangle_sheet
 import torchvertex as tv
 from torchvertex import topology as topo
 
-torch.set_num_threads(1)
 INTEGER_FIELDS = ("origin", "next", "face", "face_start", "loops", "loop_he", "vertex_alive", "edge_alive",
                   "edge_t1_count", "n_t1", "n_t2", "rng_counter", "status", "reason")
 
