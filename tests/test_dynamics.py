@@ -150,3 +150,47 @@ def test_topology_jumps_do_not_count_as_stiffness():
     r = tv.simulate(t, tv.Params(), cfg, ext=ext, topology=flip)
     dts = r.timeseries["dt"].to_numpy()[5:]
     assert dts.min() > 1e-3, dts.min()
+
+
+def test_compiled_step_tensors_equal_the_eager_ones():
+    """``compile`` runs the Euler update and the end of a step (stiffness, status) compiled
+    (``dynamics._fused``): the same statuses and reasons as eager, positions, clocks and
+    steps to rounding, on a batch with a stuck, a non-finite, an equilibrated and a timed-out
+    tissue, and a compacted batch reuses the compiled code."""
+    from torchvertex import dynamics as dyn
+    from torchvertex.tissue import RUNNING
+
+    g = torch.Generator().manual_seed(0)
+    B, V = 6, 40
+    x, v = torch.randn(B, V, 3, generator=g, dtype=torch.float64), torch.randn(B, V, 3, generator=g,
+                                                                               dtype=torch.float64)
+    v[1] *= 1e9  # a step below dt_min: stuck
+    v[3] *= 1e-9  # force below tol: equilibrated
+    t = torch.tensor([0.0, 0.1, 0.2, 0.3, 9.999, 0.5], dtype=torch.float64)
+    dt = torch.full((B,), 1e-3, dtype=torch.float64)
+    status = torch.full((B,), RUNNING, dtype=torch.long)
+    status[5] = FAILED
+    reason = torch.zeros(B, dtype=torch.long)
+    stiffness = torch.tensor([math.nan, 2.0, 50.0, 0.0, 1.0, 3.0], dtype=torch.float64)
+    limits = (1e-7, 1e-2, 0.01, 1.0)
+    seen: set[int] = set()
+    for rows in (slice(None), slice(0, 4)):  # then a compacted batch: no recompile
+        args = (x[rows], t[rows], dt[rows], status[rows], reason[rows], v[rows], stiffness[rows], *limits)
+        with torch._dynamo.config.patch(error_on_recompile=rows != slice(None)):
+            fused = dyn._fused(dyn._euler_step, *args)
+        eager = dyn._euler_step(*args)
+        for a, b in zip(fused, eager):
+            assert torch.allclose(a, b, rtol=1e-14, atol=0) if a.is_floating_point() else torch.equal(a, b)
+        x1, t1 = eager[0], eager[1]
+        energy = torch.ones_like(t1)
+        energy[2] = math.nan
+        smooth = torch.tensor([True, False, True, True, True, False])[rows]
+        rest = (x1, v[rows] * 0.5, smooth, stiffness[rows], eager[3], eager[4], t1, energy, v[rows] * 1e-3,
+                torch.full_like(t1, 0.1), None, 1e-3, 1e-5 * 1e-3 * 10, 10.0, FAILED)
+        with torch._dynamo.config.patch(error_on_recompile=rows != slice(None)):
+            fused = dyn._fused(dyn._settle, x[rows], v[rows], *rest)
+        eager = dyn._settle(x[rows], v[rows], *rest)
+        assert torch.allclose(fused[0], eager[0], rtol=1e-14, atol=0, equal_nan=True)
+        assert torch.equal(fused[1], eager[1]) and torch.equal(fused[2], eager[2])
+        seen = seen if rows != slice(None) else set(eager[1].tolist())
+    assert seen == {RUNNING, FAILED, EQUILIBRATED, MAX_TIME}  # every branch taken in the full batch

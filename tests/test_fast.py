@@ -254,6 +254,11 @@ def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
         t, _, _ = extrude(t, t.sides == 3, max_events=2)
     assert int(t.n_t2.sum()) > 0 and not bool(t.vertex_alive.all())
     v = energy_module._compiled_topology(t)
+    eager = energy_module._incidence_tables(*energy_module._cut_loops(t), t.face, t.origin, t.next, t.edge_alive,
+                                            t.dtype, t.n_vertices, energy_module._walk_length(t))
+    assert eager.keys() == v.keys()
+    for k in eager:  # the compiled build gives the eager tables
+        assert k == "n_vertices" or torch.equal(eager[k], v[k]), k
     B, K1, C = v["closed_t"].shape
     active = loop_slots_active(torch.cat([v["mask"], torch.zeros_like(v["mask"][..., :1])], -1))
     ref = incidence(v["closed"].reshape(B, C * K1), active.reshape(B, C * K1), t.n_vertices)

@@ -172,6 +172,33 @@ def stiffness_estimate(x0: torch.Tensor, v0: torch.Tensor, x1: torch.Tensor, v1:
     return torch.where(dx > 0, dv / dx.clamp_min(1e-300), torch.zeros_like(dx))
 
 
+def _cap(dt: torch.Tensor, stiffness: torch.Tensor | None, dt_max: float, stability: float) -> torch.Tensor:
+    """``[B]`` the stability cap ``min(dt_max, stability / stiffness)`` on the step."""
+    if stiffness is None:
+        return torch.full_like(dt, dt_max)
+    return (stability / stiffness.clamp_min(1e-300)).clamp_max(dt_max)
+
+
+def euler_update(x: torch.Tensor, t: torch.Tensor, dt: torch.Tensor, status: torch.Tensor, reason: torch.Tensor,
+                 v: torch.Tensor, stiffness: torch.Tensor | None, dt_min: float, dt_max: float, max_step: float,
+                 stability: float) -> tuple[torch.Tensor, ...]:
+    """One displacement-limited Euler step of the running tissues, on tensors alone (the
+    body of :func:`step`, compiled by :func:`simulate` with ``compile``).
+
+    ``x, v [B, V, 3]``; ``t, dt, status, reason, stiffness [B]``. Returns the new ``x, t,
+    dt, status, reason`` and ``accept [B]`` (the tissues that moved).
+    """
+    run = status == RUNNING
+    wanted = torch.minimum(max_step / _vmax(v).clamp_min(1e-300), _cap(dt, stiffness, dt_max, stability))
+    step_dt = wanted.clamp(dt_min, dt_max)
+    if dt_min < dt_max:  # adaptive: a step forced below dt_min would be unsafe
+        stuck = run & (wanted < dt_min)
+        status, reason = torch.where(stuck, FAILED, status), torch.where(stuck, REASON_DT, reason)
+        run = run & ~stuck
+    x = torch.where(run.view(-1, 1, 1), x + step_dt.view(-1, 1, 1) * v, x)
+    return x, torch.where(run, t + step_dt, t), torch.where(run, step_dt, dt), status, reason, run
+
+
 def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: ExternalForce = None,
          state: tuple[Params, torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
          stiffness: torch.Tensor | None = None) -> tuple[Tissue, torch.Tensor, Params]:
@@ -188,33 +215,25 @@ def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: External
         e0, f0, v0 = velocity(tissue, params, cfg, ext)
     else:
         params, e0, f0, v0 = state
-    run = tissue.status == RUNNING
-    cap = torch.full_like(tissue.dt, cfg.dt_max) if stiffness is None else \
-        (cfg.stability / stiffness.clamp_min(1e-300)).clamp_max(cfg.dt_max)
     if cfg.integrator == "euler":
-        wanted = torch.minimum(cfg.max_step / _vmax(v0).clamp_min(1e-300), cap)
-        dt = wanted.clamp(cfg.dt_min, cfg.dt_max)
-        if cfg.dt_min < cfg.dt_max:  # adaptive: a step forced below dt_min would be unsafe
-            stuck = run & (wanted < cfg.dt_min)
-            tissue = tissue.replace(status=torch.where(stuck, FAILED, tissue.status),
-                                    reason=torch.where(stuck, REASON_DT, tissue.reason))
-            run = run & ~stuck
-        x1 = tissue.x + dt.view(-1, 1, 1) * v0
-        accept = run
-        dt_next = dt
-    else:
-        dt = torch.minimum(tissue.dt, cap).clamp(cfg.dt_min, cfg.dt_max)
-        xe = tissue.x + dt.view(-1, 1, 1) * v0
-        ahead = tissue.replace(x=xe, t=tissue.t + dt)
-        _, _, v1 = velocity(ahead, resolve_params(source, ahead), cfg, ext)
-        x1 = tissue.x + (0.5 * dt).view(-1, 1, 1) * (v0 + v1)
-        err = _vmax(x1 - xe) / cfg.atol
-        err = torch.where(torch.isfinite(err), err, torch.full_like(err, math.inf))
-        accept, dt_next = control(err, dt, cfg)
-        stuck = ~accept & (dt <= cfg.dt_min * (1 + 1e-12)) & run
-        status = torch.where(stuck, FAILED, tissue.status)
-        tissue = tissue.replace(status=status, reason=torch.where(stuck, REASON_DT, tissue.reason))
-        accept = accept & run
+        x, t, dt, status, reason, accept = euler_update(tissue.x, tissue.t, tissue.dt, tissue.status, tissue.reason,
+                                                        v0, stiffness, cfg.dt_min, cfg.dt_max, cfg.max_step,
+                                                        cfg.stability)
+        return tissue.replace(x=x, t=t, dt=dt, status=status, reason=reason), accept, params
+    run = tissue.status == RUNNING
+    cap = _cap(tissue.dt, stiffness, cfg.dt_max, cfg.stability)
+    dt = torch.minimum(tissue.dt, cap).clamp(cfg.dt_min, cfg.dt_max)
+    xe = tissue.x + dt.view(-1, 1, 1) * v0
+    ahead = tissue.replace(x=xe, t=tissue.t + dt)
+    _, _, v1 = velocity(ahead, resolve_params(source, ahead), cfg, ext)
+    x1 = tissue.x + (0.5 * dt).view(-1, 1, 1) * (v0 + v1)
+    err = _vmax(x1 - xe) / cfg.atol
+    err = torch.where(torch.isfinite(err), err, torch.full_like(err, math.inf))
+    accept, dt_next = control(err, dt, cfg)
+    stuck = ~accept & (dt <= cfg.dt_min * (1 + 1e-12)) & run
+    status = torch.where(stuck, FAILED, tissue.status)
+    tissue = tissue.replace(status=status, reason=torch.where(stuck, REASON_DT, tissue.reason))
+    accept = accept & run
     x = torch.where(accept.view(-1, 1, 1), x1, tissue.x)
     t = torch.where(accept, tissue.t + dt, tissue.t)
     new = tissue.replace(x=x, t=t, dt=torch.where(run, dt_next, tissue.dt))
@@ -230,24 +249,31 @@ def check_status(tissue: Tissue, energy: torch.Tensor, force: torch.Tensor, cfg:
         quiet_after: ``[B]`` time after which the parameters stop changing (ramps); a
             tissue is not declared equilibrated before it.
     """
-    run = tissue.status == RUNNING
-    fmax = _vmax(force)
     if min_area is None:
         min_area = tissue_geometry(tissue).area.amin(1)
-    finite = torch.isfinite(tissue.x).flatten(1).all(1) & torch.isfinite(energy) & torch.isfinite(fmax)
-    collapsed = min_area < cfg.min_area
-    status, reason = tissue.status, tissue.reason
-    fail_nan, fail_area = run & ~finite, run & finite & collapsed
-    crushed = FAILED if cfg.area_outcome == "failed" else COLLAPSED
+    status, reason = status_update(tissue.status, tissue.reason, tissue.x, tissue.t, energy, force, min_area,
+                                   quiet_after, cfg.min_area, cfg.force_tol, cfg.t_max,
+                                   FAILED if cfg.area_outcome == "failed" else COLLAPSED)
+    return tissue.replace(status=status, reason=reason)
+
+
+def status_update(status: torch.Tensor, reason: torch.Tensor, x: torch.Tensor, t: torch.Tensor, energy: torch.Tensor,
+                  force: torch.Tensor, min_area: torch.Tensor, quiet_after: torch.Tensor | None, area_tol: float,
+                  force_tol: float, t_max: float, crushed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`check_status` on tensors alone: the new ``status, reason [B]`` from the
+    positions and force ``[B, V, 3]``, clocks, energy and smallest area ``[B]``; ``crushed``
+    is the status of a tissue with a cell below ``area_tol``."""
+    run = status == RUNNING
+    fmax = _vmax(force)
+    finite = torch.isfinite(x).flatten(1).all(1) & torch.isfinite(energy) & torch.isfinite(fmax)
+    fail_nan, fail_area = run & ~finite, run & finite & (min_area < area_tol)
     status = torch.where(fail_nan, FAILED, torch.where(fail_area, crushed, status))
     reason = torch.where(fail_nan, REASON_NAN, torch.where(fail_area, REASON_AREA, reason))
-    run = status == RUNNING
-    still = fmax < cfg.force_tol
+    still = fmax < force_tol
     if quiet_after is not None:
-        still = still & (tissue.t >= quiet_after)
-    status = torch.where(run & still, EQUILIBRATED, status)
-    status = torch.where((status == RUNNING) & (tissue.t >= cfg.t_max * (1 - 1e-12)), MAX_TIME, status)
-    return tissue.replace(status=status, reason=reason)
+        still = still & (t >= quiet_after)
+    status = torch.where((status == RUNNING) & still, EQUILIBRATED, status)
+    return torch.where((status == RUNNING) & (t >= t_max * (1 - 1e-12)), MAX_TIME, status), reason
 
 
 @dataclass
@@ -364,22 +390,34 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
         tissue = check_status(tissue, e, f, cfg, amin, quiet)
     _sync_pass(topology, state.step)
+    fused = cfg.compile and cfg.integrator == "euler"
+    limits = (cfg.min_area, cfg.force_tol, cfg.t_max, FAILED if cfg.area_outcome == "failed" else COLLAPSED)
     n = state.step
     for n in range(state.step + 1, min(cfg.max_steps if until is None else until, cfg.max_steps) + 1):
         before = tissue.status == RUNNING
         x_old, v_old = tissue.x, v
-        tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v),
-                                      stiffness=torch.nan_to_num(stiffness, nan=0.0))
-        smooth = accept
+        if fused:
+            x, t, dt, status, reason, accept = _fused(_euler_step, tissue.x, tissue.t, tissue.dt, tissue.status,
+                                                      tissue.reason, v, stiffness, cfg.dt_min, cfg.dt_max,
+                                                      cfg.max_step, cfg.stability)
+            tissue = tissue.replace(x=x, t=t, dt=dt, status=status, reason=reason)
+        else:
+            tissue, accept, params = step(tissue, source, cfg, ext, state=(params, e, f, v),
+                                          stiffness=torch.nan_to_num(stiffness, nan=0.0))
+        stepped = tissue
         if topology is not None:
-            stepped = tissue
             tissue = topology(tissue, params)
-            smooth = accept & ~_topology_changed(stepped, tissue)
         params = resolve_params(source, tissue)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
-        lam = stiffness_estimate(x_old, v_old, tissue.x, v)
-        stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
-        tissue = check_status(tissue, e, f, cfg, amin, quiet)
+        smooth = accept if stepped is tissue else accept & ~_topology_changed(stepped, tissue)
+        if fused:
+            stiffness, status, reason = _fused(_settle, x_old, v_old, tissue.x, v, smooth, stiffness, tissue.status,
+                                               tissue.reason, tissue.t, e, f, amin, quiet, *limits)
+            tissue = tissue.replace(status=status, reason=reason)
+        else:
+            lam = stiffness_estimate(x_old, v_old, tissue.x, v)
+            stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
+            tissue = check_status(tissue, e, f, cfg, amin, quiet)
         if cfg.min_progress is not None and n % cfg.progress_window == 0:
             tissue, t_mark = _check_progress(tissue, t_mark, cfg)
         stop_step = torch.where(before, n, stop_step)
@@ -465,6 +503,40 @@ def _check_progress(tissue: Tissue, t_mark: torch.Tensor, cfg: DynamicsConfig) -
     ago); returns the tissue and the new marks (tensor ops only)."""
     slow = (tissue.status == RUNNING) & (tissue.t - t_mark < cfg.min_progress * cfg.progress_window)
     return tissue.replace(status=torch.where(slow, STALLED, tissue.status)), tissue.t
+
+
+def _euler_step(x: torch.Tensor, t: torch.Tensor, dt: torch.Tensor, status: torch.Tensor, reason: torch.Tensor,
+                v: torch.Tensor, stiffness: torch.Tensor, *limits: float) -> tuple[torch.Tensor, ...]:
+    """:func:`euler_update` under the stiffness estimate of :func:`_advance` (``nan``: none yet)."""
+    return euler_update(x, t, dt, status, reason, v, torch.nan_to_num(stiffness, nan=0.0), *limits)
+
+
+def _settle(x_old: torch.Tensor, v_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, smooth: torch.Tensor,
+            stiffness: torch.Tensor, status: torch.Tensor, reason: torch.Tensor, t: torch.Tensor,
+            energy: torch.Tensor, force: torch.Tensor, min_area: torch.Tensor, quiet_after: torch.Tensor | None,
+            *limits: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The end of a step of :func:`_advance`: the new stiffness estimate (kept where not
+    ``smooth``: the topology pass changed something) and :func:`status_update`. Returns
+    ``stiffness, status, reason [B]``."""
+    lam = stiffness_estimate(x_old, v_old, x, v)
+    stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
+    return stiffness, *status_update(status, reason, x, t, energy, force, min_area, quiet_after, *limits)
+
+
+#: The step's own tensor code compiled (``DynamicsConfig.compile``): ``function -> compiled``.
+_FUSED: dict[Callable, Callable] = {}
+
+
+def _fused(fn: Callable, *args: object) -> tuple[torch.Tensor, ...]:
+    """``fn(*args)`` through ``torch.compile``, the batch dimension of every tensor argument
+    marked dynamic (a compacted batch reuses the compiled code). Many small ops on ``[B]``
+    and ``[B, V, 3]`` fused into a few loops: same results to rounding (the norms)."""
+    if fn not in _FUSED:
+        _FUSED[fn] = torch.compile(fn, dynamic=None)
+    for a in args:
+        if isinstance(a, torch.Tensor) and a.dim():
+            torch._dynamo.maybe_mark_dynamic(a, 0)
+    return _FUSED[fn](*args)
 
 
 def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:

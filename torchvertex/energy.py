@@ -18,7 +18,7 @@ import torch
 from .geometry import Geometry, geometry
 from .kernels import gather_rows, live_width, norm
 from .kernels import slot_sum as kernel_slot_sum
-from .params import Params, Value, loop_tension, tension_weights
+from .params import Params, Value, loop_tension
 from .tissue import Tissue
 
 
@@ -145,14 +145,28 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
 
 def _eager_topology(tissue: Tissue) -> dict:
     """:func:`_fitted_topology`'s tables for eager: width ``K'`` (``max_sides`` off the CPU)."""
-    mask = tissue.loop_mask
-    K = min(_even(live_width(mask)), tissue.max_sides) if tissue.device.type == "cpu" else tissue.max_sides
-    mask, he = mask[..., :K].contiguous(), tissue.loop_he[..., :K].long()
-    weights = tension_weights(tissue)[..., :K]
-    loops = tissue.loops[..., :K].long()
+    return _loop_tables(*_cut_loops(tissue), tissue.face, tissue.dtype, tissue.n_vertices)
+
+
+def _cut_loops(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
+    """Views of ``loop_he`` and ``loops`` cut to the live width ``K'`` (on CPU, a host sync)."""
+    K = tissue.max_sides
+    if tissue.device.type == "cpu":
+        K = min(_even(live_width(tissue.loop_mask)), K)
+    return tissue.loop_he[..., :K], tissue.loops[..., :K]
+
+
+def _loop_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor, dtype: torch.dtype,
+                 n_vertices: int) -> dict:
+    """The eager tables from the cut ``loop_he, loops [B, C, K]`` and ``face [B, H]``."""
+    he = loop_he.long()
+    mask = he >= 0
+    twin_face = face.long().gather(1, (he.clamp_min(0) ^ 1).flatten(1)).view_as(he)
+    weights = torch.where(twin_face >= 0, 0.5, 1.0).to(dtype) * mask  # = tension_weights, cut
+    loops = loops.long()
     edge = he.clamp_min(0) >> 1
     return {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
-            "weights": weights.contiguous(), "edge": edge, "n_vertices": tissue.n_vertices,
+            "weights": weights, "edge": edge, "n_vertices": n_vertices,
             "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
             "edge_t": edge.transpose(1, 2).contiguous()}
 
@@ -161,11 +175,40 @@ def _compiled_topology(tissue: Tissue) -> dict:
     """The compiled kernel's tables (CPU): the loops cut to the live width (as for eager; the
     width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
     slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
-    half-edge incidence ``finc [B, C, K]`` (sentinel ``H``)."""
-    value = _eager_topology(tissue)
+    half-edge incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
+    :func:`_incidence_tables` (rebuilt after every T1: its many small eager ops cost 2-3 ms
+    on the budding sheet); the integer tables are the same either way."""
+    loop_he, loops = _cut_loops(tissue)
+    args = (loop_he, loops, tissue.face, tissue.origin, tissue.next, tissue.edge_alive)
+    for a in args:
+        torch._dynamo.maybe_mark_dynamic(a, 0)
+    for a in args[:2]:
+        torch._dynamo.maybe_mark_dynamic(a, 2)
+    if "tables" not in _COMPILED:
+        _COMPILED["tables"] = torch.compile(_incidence_tables, dynamic=None, options=TABLE_OPTIONS)
+    return _COMPILED["tables"](*args, tissue.dtype, tissue.n_vertices, _walk_length(tissue))
+
+
+def _incidence_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor, origin: torch.Tensor,
+                      next_he: torch.Tensor, edge_alive: torch.Tensor, dtype: torch.dtype, n_vertices: int,
+                      walk: int) -> dict:
+    """:func:`_loop_tables` and the incidence tables of the compiled kernel (int32: half the
+    index traffic): closed slot-major loops ``closed_t [B, K + 1, C]``, ``vinc [B, V, M]``
+    and ``finc [B, C, K]``."""
+    value = _loop_tables(loop_he, loops, face, dtype, n_vertices)
     mask, he = value["mask"], value["he"]
-    return dict(value, vinc=_vertex_incidence(tissue, he, mask), closed_t=value["closed"].transpose(1, 2).contiguous(),
-                finc=torch.where(mask, he, tissue.face.shape[1]))
+    vinc = _incidence(he, mask, face.shape[1], n_vertices, origin, next_he, edge_alive, walk)
+    return dict(value, vinc=vinc.int(), closed_t=value["closed"].transpose(1, 2).int().contiguous(),
+                finc=torch.where(mask, he, face.shape[1]).int())
+
+
+def _walk_length(tissue: Tissue) -> int:
+    """Steps of the walk round a vertex: the largest number of live half-edges leaving a
+    vertex, at least 3 (a host sync)."""
+    org = torch.where(tissue.edge_alive.repeat_interleave(2, dim=1), tissue.origin.long(), tissue.n_vertices)
+    valence = torch.zeros(tissue.batch_size, tissue.n_vertices + 1, dtype=torch.long, device=tissue.device)
+    valence.scatter_add_(1, org, torch.ones_like(org))
+    return max(int(valence[:, :-1].amax()), 3)
 
 
 def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -176,8 +219,15 @@ def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> t
     first vertex. ``M`` is twice the largest number of live half-edges leaving a vertex (a
     host sync), at least 6. Entries come in walk order from the vertex's lowest half-edge:
     a fixed order per tissue, so a tissue's forces do not depend on its batch."""
+    return _incidence(he, mask, tissue.face.shape[1], tissue.n_vertices, tissue.origin, tissue.next,
+                      tissue.edge_alive, _walk_length(tissue))
+
+
+def _incidence(he: torch.Tensor, mask: torch.Tensor, H: int, V: int, origin: torch.Tensor, next_he: torch.Tensor,
+               edge_alive: torch.Tensor, walk: int) -> torch.Tensor:
+    """:func:`_vertex_incidence` from the tables, ``walk`` steps round each vertex."""
     B, C, K = he.shape
-    H, V, dev = tissue.face.shape[1], tissue.n_vertices, he.device
+    dev = he.device
     cell = torch.arange(C, device=dev).view(1, C, 1)
     dest = torch.where(mask, he, H).view(B, C * K)
     pos = torch.full((B, H + 1), (K + 1) * C, dtype=torch.long, device=dev)
@@ -185,13 +235,12 @@ def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> t
     pos.scatter_(1, dest, (torch.arange(K, device=dev).view(1, 1, K) * C + cell).expand(B, C, K).reshape(B, C * K))
     close.scatter_(1, dest[:, ::K], (mask.sum(-1, keepdim=True) * C + cell[..., 0:1]).view(B, C))
     pos[:, H], close[:, H] = (K + 1) * C, (K + 1) * C  # the padded slots' dump: the sentinel again
-    org = torch.where(tissue.edge_alive.repeat_interleave(2, dim=1), tissue.origin.long(), V)
+    org = torch.where(edge_alive.repeat_interleave(2, dim=1), origin.long(), V)
     first = torch.full((B, V + 1), H, dtype=torch.long, device=dev)
     first = first.scatter_reduce_(1, org, torch.arange(H, device=dev).expand(B, H), "amin")[:, :V]
-    valence = torch.zeros(B, V + 1, dtype=torch.long, device=dev).scatter_add_(1, org, torch.ones_like(org))
-    nxt = torch.cat([tissue.next.long(), torch.full((B, 2), H, dtype=torch.long, device=dev)], 1)
+    nxt = torch.cat([next_he.long(), torch.full((B, 2), H, dtype=torch.long, device=dev)], 1)
     h, done, cols = first, first >= H, []
-    for _ in range(max(int(valence[:, :V].amax()), 3)):  # round a vertex (its valence), not over vertices
+    for _ in range(walk):  # round a vertex (its valence), not over vertices
         at = torch.where(done, H, h)
         cols += [pos.gather(1, at), close.gather(1, at)]
         h = nxt.gather(1, at ^ 1)
@@ -386,6 +435,10 @@ COMPILE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False}
 if platform.machine().lower() in ("x86_64", "amd64"):
     COMPILE_OPTIONS["cpp.simdlen"] = 256
 
+#: Inductor options of the table build (:func:`_incidence_tables`): chains of indirect loads
+#: and scatters, which vectorised code gathers lane by lane (as the T1 kernel's, see
+#: :data:`torchvertex.topology.compiled.COMPILE_OPTIONS`), so no vectorisation.
+TABLE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False, "cpp.simdlen": 1}
 
 def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_energy_grad` ``torch.compile``-d (:data:`COMPILE_OPTIONS`); the batch dimension

@@ -185,7 +185,9 @@ class _Job:
         gid = ids[local]
         sub = state.tissue.select(torch.as_tensor(local, device=state.tissue.device))
         params = resolve_params(_select_source(source, local, state.tissue.batch_size), sub)
-        e, f, _, _ = evaluate(sub, params, self.cfg, _select_ext(self.ensemble.ext, ids[local]))
+        # eager: a one-off evaluation of a few tissues, not worth a compiled graph of its own
+        cfg = dataclasses.replace(self.cfg, compile=False)
+        e, f, _, _ = evaluate(sub, params, cfg, _select_ext(self.ensemble.ext, ids[local]))
         stop = state.stop_step[torch.as_tensor(local, device=state.stop_step.device)]
         last = timeseries_table([record_row(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
         last = last.assign(tissue=gid[last["tissue"].to_numpy()])
