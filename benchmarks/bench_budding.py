@@ -90,9 +90,9 @@ def worker(args: argparse.Namespace) -> None:
                       "digest": fingerprint(out)}))
 
 
-def _phases():
+def _phases(compiled: bool = False):
     """(label, owner, attribute) of the timed parts of a step: the dynamics phases, the
-    topology pass and, inside it, its parts."""
+    topology pass and, inside it, its parts (``compiled``: of the compiled step)."""
     import importlib
 
     from torchvertex import dynamics, outcomes, topology
@@ -114,7 +114,11 @@ def _phases():
               ("  pass: detection (compiled)", t1pass, "detect_compiled"),
               ("  pass: T1 kernel (compiled)", t1pass, "resolve_compiled"),
               ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
-              ("  pass: pinch detection", outcomes.PinchCriterion, "apply")]
+              ("  pass: pinch detection", outcomes.PinchCriterion, "apply"),
+              ("  pass: pinch detection (compiled)", t1pass, "pinch_compiled")]
+    if compiled:  # the fused step (dynamics._fused) calls these inside compiled code: time the calls instead
+        owners = [o for o in owners if o[2] not in ("step", "check_status", "stiffness_estimate")]
+        owners.insert(1, ("fused step code (euler, settle)", dynamics, "_fused"))
     return [(label, owner, name) for label, owner, name in owners if hasattr(owner, name)]
 
 
@@ -131,7 +135,9 @@ def profile_job(args: argparse.Namespace) -> None:
     budding.run(job(args.profile_steps if compiled else 20, args.seeds, args.compile, args.topology_compile))
     spent: dict[str, float] = {}
     saved = []
-    for label, owner, name in _phases():
+    from torchvertex import dynamics
+
+    for label, owner, name in _phases(args.compile and hasattr(dynamics, "_fused")):
         fn = getattr(owner, name)
         saved.append((owner, name, fn))
         spent[label] = 0.0

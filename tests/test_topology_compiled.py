@@ -53,3 +53,25 @@ def test_compiled_pass_equals_the_eager_pass_at_every_step_with_t1s_and_t2s():
         for _ in range(3):
             pair = again(pair, tv.Params(sigma=sig[[1, 2]]))
     assert len(again.compiled.events()) > 0
+
+
+def test_compiled_pinch_detection_gives_the_eager_statuses():
+    """``T1Pass(compile=True)`` runs the pinch criterion's measures compiled: each rule
+    (pinched, closed flat, collapsed, none) gives the statuses of the eager criterion."""
+    from torchvertex.outcomes import PinchCriterion
+    from torchvertex.tissue import CLOSED_FLAT, COLLAPSED, PINCHED, RUNNING
+    from torchvertex.topology.compiled import pinch_compiled
+
+    t = tv.hex_sheet(11, 11, patch_radius=2.1, batch_size=3, seed=[0, 1, 2], z_noise=0.3)
+    lift = torch.tensor([0.0, 0.5, 3.0], dtype=t.dtype).view(3, 1)  # no bud, a small and a tall one
+    t = t.replace(x=t.x + torch.stack([torch.zeros_like(t.x[..., 0]), torch.zeros_like(t.x[..., 0]),
+                                       lift * t.vertices_of(t.cell_type == 1).to(t.dtype)], -1))
+    seen = set()
+    closed = {"min_ring_edges": 10_000}  # every ring counts as closed
+    for crit, A0 in ((PinchCriterion(), 1.0), (PinchCriterion(**closed), 1.0),
+                     (PinchCriterion(**closed, bud_aspect=0.05, one_side=1.0), 1.0),
+                     (PinchCriterion(collapse_fraction=0.99, flat_height=10.0), 100.0)):
+        eager = crit.apply(t, A0).status
+        assert torch.equal(pinch_compiled(crit, t, A0).status, eager), crit
+        seen |= set(eager.tolist())
+    assert seen == {RUNNING, PINCHED, CLOSED_FLAT, COLLAPSED}, seen

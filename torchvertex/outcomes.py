@@ -81,8 +81,13 @@ def patch_measures(tissue: Tissue, patch_type: int, A0: float | torch.Tensor) ->
     The geometry is computed on the patch cells only (the same per-cell arithmetic as the
     whole sheet's; the areas go back into a ``[B, C]`` array of zeros, so every sum over
     cells adds the same numbers in the same order)."""
+    return measures_of(tissue, patch_type, A0, *_patch_cells(tissue, patch_type))
+
+
+def measures_of(tissue: Tissue, patch_type: int, A0: float | torch.Tensor, ids: torch.Tensor, real: torch.Tensor
+                ) -> dict[str, torch.Tensor]:
+    """:func:`patch_measures` given the patch cells ``ids, real [B, P]`` (tensor ops only)."""
     dt = tissue.dtype
-    ids, real = _patch_cells(tissue, patch_type)
     B, P = ids.shape
     sub_loops = tissue.loops.gather(1, ids.unsqueeze(-1).expand(B, P, tissue.max_sides))
     sub_mask = tissue.loop_mask.gather(1, ids.unsqueeze(-1).expand(B, P, tissue.max_sides))
@@ -189,9 +194,15 @@ class PinchCriterion:
 
     def apply(self, tissue: Tissue, A0: float | torch.Tensor) -> Tissue:
         """Stop running tissues whose patch pinched, closed flat or collapsed (tensor ops only)."""
-        new = self.classify(self.measure(tissue, A0))
-        stop = (tissue.status == RUNNING) & (new != RUNNING)
-        return tissue.replace(status=torch.where(stop, new, tissue.status))
+        k = tissue.type_names.index(self.patch)
+        return tissue.replace(status=self.stopped(tissue, A0, *_patch_cells(tissue, k)))
+
+    def stopped(self, tissue: Tissue, A0: float | torch.Tensor, ids: torch.Tensor, real: torch.Tensor
+                ) -> torch.Tensor:
+        """``[B]`` the status after :meth:`apply`, given the patch cells ``ids, real [B, P]``
+        (``_patch_cells``): tensor ops alone, which ``T1Pass(compile=True)`` compiles."""
+        new = self.classify(measures_of(tissue, tissue.type_names.index(self.patch), A0, ids, real))
+        return torch.where((tissue.status == RUNNING) & (new != RUNNING), new, tissue.status)
 
 
 __all__ = ["NoPatchError", "PinchCriterion", "patch_measures", "ring_edges"]

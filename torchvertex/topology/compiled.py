@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import torch
 
+from ..outcomes import PinchCriterion, _patch_cells
 from ..tissue import Tissue
 from .kernel import StochasticResolution, detect, resolve
 
@@ -60,3 +61,16 @@ def resolve_compiled(tissue: Tissue, short: torch.Tensor, lengths: torch.Tensor,
     _mark_batch(tissue.batch_size, tissue, short, lengths, policy)
     return _compiled("resolve", resolve)(tissue, short, lengths, policy, length_factor, stoch, max_events, rounds,
                                          max_valence)
+
+
+def pinch_compiled(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.Tensor) -> Tissue:
+    """:meth:`PinchCriterion.apply`, its measures compiled (the statuses are eager's; the
+    measures agree to rounding, so a tissue at a threshold to the last bit may differ)."""
+    ids, real = _patch_cells(tissue, tissue.type_names.index(criterion.patch))
+    _mark_batch(tissue.batch_size, tissue, A0, ids, real)
+    return tissue.replace(status=_compiled("pinch", _stopped)(criterion, tissue, A0, ids, real))
+
+
+def _stopped(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.Tensor, ids: torch.Tensor,
+             real: torch.Tensor) -> torch.Tensor:
+    return criterion.stopped(tissue, A0, ids, real)

@@ -18,7 +18,7 @@ from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue
-from .compiled import detect_compiled, resolve_compiled
+from .compiled import detect_compiled, pinch_compiled, resolve_compiled
 from .invariants import check_topology, euler_characteristic
 from .kernel import KIND_T2, KINDS, POLICIES, StochasticResolution, eligible_edges, resolve, t1_thresholds
 
@@ -248,7 +248,8 @@ class T1Pass:
             tissue = self._extrude(tissue, params, threshold, length, skip)
         self._calls += 1
         if self.pinch is not None and self._calls % self.pinch.every == 0:
-            tissue = self.pinch.apply(tissue, params.A0)
+            tissue = pinch_compiled(self.pinch, tissue, params.A0) if self.compile else self.pinch.apply(tissue,
+                                                                                                           params.A0)
         if self.debug:
             check_topology(tissue, euler=self._euler)
         if self._calls % self.flush_every == 0:
