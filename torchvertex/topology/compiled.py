@@ -19,7 +19,7 @@ import torch
 
 from ..outcomes import PinchCriterion, _patch_cells
 from ..tissue import Tissue
-from .kernel import StochasticResolution, detect, resolve
+from .kernel import StochasticResolution, detect, resolve, t2_candidates
 
 #: Inductor options. ``cpp.simdlen`` 1 (no vectorisation) on CPU: these loops are chains of
 #: indirect loads, which vectorised code gathers lane by lane through 8 x 8 transposes; the
@@ -74,3 +74,10 @@ def pinch_compiled(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.
 def _stopped(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.Tensor, ids: torch.Tensor,
              real: torch.Tensor) -> torch.Tensor:
     return criterion.stopped(tissue, A0, ids, real)
+
+
+def t2_candidates_compiled(tissue: Tissue, threshold: torch.Tensor, length: torch.Tensor | None, A0: object,
+                           t2_area: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`.kernel.t2_candidates`, compiled (the lengths and areas to rounding)."""
+    _mark_batch(tissue.batch_size, tissue, threshold, length, A0)
+    return _compiled("t2", t2_candidates)(tissue, threshold, length, A0, t2_area)

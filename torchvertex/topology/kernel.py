@@ -14,6 +14,7 @@ import torch
 
 from .. import rng
 from ..errors import ConfigError
+from ..extrusion import crushed_triangles
 from ..flipcheck import raises_energy
 from ..geometry import edge_lengths
 from ..halfedge import (
@@ -28,6 +29,7 @@ from ..halfedge import (
     sub_geometry,
     walk_vertex,
 )
+from ..params import Value
 from ..patterning import Pattern
 from ..tissue import FAILED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
 
@@ -122,6 +124,15 @@ def detect(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor:
     limit = t1_thresholds(tissue, sigma, threshold, factor, min_threshold)
     short = (length < limit) & (tissue.status == RUNNING).unsqueeze(1) & eligible_edges(tissue)
     return length, limit, short
+
+
+def t2_candidates(tissue: Tissue, threshold: torch.Tensor, length: torch.Tensor | None, A0: Value, t2_area: float
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crushed triangles due for extrusion and the blocked ones, ``[B, C]`` bool
+    (:func:`~torchvertex.extrusion.crushed_triangles`), from the T1 thresholds ``[B, E]`` and
+    the edge lengths ``[B, E]`` (``None``: measured here, a T1 moved vertices since)."""
+    short = (edge_lengths(tissue) if length is None else length) < threshold
+    return crushed_triangles(tissue, short, A0, t2_area)
 
 
 def resolve(

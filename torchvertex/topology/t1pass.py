@@ -12,15 +12,24 @@ import pandas as pd
 import torch
 
 from ..errors import ConfigError, MeshError
-from ..extrusion import crushed_triangles, extrude
+from ..extrusion import extrude
 from ..geometry import edge_lengths
 from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue
-from .compiled import detect_compiled, pinch_compiled, resolve_compiled
+from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
 from .invariants import check_topology, euler_characteristic
-from .kernel import KIND_T2, KINDS, POLICIES, StochasticResolution, eligible_edges, resolve, t1_thresholds
+from .kernel import (
+    KIND_T2,
+    KINDS,
+    POLICIES,
+    StochasticResolution,
+    eligible_edges,
+    resolve,
+    t1_thresholds,
+    t2_candidates,
+)
 
 _LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
                 "cell", "cell_type", "nb_a", "nb_b", "nb_c")
@@ -260,10 +269,12 @@ class T1Pass:
                  skip: bool) -> Tissue:
         """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
         the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
-        if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
-            return tissue
-        short = (edge_lengths(tissue) if length is None else length) < threshold
-        crushed, blocked = crushed_triangles(tissue, short, params.A0, self.t2_area)
+        if self.compile:
+            crushed, blocked = t2_candidates_compiled(tissue, threshold, length, params.A0, self.t2_area)
+        else:
+            if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
+                return tissue
+            crushed, blocked = t2_candidates(tissue, threshold, length, params.A0, self.t2_area)
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(crushed.any()):
             return tissue
