@@ -302,21 +302,27 @@ class Pattern:
     def resolve(self, tissue: Tissue) -> Params:
         """Per-element :class:`Params` for the tissue's current types, times and positions.
 
-        Without ramps and profiles the result depends on the topology, the cell types and
-        the edge noise only; the last one is kept and given again while those tensors are
-        the same objects, unmodified (a step without a topology change)."""
-        if self.ramps or self.profiles:
-            return self._resolve(tissue)
+        What depends on the topology, the cell types and the edge noise only is kept and
+        used again while those tensors are the same objects, unmodified (a step without a
+        topology change); the ramps (times) and profiles (positions) are applied on top at
+        every call."""
         key = (tissue.face, tissue.cell_type, tissue.edge_noise)
         versions = tuple(t._version for t in key)
         hit = _RESOLVED.get("last")
-        if hit is not None and hit[0] is self and hit[2] == versions and all(a is b for a, b in zip(hit[1], key)):
-            return hit[3]
-        params = self._resolve(tissue)
-        _RESOLVED["last"] = (self, key, versions, params)
-        return params
+        if hit is not None and hit[0] is self and (
+                hit[2] == versions and all(a is b for a, b in zip(hit[1], key))
+                or tissue.device.type == "cpu" and all(a.shape == b.shape and torch.equal(a, b)
+                                                       for a, b in zip(hit[1], key))):
+            fixed = hit[3]  # (on CPU also equal copies: the compiled T1 pass returns new tensors)
+        else:
+            fixed = self._fixed(tissue)
+        _RESOLVED["last"] = (self, key, versions, fixed)
+        if not (self.ramps or self.profiles):
+            return fixed["params"]
+        return self._modulated(tissue, fixed)
 
-    def _resolve(self, tissue: Tissue) -> Params:
+    def _fixed(self, tissue: Tissue) -> dict:
+        """The parts of :meth:`resolve` that do not change between topology changes."""
         self._check(tissue)
         B, T = tissue.batch_size, len(self.type_names)
         ct = tissue.cell_type
@@ -328,7 +334,17 @@ class Pattern:
         flat = t0 * T + t1
         sigma = self.sigma.expand(B, T, T).reshape(B, T * T).gather(1, flat)
         sigma = torch.where(boundary, self.boundary_sigma.expand(B, T).gather(1, t0), sigma)
-        lo, hi = torch.minimum(t0, t1), torch.maximum(t0, t1)
+        amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
+        noise = 1 + amp * tissue.edge_noise
+        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
+        params = Params.resolved(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma * noise, A0=cellwise(self.A0),
+                                 c=c)
+        return {"params": params, "sigma": sigma, "noise": noise, "lo": torch.minimum(t0, t1),
+                "hi": torch.maximum(t0, t1), "boundary": boundary}
+
+    def _modulated(self, tissue: Tissue, fixed: dict) -> Params:
+        """:meth:`resolve` with ramps or profiles: their tensions on the fixed parts."""
+        sigma, lo, hi, boundary = fixed["sigma"], fixed["lo"], fixed["hi"], fixed["boundary"]
         for ramp in self.ramps:
             i, j = sorted(ramp.pair)
             hit = (lo == i) & (hi == j) & ~boundary
@@ -339,10 +355,8 @@ class Pattern:
                 i, j = sorted(prof.pair)
                 hit = (lo == i) & (hi == j) & ~boundary
                 sigma = torch.where(hit, prof.value(mid), sigma)
-        amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
-        sigma = sigma * (1 + amp * tissue.edge_noise)
-        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
-        return Params.resolved(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma, A0=cellwise(self.A0), c=c)
+        p = fixed["params"]
+        return Params.resolved(a=p.a, b=p.b, sigma=sigma * fixed["noise"], A0=p.A0, c=p.c)
 
 
 _RESOLVED: dict[str, tuple] = {}
