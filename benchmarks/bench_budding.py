@@ -6,9 +6,10 @@ steps through :func:`torchvertex.studies.budding.run`, alternately with the code
 ``--base`` (a checkout of the base commit, imported through ``PYTHONPATH`` in a subprocess)
 and with this checkout, ``--repeats`` times each, ``--threads`` torch threads (one by
 default). ``--compile`` runs this checkout with ``dynamics.compile=true`` (the energy
-kernel with dynamic widths and the compiled T1 pass; their compile or cache load counts in
-the job's time) and the base with the study's default, eager: the base's compiled kernel
-recompiled at every loop width (5x slower). ``--warm`` times a second run of the job in
+kernel with dynamic widths and its tables, the fused step code, the compiled T1 pass with
+its T2 candidates and pinch measures; their compile or cache load counts in the job's
+time) and the base with the study's default, eager: the base's compiled kernel recompiled
+at every loop width (5x slower). ``--warm`` times a second run of the job in
 the same process (both codes), i.e. without the one-off compile. It prints the tissue-steps/s
 of every run, the ratio of the best runs (of wall time, and of the process's CPU time, which a loaded
 machine disturbs less), whether the two codes give bit-identical final
