@@ -200,15 +200,19 @@ def test_resolved_pattern_is_reused_only_while_the_tissue_is_unchanged():
     p0 = pat.resolve(t)
     assert pat.resolve(t.replace(x=t.x + 0.01)) is p0  # positions do not enter this pattern
     t2 = t.replace(edge_noise=t.edge_noise.clone())
-    p2 = pat.resolve(t2)
-    assert p2 is not p0 and torch.equal(p2.sigma, p0.sigma)
+    assert pat.resolve(t2) is p0  # an equal copy (CPU): recognised by value
     t2.edge_noise.mul_(0.5)  # changed in place: the version check sees it
-    assert torch.equal(pat.resolve(t2).sigma, pat._resolve(t2).sigma)
-    assert not torch.equal(pat.resolve(t2).sigma, p0.sigma)
+    p2 = pat.resolve(t2)
+    assert p2 is not p0 and torch.equal(p2.sigma, pat._fixed(t2)["params"].sigma)
+    assert not torch.equal(p2.sigma, p0.sigma)
+    t3 = t.replace(edge_noise=t2.edge_noise.clone())
+    t2.edge_noise.mul_(2.0)  # the cached table changed in place: an equal copy of its new values is no hit
+    p3 = pat.resolve(t3)
+    assert p3 is not p2 and torch.equal(p3.sigma, pat._fixed(t3)["params"].sigma)
     edge = int(torch.nonzero(topo.eligible_edges(t)[0]).flatten()[5])
     t1, _ = topo.transition(t, torch.tensor([[edge], [-1]]))
     p1 = pat.resolve(t1)
-    assert p1 is not p0 and torch.equal(p1.sigma, pat._resolve(t1).sigma)
+    assert p1 is not p0 and torch.equal(p1.sigma, pat._fixed(t1)["params"].sigma)
 
 
 def test_cached_kernel_arguments_follow_parameters_and_live_edges():

@@ -134,8 +134,8 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
     if hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices:
         if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
             value = hit[2]
-        elif tissue.device.type == "cpu" and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b)
-                                                 for a, b in zip(hit[0], key)):
+        elif tissue.device.type == "cpu" and hit[1] == tuple(t._version for t in hit[0]) and all(
+                a.shape == b.shape and a.device == b.device and torch.equal(a, b) for a, b in zip(hit[0], key)):
             value = hit[2]
     if value is None:
         value = build(tissue)

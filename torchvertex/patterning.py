@@ -311,9 +311,9 @@ class Pattern:
         hit = _RESOLVED.get("last")
         if hit is not None and hit[0] is self and (
                 hit[2] == versions and all(a is b for a, b in zip(hit[1], key))
-                or tissue.device.type == "cpu" and all(a.shape == b.shape and torch.equal(a, b)
-                                                       for a, b in zip(hit[1], key))):
-            fixed = hit[3]  # (on CPU also equal copies: the compiled T1 pass returns new tensors)
+                or tissue.device.type == "cpu" and hit[2] == tuple(t._version for t in hit[1])
+                and all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(hit[1], key))):
+            fixed = hit[3]  # (on CPU also equal copies of unmodified tables: the compiled T1 pass returns new tensors)
         else:
             fixed = self._fixed(tissue)
         _RESOLVED["last"] = (self, key, versions, fixed)
