@@ -75,7 +75,9 @@ class DynamicsConfig:
     ``dt0`` is the first step of the heun integrator; ``None`` keeps each tissue's own
     ``dt`` (constructors start at 1e-3), so a run resumed from a saved state continues
     exactly. ``compile``/``chunk_size``/``dynamic_widths`` are passed to
-    :func:`~torchvertex.energy_and_forces`; ``dynamic_widths=None`` (default) takes dynamic
+    :func:`~torchvertex.energy_and_forces`; ``compile`` also runs the Euler update and the
+    end of each step (stiffness estimate, status checks) compiled, the same statuses as eager
+    and positions to rounding; ``dynamic_widths=None`` (default) takes dynamic
     widths in a run with a topology pass (one compiled graph for every loop width, forces
     independent of the batch) and a graph per width otherwise.
     ``area_outcome`` is the status of a tissue in which a cell's area fell below

@@ -117,7 +117,8 @@ class TopologyConfig:
             edge rescaled to the same length (VertAX's rule against flip-flopping junctions;
             :mod:`torchvertex.flipcheck`).
         pinch: pinch-off / collapse detection.
-        compile: run the pass's detection and T1 kernel ``torch.compile``-d (``T1Pass(compile=...)``,
+        compile: run the pass's detection, T1 kernel, T2 candidates and pinch measures
+            ``torch.compile``-d (``T1Pass(compile=...)``,
             :mod:`torchvertex.topology.compiled`); ``null`` (default): as the study's
             ``dynamics.compile`` (the ``compile`` argument of :meth:`build`).
     """

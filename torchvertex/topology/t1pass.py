@@ -95,9 +95,10 @@ class T1Pass:
         log_capacity: rows of the on-device event buffer between flushes.
         flush_every: calls between flushes of the event buffer to the host (the pass's only
             host sync; overflowing rows are counted and reported with a warning).
-        compile: run the detection (edge lengths, thresholds, eligibility) and the T1 kernel
-            ``torch.compile``-d (:mod:`torchvertex.topology.compiled`; the kernel stays eager
-            with the energy rule): the same topology and event log, positions to rounding.
+        compile: run the detection (edge lengths, thresholds, eligibility), the T1 kernel,
+            the T2 candidates and the pinch measures ``torch.compile``-d
+            (:mod:`torchvertex.topology.compiled`; the kernel stays eager with the energy
+            rule): the same topology, event log and statuses, positions to rounding.
             The first call compiles (about a minute on a CPU; seconds once inductor's
             on-disk cache holds the code), then the budding job's pass is several times faster.
     Raises:
