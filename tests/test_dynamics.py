@@ -192,5 +192,6 @@ def test_compiled_step_tensors_equal_the_eager_ones():
         eager = dyn._settle(x[rows], v[rows], *rest)
         assert torch.allclose(fused[0], eager[0], rtol=1e-14, atol=0, equal_nan=True)
         assert torch.equal(fused[1], eager[1]) and torch.equal(fused[2], eager[2])
-        seen = seen if rows != slice(None) else set(eager[1].tolist())
+        if rows == slice(None):
+            seen = set(eager[1].tolist())
     assert seen == {RUNNING, FAILED, EQUILIBRATED, MAX_TIME}  # every branch taken in the full batch

@@ -18,8 +18,8 @@ import torch
 from .geometry import Geometry, geometry
 from .kernels import gather_rows, live_width, norm
 from .kernels import slot_sum as kernel_slot_sum
-from .params import Params, Value, loop_tension
-from .tissue import Tissue
+from .params import Params, Value, half_edge_weights, loop_tension
+from .tissue import Tissue, same_tables
 
 
 def area_elasticity_energy(area: torch.Tensor, a: Value, A0: Value) -> torch.Tensor:
@@ -128,18 +128,13 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
     """``build(tissue)``, cached for the last topology of each ``kind``: recognised by the
     identity and version of its tables, or on CPU by comparing them."""
     key = (tissue.loops, tissue.loop_he, tissue.face)
-    versions = tuple(t._version for t in key)
     hit = _TOPOLOGY_CACHE.get(kind)
-    value = None
-    if hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices:
-        if hit[1] == versions and all(a is b for a, b in zip(hit[0], key)):
-            value = hit[2]
-        elif tissue.device.type == "cpu" and hit[1] == tuple(t._version for t in hit[0]) and all(
-                a.shape == b.shape and a.device == b.device and torch.equal(a, b) for a, b in zip(hit[0], key)):
-            value = hit[2]
-    if value is None:
+    if (hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices
+            and same_tables(hit[0], hit[1], key)):
+        value = hit[2]
+    else:
         value = build(tissue)
-    _TOPOLOGY_CACHE[kind] = (key, versions, value)
+    _TOPOLOGY_CACHE[kind] = (key, tuple(t._version for t in key), value)
     return value
 
 
@@ -161,8 +156,7 @@ def _loop_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor,
     """The eager tables from the cut ``loop_he, loops [B, C, K]`` and ``face [B, H]``."""
     he = loop_he.long()
     mask = he >= 0
-    twin_face = face.long().gather(1, (he.clamp_min(0) ^ 1).flatten(1)).view_as(he)
-    weights = torch.where(twin_face >= 0, 0.5, 1.0).to(dtype) * mask  # = tension_weights, cut
+    weights = half_edge_weights(loop_he, face, dtype)
     loops = loops.long()
     edge = he.clamp_min(0) >> 1
     return {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
@@ -174,10 +168,10 @@ def _loop_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor,
 def _compiled_topology(tissue: Tissue) -> dict:
     """The compiled kernel's tables (CPU): the loops cut to the live width (as for eager; the
     width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
-    slot-major, with the vertex incidence (:func:`_vertex_incidence`) and the cell →
-    half-edge incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
-    :func:`_incidence_tables` (rebuilt after every T1: its many small eager ops cost 2-3 ms
-    on the budding sheet); the integer tables are the same either way."""
+    slot-major, with the vertex incidence (:func:`_incidence`) and the cell → half-edge
+    incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
+    :func:`_incidence_tables` (rebuilt after every T1; its many small ops took 1.5 ms eager
+    against 0.66 ms compiled on the budding sheet); the tables are the same either way."""
     loop_he, loops = _cut_loops(tissue)
     args = (loop_he, loops, tissue.face, tissue.origin, tissue.next, tissue.edge_alive)
     for a in args:
@@ -211,21 +205,15 @@ def _walk_length(tissue: Tissue) -> int:
     return max(int(valence[:, :-1].amax()), 3)
 
 
-def _vertex_incidence(tissue: Tissue, he: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``[B, V, M]`` each vertex's positions ``k·C + c`` in the closed slot-major loops
-    ``[B, K + 1, C]`` that may carry a gradient (sentinel ``(K + 1)·C``), found by walking
-    round the vertex instead of sorting: for each live half-edge leaving it, its slot in its
-    cell's loop and, where that is slot 0, the closing slot ``sides·C + c`` that repeats the
-    first vertex. ``M`` is twice the largest number of live half-edges leaving a vertex (a
-    host sync), at least 6. Entries come in walk order from the vertex's lowest half-edge:
-    a fixed order per tissue, so a tissue's forces do not depend on its batch."""
-    return _incidence(he, mask, tissue.face.shape[1], tissue.n_vertices, tissue.origin, tissue.next,
-                      tissue.edge_alive, _walk_length(tissue))
-
-
 def _incidence(he: torch.Tensor, mask: torch.Tensor, H: int, V: int, origin: torch.Tensor, next_he: torch.Tensor,
                edge_alive: torch.Tensor, walk: int) -> torch.Tensor:
-    """:func:`_vertex_incidence` from the tables, ``walk`` steps round each vertex."""
+    """``[B, V, M]`` each vertex's positions ``k·C + c`` in the closed slot-major loops
+    ``[B, K + 1, C]`` that may carry a gradient (sentinel ``(K + 1)·C``), found by walking
+    ``walk`` steps round the vertex (:func:`_walk_length`) instead of sorting: for each live
+    half-edge leaving it, its slot in its cell's loop and, where that is slot 0, the closing
+    slot ``sides·C + c`` that repeats the first vertex (``M = 2 · walk``). Entries come in
+    walk order from the vertex's lowest half-edge: a fixed order per tissue, so a tissue's
+    forces do not depend on its batch."""
     B, C, K = he.shape
     dev = he.device
     cell = torch.arange(C, device=dev).view(1, C, 1)
@@ -439,6 +427,7 @@ if platform.machine().lower() in ("x86_64", "amd64"):
 #: and scatters, which vectorised code gathers lane by lane (as the T1 kernel's, see
 #: :data:`torchvertex.topology.compiled.COMPILE_OPTIONS`), so no vectorisation.
 TABLE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False, "cpp.simdlen": 1}
+
 
 def _compiled_energy_and_forces(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_energy_grad` ``torch.compile``-d (:data:`COMPILE_OPTIONS`); the batch dimension

@@ -109,10 +109,15 @@ def tension_weights(tissue: Tissue) -> torch.Tensor:
     An interior edge appears in two loops (weight ½ each), a boundary edge in one
     (weight 1), so every physical edge counts once; padding has weight 0.
     """
-    he = tissue.loop_he.clamp_min(0).long()
-    twin_face = tissue.face.long().gather(1, (he ^ 1).flatten(1)).view_as(he)
-    w = torch.where(twin_face >= 0, 0.5, 1.0).to(tissue.dtype)
-    return w * tissue.loop_mask
+    return half_edge_weights(tissue.loop_he, tissue.face, tissue.dtype)
+
+
+def half_edge_weights(loop_he: torch.Tensor, face: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """:func:`tension_weights` of the loop half-edges ``loop_he [B, C, K]`` (``-1``: padding;
+    any width, e.g. loops cut to the live width) with the half-edge cells ``face [B, H]``."""
+    he = loop_he.clamp_min(0).long()
+    twin_face = face.long().gather(1, (he ^ 1).flatten(1)).view_as(he)
+    return torch.where(twin_face >= 0, 0.5, 1.0).to(dtype) * (loop_he >= 0)
 
 
 def loop_tension(tissue: Tissue, sigma: Value) -> torch.Tensor:

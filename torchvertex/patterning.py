@@ -28,7 +28,7 @@ from . import rng
 from .errors import ConfigError, ParameterError
 from .geometry import cell_centroids, edge_midpoints
 from .params import REFERENCE_A0, Params
-from .tissue import Tissue, check_dtype
+from .tissue import Tissue, check_dtype, same_tables
 
 Pair = tuple[str, str]
 
@@ -307,16 +307,10 @@ class Pattern:
         topology change); the ramps (times) and profiles (positions) are applied on top at
         every call."""
         key = (tissue.face, tissue.cell_type, tissue.edge_noise)
-        versions = tuple(t._version for t in key)
         hit = _RESOLVED.get("last")
-        if hit is not None and hit[0] is self and (
-                hit[2] == versions and all(a is b for a, b in zip(hit[1], key))
-                or tissue.device.type == "cpu" and hit[2] == tuple(t._version for t in hit[1])
-                and all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(hit[1], key))):
-            fixed = hit[3]  # (on CPU also equal copies of unmodified tables: the compiled T1 pass returns new tensors)
-        else:
-            fixed = self._fixed(tissue)
-        _RESOLVED["last"] = (self, key, versions, fixed)
+        reuse = hit is not None and hit[0] is self and same_tables(hit[1], hit[2], key)
+        fixed = hit[3] if reuse else self._fixed(tissue)
+        _RESOLVED["last"] = (self, key, tuple(t._version for t in key), fixed)
         if not (self.ramps or self.profiles):
             return fixed["params"]
         return self._modulated(tissue, fixed)

@@ -360,6 +360,17 @@ SUPPORTED_DTYPES = (torch.float64, torch.float32)
 _DEGENERATE = 1e-9
 
 
+def same_tables(cached: Sequence[torch.Tensor], cached_versions: tuple, now: Sequence[torch.Tensor]) -> bool:
+    """Whether the tensors ``now`` hold the cached tables ``cached`` (taken at tensor versions
+    ``cached_versions``): the same objects, unmodified, or, on CPU, equal copies of cached
+    tables that were not modified since (the compiled T1 pass returns new tensors even where
+    it changed nothing; comparing there costs no host sync)."""
+    if cached_versions == tuple(t._version for t in now) and all(a is b for a, b in zip(cached, now)):
+        return True
+    return (all(t.device.type == "cpu" for t in now) and cached_versions == tuple(t._version for t in cached)
+            and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b) for a, b in zip(cached, now)))
+
+
 def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
     """``dtype`` if it is float64 or float32, else :class:`ConfigError` naming ``name``."""
     if dtype not in SUPPORTED_DTYPES:

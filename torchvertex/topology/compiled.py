@@ -68,12 +68,7 @@ def pinch_compiled(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.
     measures agree to rounding, so a tissue at a threshold to the last bit may differ)."""
     ids, real = _patch_cells(tissue, tissue.type_names.index(criterion.patch))
     _mark_batch(tissue.batch_size, tissue, A0, ids, real)
-    return tissue.replace(status=_compiled("pinch", _stopped)(criterion, tissue, A0, ids, real))
-
-
-def _stopped(criterion: PinchCriterion, tissue: Tissue, A0: float | torch.Tensor, ids: torch.Tensor,
-             real: torch.Tensor) -> torch.Tensor:
-    return criterion.stopped(tissue, A0, ids, real)
+    return tissue.replace(status=_compiled("pinch", PinchCriterion.stopped)(criterion, tissue, A0, ids, real))
 
 
 def t2_candidates_compiled(tissue: Tissue, threshold: torch.Tensor, length: torch.Tensor | None, A0: object,
