@@ -170,8 +170,8 @@ def _compiled_topology(tissue: Tissue) -> dict:
     width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
     slot-major, with the vertex incidence (:func:`_incidence`) and the cell → half-edge
     incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
-    :func:`_incidence_tables` (rebuilt after every T1; its many small ops took 1.5 ms eager
-    against 0.66 ms compiled on the budding sheet); the tables are the same either way."""
+    :func:`_incidence_tables` (rebuilt after every T1, many small ops: `benchmarks/bench_widths.py` times the
+    rebuild on the budding sheet, README); the tables are the same either way."""
     loop_he, loops = _cut_loops(tissue)
     args = (loop_he, loops, tissue.face, tissue.origin, tissue.next, tissue.edge_alive)
     for a in args:
