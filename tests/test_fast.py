@@ -294,3 +294,41 @@ def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
         energy_module._compiled_any_width(t.x, *both)
     e_s, f_s = tv.energy_and_forces(t, p, compile=True, dynamic_widths=True)
     assert torch.equal(e_s, e_b) or torch.allclose(f_s, f_b, atol=1e-12)  # (compile may pick eager)
+
+
+def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forces():
+    """After a T1 in one tissue of four, the compiled kernel's cached tables are rebuilt for
+    that row only (the cached dict kept, in place): they equal a fresh build at the same
+    width and walk, and the compiled kernel gives the same bits as from fresh tables. A T1
+    that widens the widest cell rebuilds them all."""
+    from torchvertex import topology as topo
+
+    def t1(t, row, k=40):
+        edges = torch.full((t.batch_size, 1), -1)
+        edges[row] = int(torch.nonzero(topo.eligible_edges(t)[row]).flatten()[k])
+        return topo.transition(t, edges)[0]
+
+    def tables(t):
+        energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
+        return energy_module._TOPOLOGY_CACHE["compiled"][2]
+
+    t = tv.hex_sheet(8, 8, batch_size=4, seed=[0, 1, 2, 3], z_noise=0.1)
+    p = tv.Params(c=0.1)
+    energy_module._TOPOLOGY_CACHE.clear()
+    value = tables(t)
+    assert value["loops"].shape[2] == 6
+    t = t1(t, 1)  # seven-sided cells: wider than the cached tables
+    value, old = tables(t), value
+    assert value is not old and value["loops"].shape[2] == 8
+    K, walk = 8, value["vinc"].shape[2] // 2
+    t = t1(t, 2)
+    args = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
+    assert tables(t) is value  # updated in place, not rebuilt
+    fresh = energy_module._tables_call(t, K, walk)
+    for k in fresh:
+        assert k == "n_vertices" or torch.equal(fresh[k], value[k]), k
+    e, f, _ = energy_module._compiled_any_width(t.x, *args)
+    energy_module._TOPOLOGY_CACHE.clear()
+    e0, f0, _ = energy_module._compiled_any_width(t.x, *energy_module._kernel_args(
+        t, p, with_incidence=True, dynamic_widths=True))
+    assert torch.equal(e, e0) and torch.equal(f, f0)

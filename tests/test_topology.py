@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import pandas as pd
 import pytest
 import torch
 
@@ -266,6 +268,28 @@ def test_t1_storm_is_visible_in_the_log_and_damped_by_the_stochastic_policy():
     assert attempts["det"][0] >= 10  # a storm: one junction flipped at least 10 times
     assert attempts["sto"][0] < attempts["det"][0] and attempts["sto"][1]["kept"] > 0
     assert attempts["merge"][1]["merge"] > 0 and attempts["merge"][0] <= attempts["sto"][0]
+
+
+def test_the_kernel_on_the_tissues_with_short_edges_only_gives_the_whole_batch_result():
+    """On CPU the pass runs the T1 kernel on the sub-batch of tissues with a short edge
+    (``skip_idle``); a run in a batch of four, two of them in a storm, ends bit for bit as
+    with the kernel on the whole batch (``skip_idle=False``), with the same event log."""
+    sheet = tv.hex_sheet(9, 10, batch_size=4, seed=[0, 1, 2, 3], type_names=("cell", "hot"))
+    types = (torch.rand(4, sheet.n_cells, generator=torch.Generator().manual_seed(0)) < 0.4).long()
+    sheet = sheet.replace(cell_type=types * torch.tensor([[1], [0], [1], [0]]))
+    pattern = tv.uniform_pattern(("cell", "hot"), tension={("hot", "hot"): 4.0})
+    cfg = tv.DynamicsConfig(integrator="euler", dt_max=0.002, max_step=0.01, t_max=0.5, record_every=100)
+    policies = ["stochastic", "intercalate", "intercalate", "stochastic"]
+    runs = []
+    for skip in (True, False):
+        tp = topo.T1Pass(policies, skip_idle=skip)
+        runs.append((tv.simulate(sheet, pattern, cfg, topology=tp).tissue, tp.events()))
+    (sub, ev_sub), (whole, ev_whole) = runs
+    assert set(ev_sub["tissue"]) == {0, 2} and len(ev_sub) >= 10
+    pd.testing.assert_frame_equal(ev_sub, ev_whole)
+    for f in dataclasses.fields(sub):
+        if isinstance(getattr(sub, f.name), torch.Tensor):
+            assert torch.equal(getattr(sub, f.name), getattr(whole, f.name)), f.name
 
 
 # ------------------------------------------------------------ event log

@@ -129,12 +129,48 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
     identity and version of its tables, or on CPU by comparing them."""
     key = (tissue.loops, tissue.loop_he, tissue.face)
     hit = _TOPOLOGY_CACHE.get(kind)
-    if (hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices
-            and same_tables(hit[0], hit[1], key)):
+    fits = hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices
+    if fits and same_tables(hit[0], hit[1], key):
         value = hit[2]
     else:
-        value = build(tissue)
+        value = _update_rows(hit, tissue) if fits and kind == "compiled" else None
+        if value is None:
+            value = build(tissue)
     _TOPOLOGY_CACHE[kind] = (key, tuple(t._version for t in key), value)
+    return value
+
+
+def _update_rows(hit: tuple, tissue: Tissue) -> dict | None:
+    """The cached compiled tables ``hit`` updated in place for a tissue whose topology
+    differs from the cached one in at most half of its rows (a T1 pass changes a few
+    tissues of a batch): those rows are rebuilt at the cached width ``K'`` and walk length,
+    the rest kept (CPU; finding the rows is a host sync). ``None`` where that does not
+    apply: another batch or shapes, cached tables modified since, a changed row wider than
+    ``K'`` or with a longer walk, or tables sharing storage. Kept at a wider ``K'`` or
+    walk than a fresh build would choose, a tissue's energy and forces are the same bits
+    (trailing empty slots add exact zeros, ``tests/test_fast.py``)."""
+    cached, versions, value = hit
+    now = (tissue.loops, tissue.loop_he, tissue.face)
+    B = tissue.batch_size
+    if (tissue.device.type != "cpu" or B < 3 or versions != tuple(t._version for t in cached)
+            or any(a.shape != b.shape for a, b in zip(cached, now))):
+        return None
+    changed = torch.zeros(B, dtype=torch.bool)
+    for a, b in zip(cached, now):
+        changed |= (a != b).flatten(1).any(1)
+    n = int(changed.sum())
+    tables = [t for t in value.values() if isinstance(t, torch.Tensor)]
+    tables += [tissue.loops, tissue.loop_he, tissue.face, tissue.origin, tissue.next, tissue.edge_alive]
+    if n > B // 2 or len({t.untyped_storage().data_ptr() for t in tables}) < len(tables):
+        return None
+    rows = torch.argsort(~changed, stable=True)[:max(n, 2)]  # at least two: dynamo would compile a batch of one
+    sub = tissue.select(rows)
+    K, walk = value["loops"].shape[2], value["vinc"].shape[2] // 2
+    if live_width(sub.loop_mask) > K or _walk_length(sub) > walk:
+        return None
+    for name, t in _tables_call(sub, K, walk).items():
+        if isinstance(t, torch.Tensor):
+            value[name].index_copy_(0, rows, t)
     return value
 
 
@@ -172,15 +208,22 @@ def _compiled_topology(tissue: Tissue) -> dict:
     incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
     :func:`_incidence_tables` (rebuilt after every T1, many small ops: `benchmarks/bench_widths.py` times the
     rebuild on the budding sheet, README); the tables are the same either way."""
-    loop_he, loops = _cut_loops(tissue)
-    args = (loop_he, loops, tissue.face, tissue.origin, tissue.next, tissue.edge_alive)
+    loop_he, _ = _cut_loops(tissue)
+    return _tables_call(tissue, loop_he.shape[2], _walk_length(tissue))
+
+
+def _tables_call(tissue: Tissue, K: int, walk: int) -> dict:
+    """The compiled :func:`_incidence_tables` of ``tissue`` at width ``K`` and walk length
+    ``walk`` (batch and width dynamic)."""
+    args = (tissue.loop_he[..., :K], tissue.loops[..., :K], tissue.face, tissue.origin, tissue.next,
+            tissue.edge_alive)
     for a in args:
         torch._dynamo.maybe_mark_dynamic(a, 0)
     for a in args[:2]:
         torch._dynamo.maybe_mark_dynamic(a, 2)
     if "tables" not in _COMPILED:
         _COMPILED["tables"] = torch.compile(_incidence_tables, dynamic=None, options=TABLE_OPTIONS)
-    return _COMPILED["tables"](*args, tissue.dtype, tissue.n_vertices, _walk_length(tissue))
+    return _COMPILED["tables"](*args, tissue.dtype, tissue.n_vertices, walk)
 
 
 def _incidence_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor, origin: torch.Tensor,
@@ -247,8 +290,9 @@ _ARGS_CACHE: dict[str, tuple] = {}
 def _args_key(tissue: Tissue, params: Params, topology: tuple) -> tuple:
     """What the kernel arguments depend on beyond the cached topology: the topology tensors
     themselves (by identity), the live edges and the parameters (by identity and version)."""
-    values = (tissue.face, tissue.edge_alive, params, *(getattr(params, n) for n in ("a", "b", "A0", "sigma", "c")))
-    return topology + values, tuple(v._version if isinstance(v, torch.Tensor) else None for v in values)
+    refs = topology + (tissue.face, tissue.edge_alive, params, *(getattr(params, n) for n in ("a", "b", "A0",
+                                                                                            "sigma", "c")))
+    return refs, tuple(v._version if isinstance(v, torch.Tensor) else None for v in refs)
 
 
 def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False, dynamic_widths: bool = False

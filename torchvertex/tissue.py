@@ -224,6 +224,18 @@ class Tissue:
             fields[f.name] = v
         return Tissue(**fields)
 
+    def put(self, index: torch.Tensor, before: Tissue, after: Tissue) -> Tissue:
+        """This batch with the rows ``index`` ``[n]`` replaced by those of ``after``, the
+        result of some step applied to ``before = self.select(index)``: only the fields
+        that the step replaced (other objects in ``after`` than in ``before``) are copied."""
+        fields = {}
+        for f in dataclasses.fields(self):
+            v, new = getattr(self, f.name), getattr(after, f.name)
+            if isinstance(v, torch.Tensor) and new is not getattr(before, f.name):
+                v = v.index_copy(0, index, new)
+            fields[f.name] = v
+        return Tissue(**fields)
+
     def polygons(self, b: int = 0) -> list[list[int]]:
         """Vertex loops of tissue ``b`` as Python lists (for export and inspection)."""
         loops = self.loops[b].cpu().numpy()

@@ -245,10 +245,7 @@ class T1Pass:
             if not (skip and not bool(short.any())):  # (no short edge at all: eligibility need not be known)
                 short = short & eligible_edges(tissue)
         if not (skip and not bool(short.any())):
-            args = (tissue, short, length, self.policy_codes(tissue), self.new_length_factor, self.stochastic,
-                    self.max_events, self.rounds, self.max_valence)
-            compiled = self.compile and self.energy_rule is None
-            tissue, log, capacity, rejected = resolve_compiled(*args) if compiled else resolve(*args, self.energy_rule)
+            tissue, log, capacity, rejected = self._resolve(tissue, short, length, skip)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
             if self.energy_rule is not None:
@@ -265,6 +262,35 @@ class T1Pass:
         if self._calls % self.flush_every == 0:
             self.flush()
         return tissue
+
+    def _resolve(self, tissue: Tissue, short: torch.Tensor, length: torch.Tensor, skip: bool
+                 ) -> tuple[Tissue, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The T1 kernel on the tissues with a short edge: with ``skip`` (CPU, where finding
+        them costs no sync) and without the energy rule, on the sub-batch of those rows
+        only, at least two (dynamo would compile a batch of one again), then written back:
+        a row without a short edge leaves the kernel unchanged, and a row's result does not
+        depend on its batch. Returns what :func:`.kernel.resolve` returns, for the whole batch."""
+        codes = self.policy_codes(tissue)
+        rows = None
+        if skip and self.energy_rule is None and tissue.batch_size > 2:
+            active = short.any(1)
+            n = int(active.sum())
+            if n < tissue.batch_size:
+                rows = torch.argsort(~active, stable=True)[:max(n, 2)]
+        sub = tissue if rows is None else tissue.select(rows)
+        if rows is not None:
+            short, length = short[rows], length[rows]
+            codes = codes[:1].expand(len(rows)) if codes.stride(0) == 0 else codes[rows]  # strides: no recompile
+        args = (sub, short, length, codes, self.new_length_factor, self.stochastic, self.max_events, self.rounds,
+                self.max_valence)
+        new, log, capacity, rejected = resolve_compiled(*args) if self.compile and self.energy_rule is None \
+            else resolve(*args, self.energy_rule)
+        if rows is None:
+            return new, log, capacity, rejected
+        log = torch.cat([rows.to(log.dtype)[log[:, 0].long()].unsqueeze(1), log[:, 1:]], 1)
+        whole = torch.zeros_like(tissue.n_t1)
+        return (tissue.put(rows, sub, new), log, whole.index_copy(0, rows, capacity.to(whole.dtype)),
+                whole.index_copy(0, rows, rejected.to(whole.dtype)))
 
     def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, length: torch.Tensor | None,
                  skip: bool) -> Tissue:
