@@ -216,11 +216,14 @@ class Tissue:
 
     def select(self, index: torch.Tensor | Sequence[int] | slice) -> Tissue:
         """The sub-batch of the tissues at ``index``."""
+        if not isinstance(index, slice):
+            index = torch.as_tensor(index, device=self.device)
+            index = (index.nonzero() if index.dtype == torch.bool else index).long().view(-1)
         fields = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, torch.Tensor):
-                v = v[index] if isinstance(index, slice) else v[torch.as_tensor(index, device=v.device)]
+                v = v[index] if isinstance(index, slice) else v.index_select(0, index)
             fields[f.name] = v
         return Tissue(**fields)
 
