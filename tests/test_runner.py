@@ -51,6 +51,35 @@ def test_compaction_equals_the_uncompacted_run(uncompacted):
     assert_same_tissue(a["tissue"], b["tissue"])
 
 
+def test_the_last_running_tissue_keeps_a_frozen_companion_in_compiled_runs(uncompacted, monkeypatch):
+    """Compiled, a compaction leaves the last running tissue a stopped companion (a batch of
+    one would recompile every function): the run still equals the uncompacted one bit for
+    bit and counts the same tissue-steps as compaction without it. (The rule is keyed on
+    ``dynamics.compile``; here it is forced on an eager run.)"""
+    from torchvertex import runner
+
+    plain = budding.run(_config(compact_every=40))
+    kept, padded = runner._kept_rows, runner._padded
+    companions = []
+
+    def kept_rows(stopped, compiled):
+        keep = kept(stopped, True)
+        companions.append(len(keep) == 2 and int((~stopped).sum()) == 1)
+        return keep
+
+    monkeypatch.setattr(runner, "_kept_rows", kept_rows)
+    monkeypatch.setattr(runner, "_padded", lambda status, compiled: padded(status, True))
+    paired = budding.run(_config(compact_every=40))
+    assert any(companions)
+    a, b = uncompacted, paired
+    pd.testing.assert_frame_equal(a["results"].drop(columns="wall_time"), b["results"].drop(columns="wall_time"),
+                                  check_exact=True)
+    pd.testing.assert_frame_equal(a["timeseries"], b["timeseries"], check_exact=True)
+    pd.testing.assert_frame_equal(a["events"], b["events"], check_exact=True)
+    assert_same_tissue(a["tissue"], b["tissue"])
+    assert b["tissue_steps"] == plain["tissue_steps"] < a["tissue_steps"]
+
+
 def test_rows_and_events_agree(uncompacted):
     res, ev = uncompacted["results"], uncompacted["events"]
     t1 = ev[ev["kind"] == "t1"].groupby("tissue").size().reindex(res["tissue"]).fillna(0).to_numpy()

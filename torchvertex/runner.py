@@ -329,13 +329,32 @@ def _trajectory(out: Path | None, ensemble: Ensemble, every: int) -> Any:
     return TrajectoryWriter(out / "trajectory.h5", every=None, final=False, source=ensemble.source, mode="w")
 
 
+def _kept_rows(stopped: np.ndarray, compiled: bool) -> np.ndarray:
+    """The rows a compaction keeps: the running tissues and, compiled, where only one is
+    left of a batch of several, one stopped tissue beside it: dynamo would compile every
+    function again for a batch of one (it specialises size 1, and then the strides of its
+    size-1 dimension). The stopped tissue rides along frozen (no step, T1 or status change
+    touches a tissue that is not running) and is written back unchanged."""
+    keep = np.flatnonzero(~stopped)
+    if compiled and len(keep) == 1 and len(stopped) > 1:
+        keep = np.sort(np.append(keep, np.flatnonzero(stopped)[0]))
+    return keep
+
+
+def _padded(status: torch.Tensor, compiled: bool) -> int:
+    """1 if the kept rows ``status [n]`` hold a stopped tissue kept only as the running
+    one's companion (:func:`_kept_rows`; not counted in the tissue-steps), else 0."""
+    return int(compiled and status.numel() == 2 and int((status == RUNNING).sum()) == 1)
+
+
 def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, rec: Any, compact_every: int,
           trajectory_every: int, progress: bool) -> tuple[RunState, int]:
     """Step, check, write and compact until every tissue stopped; returns the final
     whole-ensemble state and the tissue-steps taken."""
-    ids = np.flatnonzero((full.tissue.status == RUNNING).cpu().numpy())
-    job.finish(full, np.arange(full.tissue.batch_size), ensemble.source, np.flatnonzero(~np.isin(
-        np.arange(full.tissue.batch_size), ids)))
+    stopped = (full.tissue.status != RUNNING).cpu().numpy()
+    ids = _kept_rows(stopped, cfg.compile)
+    padded = _padded(full.tissue.status[torch.as_tensor(ids, device=full.tissue.device)], cfg.compile)
+    job.finish(full, np.arange(full.tissue.batch_size), ensemble.source, np.flatnonzero(stopped))
     state, source, ext, topo = full.select(ids), _select_source(ensemble.source, ids, full.tissue.batch_size), \
         _select_ext(ensemble.ext, ids), ensemble.topology
     if hasattr(topo, "select") and len(ids) < full.tissue.batch_size:
@@ -347,7 +366,7 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
     while len(ids) and state.step < cfg.max_steps:
         until = min((state.step // cfg.check_every + 1) * cfg.check_every, cfg.max_steps)
         records: list[torch.Tensor] = []
-        tissue_steps += (until - state.step) * len(ids)
+        tissue_steps += (until - state.step) * (len(ids) - padded)
         state = integrate(state, source, cfg, ext, topo, until, records)
         if state.step >= cfg.max_steps:
             left = state.tissue.status == RUNNING
@@ -366,12 +385,15 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
             bar.refresh()
         if stopped.all():
             break
-        if compact_every and state.step % compact_every == 0 and stopped.any():
-            keep = np.flatnonzero(~stopped)
-            if hasattr(topo, "select"):
-                topo.select(keep)
-            state, source, ext = state.select(keep), _select_source(source, keep, len(ids)), _select_ext(ext, keep)
-            ids = ids[keep]
+        if compact_every and state.step % compact_every == 0:
+            keep = _kept_rows(stopped, cfg.compile)
+            if len(keep) < len(ids):
+                if hasattr(topo, "select"):
+                    topo.select(keep)
+                state, source, ext = state.select(keep), _select_source(source, keep, len(ids)), _select_ext(ext,
+                                                                                                              keep)
+                ids = ids[keep]
+            padded = _padded(state.tissue.status, cfg.compile)
     if bar is not None:
         bar.close()
     return full.replace(step=state.step), tissue_steps

@@ -296,7 +296,8 @@ class T1Pass:
                  skip: bool) -> Tissue:
         """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
         the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
-        if self.compile:
+        if self.compile:  # the lengths always given: one graph, not one with and one without them
+            length = edge_lengths(tissue) if length is None else length
             crushed, blocked = t2_candidates_compiled(tissue, threshold, length, params.A0, self.t2_area)
         else:
             if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
