@@ -92,6 +92,8 @@ class T1Pass:
             to a Python bool, which on CPU costs nothing (CPU tensors are synchronous) but
             on an accelerator would stall its queue; the default (None) skips on CPU only,
             so on a GPU the pass runs its fixed-shape kernel every step without a sync.
+            Where it skips, the T1 kernel also runs on the tissues with a short edge
+            only (the same result, bit for bit).
         log_capacity: rows of the on-device event buffer between flushes.
         flush_every: calls between flushes of the event buffer to the host (the pass's only
             host sync; overflowing rows are counted and reported with a warning).
