@@ -10,7 +10,8 @@ runner owns the rest:
   :class:`~torchvertex.dynamics.RunState` (tissue *and* step-controller state) is
   selected, not restarted, and the topology pass follows (its call counter is the run's
   step, its event log is taken every check), so a compacted run equals the uncompacted one
-  bit for bit;
+  bit for bit. A compiled run keeps a stopped tissue beside its last running one
+  (:func:`_kept_rows`: a batch of one would be compiled again);
 * the standard outputs of a job in ``out_dir``, each rewritten atomically
   (:mod:`torchvertex.results`) at the check where a tissue is first seen stopped:
   ``results.parquet`` (its row), ``timeseries.parquet`` (its whole record),
