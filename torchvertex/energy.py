@@ -19,7 +19,7 @@ from .geometry import Geometry, geometry
 from .kernels import gather_rows, live_width, norm
 from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, half_edge_weights, loop_tension
-from .tissue import Tissue, same_tables
+from .tissue import Tissue, rows_first, same_tables
 
 
 def area_elasticity_energy(area: torch.Tensor, a: Value, A0: Value) -> torch.Tensor:
@@ -163,7 +163,7 @@ def _update_rows(hit: tuple, tissue: Tissue) -> dict | None:
     tables += [tissue.loops, tissue.loop_he, tissue.face, tissue.origin, tissue.next, tissue.edge_alive]
     if n > B // 2 or len({t.untyped_storage().data_ptr() for t in tables}) < len(tables):
         return None
-    rows = torch.argsort(~changed, stable=True)[:max(n, 2)]  # at least two: dynamo would compile a batch of one
+    rows = rows_first(changed, n)
     sub = tissue.select(rows)
     K, walk = value["loops"].shape[2], value["vinc"].shape[2] // 2
     if live_width(sub.loop_mask) > K or _walk_length(sub) > walk:

@@ -219,6 +219,7 @@ class Tissue:
         if not isinstance(index, slice):
             index = torch.as_tensor(index, device=self.device)
             index = (index.nonzero() if index.dtype == torch.bool else index).long().view(-1)
+            index = torch.where(index < 0, index + self.batch_size, index)  # as indexing does
         fields = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -373,6 +374,13 @@ def build_loops(
 SUPPORTED_DTYPES = (torch.float64, torch.float32)
 #: Relative tolerance of the degenerate-geometry checks (edge length, polygon area).
 _DEGENERATE = 1e-9
+
+
+def rows_first(mask: torch.Tensor, n: int) -> torch.Tensor:
+    """The ``n`` rows where ``mask [B]`` is true (in order), then others up to at least two:
+    the sub-batch a step runs on, never a batch of one (dynamo would compile every function
+    it meets again for it)."""
+    return torch.argsort(~mask, stable=True)[:max(n, 2)]
 
 
 def same_tables(cached: Sequence[torch.Tensor], cached_versions: tuple, now: Sequence[torch.Tensor]) -> bool:

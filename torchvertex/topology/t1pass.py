@@ -17,7 +17,7 @@ from ..geometry import edge_lengths
 from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
-from ..tissue import RUNNING, Tissue
+from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
 from .invariants import check_topology, euler_characteristic
 from .kernel import (
@@ -278,7 +278,7 @@ class T1Pass:
             active = short.any(1)
             n = int(active.sum())
             if n < tissue.batch_size:
-                rows = torch.argsort(~active, stable=True)[:max(n, 2)]
+                rows = rows_first(active, n)
         sub = tissue if rows is None else tissue.select(rows)
         if rows is not None:
             short, length = short[rows], length[rows]
