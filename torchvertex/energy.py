@@ -16,7 +16,7 @@ from collections.abc import Callable
 import torch
 
 from .geometry import Geometry, geometry
-from .kernels import gather_rows, live_width, norm
+from .kernels import gather_rows, live_width, norm, sum_incident
 from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, half_edge_weights, loop_tension
 from .tissue import Tissue, rows_first, same_tables
@@ -392,11 +392,8 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
     ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
-    ``vinc [B, V, M]`` (see :func:`_fitted_topology`); ``mask, wsig [B, K, C]`` (slots outside the cells); ``c,
-    interior [B, E]``; ``hface [B, H]`` the cell of each half-edge; ``finc [B, C, K]``. The
-    index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
-    The vector area is taken about each loop's first vertex, detached: the sum is
-    origin-independent, so every derivative is unchanged.
+    ``vinc [B, V, M]`` (see :func:`_fitted_topology`); the rest as :func:`_kernel_on_loops`.
+    The index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
     """
     # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
     # The closed loops end with the first vertex again: the edge out of slot k ends at slot
@@ -408,7 +405,26 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
         xl = gather_rows(x, loops.view(B, C * K1)).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
     else:
         B, K1, C = loops.shape
-        xl = gather_rows(x, loops.view(B, K1 * C), vinc).view(B, K1, C, 3).permute(0, 3, 1, 2)
+        xl = _slot_major(gather_rows(x, loops.view(B, K1 * C), vinc), B, K1, C)
+    return _kernel_on_loops(xl, mask, wsig, a, b, A0, c, hface, finc, interior)
+
+
+def _slot_major(flat: torch.Tensor, B: int, K1: int, C: int) -> torch.Tensor:
+    """``[B, 3, K + 1, C]`` view of the loop positions ``flat [B, (K + 1)·C, 3]`` (slot-major)."""
+    return flat.view(B, K1, C, 3).permute(0, 3, 1, 2)
+
+
+def _kernel_on_loops(xl: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value, b: Value, A0: Value,
+                     c: torch.Tensor | None, hface: torch.Tensor | None, finc: torch.Tensor | None,
+                     interior: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_kernel_with_area` from the closed loops' positions ``xl [B, 3, K + 1, C]``.
+
+    ``mask, wsig [B, K, C]`` (slots outside the cells); ``c, interior [B, E]``; ``hface
+    [B, H]`` the cell of each half-edge; ``finc [B, C, K]``. The vector area is taken about
+    each loop's first vertex, detached: the sum is origin-independent, so every derivative
+    is unchanged.
+    """
+    B = xl.shape[0]
     xc = xl - xl[:, :, :1].detach()
     xr, xn = xc[:, :, :-1], xc[:, :, 1:]
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
@@ -420,7 +436,7 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(slot_sum(length), b)) * alive
     total = (cell + slot_sum(wsig * length)).sum(-1)
     if c is not None:
-        normal = va / area.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
+        normal = va / area.clamp_min(torch.finfo(xl.dtype).tiny).unsqueeze(-1)
         n = gather_rows(normal, hface, finc).view(B, -1, 2, 3)
         total = total + (c * (1.0 - (n[:, :, 0] * n[:, :, 1]).sum(-1)) * interior).sum(-1)
     area = area.detach()
@@ -446,14 +462,32 @@ def _forces_of(fn: object, x: torch.Tensor, args: tuple) -> tuple[torch.Tensor, 
 
 def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`_kernel_energy_and_forces` by ``torch.func.grad``: one graph holding the energy
-    and its backward, which ``torch.compile`` fuses as a whole."""
+    and its backward, which ``torch.compile`` fuses as a whole.
 
-    def total(x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        e, min_area = _kernel_with_area(x, *args)
+    With the vertex incidence ``vinc`` (args[1]) the gradient is taken with respect to the
+    gathered loop positions and carried back to the vertices by the gather's adjoint,
+    :func:`~torchvertex.kernels.sum_incident` (the chain rule's last step, written out):
+    traced through ``torch.func.grad``, the :class:`~torchvertex.kernels.IncidenceGather`
+    of the function's own input is inlined as a plain gather, whose backward inductor runs
+    as a serial ``scatter_add`` fallback with an int64 copy of the index.
+    """
+    loops, vinc = args[0], args[1]
+    if vinc is None:
+        def total(x: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+            e, min_area = _kernel_with_area(x, *args)
+            return e.sum(), (e, min_area)
+
+        grad, (e, min_area) = torch.func.grad(total, has_aux=True)(x)
+        return e, -grad, min_area
+    B, K1, C = loops.shape
+
+    def total_on_loops(flat: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        e, min_area = _kernel_on_loops(_slot_major(flat, B, K1, C), *args[2:])
         return e.sum(), (e, min_area)
 
-    grad, (e, min_area) = torch.func.grad(total, has_aux=True)(x)
-    return e, -grad, min_area
+    flat = gather_rows(x, loops.view(B, K1 * C))
+    g, (e, min_area) = torch.func.grad(total_on_loops, has_aux=True)(flat)
+    return e, -sum_incident(g, vinc), min_area
 
 
 _COMPILED: dict[str, object] = {}

@@ -40,7 +40,7 @@ def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return src.gather(1, index.unsqueeze(-1).expand(*index.shape, src.shape[-1]))
 
 
-def _sum_incident(g: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
+def sum_incident(g: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
     """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc == N``: zero)."""
     B, R, M = inc.shape
     padded = torch.cat([g, g.new_zeros(B, 1, g.shape[-1])], 1)
@@ -70,7 +70,7 @@ class IncidenceSum(torch.autograd.Function):
 
     @staticmethod
     def forward(g: torch.Tensor, index: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
-        return _sum_incident(g, inc)
+        return sum_incident(g, inc)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
