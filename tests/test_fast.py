@@ -43,6 +43,16 @@ def test_incidence_gather_gradcheck_and_gradgradcheck():
     assert torch.autograd.gradcheck(fn, (src,))
     assert torch.autograd.gradgradcheck(fn, (src,))
 
+    # the column form (coordinates first, the incidence slot-major) of the same gather
+    cols, inc_t = src.detach().transpose(1, 2).contiguous().requires_grad_(True), inc.transpose(1, 2).contiguous()
+    assert torch.equal(gather_rows(cols, index, inc_t, columns=True), gather_rows(src, index).transpose(1, 2))
+
+    def fn_columns(s):
+        return gather_rows(s, index, inc_t, columns=True) ** 2
+
+    assert torch.autograd.gradcheck(fn_columns, (cols,))
+    assert torch.autograd.gradgradcheck(fn_columns, (cols,))
+
 
 def test_incidence_lists_every_active_slot_once():
     index = torch.tensor([[0, 2, 2, 1, 2, 0]])

@@ -205,7 +205,7 @@ def _compiled_topology(tissue: Tissue) -> dict:
     """The compiled kernel's tables (CPU): the loops cut to the live width (as for eager; the
     width is a dynamic dimension of the compiled graph, :func:`_mark_dynamic`), closed and
     slot-major, with the vertex incidence (:func:`_incidence`) and the cell → half-edge
-    incidence ``finc [B, C, K]`` (sentinel ``H``). Built by a ``torch.compile``-d
+    incidence ``finc [B, K, C]`` (sentinel ``H``, slot-major). Built by a ``torch.compile``-d
     :func:`_incidence_tables` (rebuilt after every T1, many small ops: `benchmarks/bench_widths.py` times the
     rebuild on the budding sheet, README); the tables are the same either way."""
     loop_he, _ = _cut_loops(tissue)
@@ -231,12 +231,12 @@ def _incidence_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Te
                       walk: int) -> dict:
     """:func:`_loop_tables` and the incidence tables of the compiled kernel (int32: half the
     index traffic): closed slot-major loops ``closed_t [B, K + 1, C]``, ``vinc [B, V, M]``
-    and ``finc [B, C, K]``."""
+    and ``finc [B, K, C]`` (slot-major, as ``closed_t``)."""
     value = _loop_tables(loop_he, loops, face, dtype, n_vertices)
     mask, he = value["mask"], value["he"]
     vinc = _incidence(he, mask, face.shape[1], n_vertices, origin, next_he, edge_alive, walk)
     return dict(value, vinc=vinc.int(), closed_t=value["closed"].transpose(1, 2).int().contiguous(),
-                finc=torch.where(mask, he, face.shape[1]).int())
+                finc=torch.where(mask, he, face.shape[1]).transpose(1, 2).int().contiguous())
 
 
 def _walk_length(tissue: Tissue) -> int:
@@ -332,8 +332,8 @@ def _mark_dynamic(args: tuple, widths: bool = False) -> tuple:
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
-    if widths:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig [B, K, C], finc [B, C, K]
-        for i, dim in ((0, 1), (1, 2), (2, 1), (3, 1), (9, 2)):
+    if widths:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig, finc [B, K, C]
+        for i, dim in ((0, 1), (1, 2), (2, 1), (3, 1), (9, 1)):
             if isinstance(args[i], torch.Tensor):
                 torch._dynamo.maybe_mark_dynamic(args[i], dim)
     return args
@@ -420,25 +420,33 @@ def _kernel_on_loops(xl: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a
     """:func:`_kernel_with_area` from the closed loops' positions ``xl [B, 3, K + 1, C]``.
 
     ``mask, wsig [B, K, C]`` (slots outside the cells); ``c, interior [B, E]``; ``hface
-    [B, H]`` the cell of each half-edge; ``finc [B, C, K]``. The vector area is taken about
-    each loop's first vertex, detached: the sum is origin-independent, so every derivative
-    is unchanged.
+    [B, H]`` the cell of each half-edge; ``finc [B, K, C]`` (or ``None``: the native gather).
+    The vector area is taken about each loop's first vertex, detached: the sum is
+    origin-independent, so every derivative is unchanged.
     """
     B = xl.shape[0]
     xc = xl - xl[:, :, :1].detach()
     xr, xn = xc[:, :, :-1], xc[:, :, 1:]
     (x0, y0, z0), (x1, y1, z1) = xr.unbind(1), xn.unbind(1)
+    # with the cell incidence (the compiled kernel's tables) the vector areas and normals
+    # stay coordinate-first, [B, 3, C]: their loops vectorise along the cells, not the 3 axes
+    axis = 1 if finc is not None else -1
     va = 0.5 * torch.stack((slot_sum(y0 * z1 - z0 * y1), slot_sum(z0 * x1 - x0 * z1),
-                            slot_sum(x0 * y1 - y0 * x1)), -1)
-    area = norm(va)
+                            slot_sum(x0 * y1 - y0 * x1)), axis)
+    area = norm(va, dim=axis)
     length = norm(xn - xr, mask, dim=1)
     alive = mask[:, 0]  # a dead (extruded) cell has no real loop slot and no energy
     cell = (area_elasticity_energy(area, a, A0) + perimeter_elasticity_energy(slot_sum(length), b)) * alive
     total = (cell + slot_sum(wsig * length)).sum(-1)
     if c is not None:
-        normal = va / area.clamp_min(torch.finfo(xl.dtype).tiny).unsqueeze(-1)
-        n = gather_rows(normal, hface, finc).view(B, -1, 2, 3)
-        total = total + (c * (1.0 - (n[:, :, 0] * n[:, :, 1]).sum(-1)) * interior).sum(-1)
+        normal = va / area.clamp_min(torch.finfo(xl.dtype).tiny).unsqueeze(axis)
+        if finc is not None:  # [B, 3, E, 2]: the normals of each edge's two cells
+            n = gather_rows(normal, hface, finc, columns=True).view(B, 3, -1, 2)
+            dot = (n[..., 0] * n[..., 1]).sum(1)
+        else:
+            n = gather_rows(normal, hface).view(B, -1, 2, 3)
+            dot = (n[:, :, 0] * n[:, :, 1]).sum(-1)
+        total = total + (c * (1.0 - dot) * interior).sum(-1)
     area = area.detach()
     return total, torch.where(alive, area, math.inf).amin(-1)
 

@@ -35,60 +35,71 @@ def norm(v: torch.Tensor, positive: torch.Tensor | None = None, dim: int = -1) -
     return torch.where(pos, safe * safe.rsqrt(), 0.0)
 
 
-def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``[B, N, D]`` rows ``src[b, index[b, n]]`` of ``src [B, R, D]``."""
+def _gather_rows(src: torch.Tensor, index: torch.Tensor, columns: bool = False) -> torch.Tensor:
+    """``[B, N, D]`` rows ``src[b, index[b, n]]`` of ``src [B, R, D]``; ``columns``: ``[B, D, N]``
+    columns ``src[b, :, index[b, n]]`` of ``src [B, D, R]``."""
+    if columns:
+        return src.gather(2, index.unsqueeze(1).expand(src.shape[0], src.shape[1], index.shape[-1]))
     return src.gather(1, index.unsqueeze(-1).expand(*index.shape, src.shape[-1]))
 
 
-def sum_incident(g: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
-    """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc == N``: zero)."""
+def sum_incident(g: torch.Tensor, inc: torch.Tensor, columns: bool = False) -> torch.Tensor:
+    """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc == N``: zero);
+    ``columns``: ``[B, D, R]`` sums ``Σ_m g[b, :, inc[b, m, r]]`` of ``g [B, D, N]``, with
+    ``inc [B, M, R]`` (the sums then vectorise along ``R``)."""
+    if columns:
+        B, M, R = inc.shape
+        padded = torch.cat([g, g.new_zeros(B, g.shape[1], 1)], 2)
+        return _gather_rows(padded, inc.reshape(B, M * R), True).view(B, -1, M, R).sum(2)
     B, R, M = inc.shape
     padded = torch.cat([g, g.new_zeros(B, 1, g.shape[-1])], 1)
     return _gather_rows(padded, inc.reshape(B, R * M)).view(B, R, M, -1).sum(2)
 
 
 class IncidenceGather(torch.autograd.Function):
-    """``y = src[b, index]`` with the backward :class:`IncidenceSum` over ``inc``."""
+    """``y = src[b, index]`` (rows, or ``columns``) with the backward :class:`IncidenceSum` over ``inc``."""
 
     @staticmethod
-    def forward(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
-        return _gather_rows(src, index)
+    def forward(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor, columns: bool) -> torch.Tensor:
+        return _gather_rows(src, index, columns)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
-        _, index, inc = inputs
+        _, index, inc, ctx.columns = inputs
         ctx.save_for_backward(index, inc)
 
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         index, inc = ctx.saved_tensors
-        return IncidenceSum.apply(g, index, inc), None, None
+        return IncidenceSum.apply(g, index, inc, ctx.columns), None, None, None
 
 
 class IncidenceSum(torch.autograd.Function):
     """The adjoint of :class:`IncidenceGather`: ``g_src[b, r] = Σ_m g[b, inc[b, r, m]]``."""
 
     @staticmethod
-    def forward(g: torch.Tensor, index: torch.Tensor, inc: torch.Tensor) -> torch.Tensor:
-        return sum_incident(g, inc)
+    def forward(g: torch.Tensor, index: torch.Tensor, inc: torch.Tensor, columns: bool) -> torch.Tensor:
+        return sum_incident(g, inc, columns)
 
     @staticmethod
     def setup_context(ctx, inputs, output) -> None:
-        _, index, inc = inputs
+        _, index, inc, ctx.columns = inputs
         ctx.save_for_backward(index, inc)
 
     @staticmethod
     def backward(ctx, gg: torch.Tensor):
         index, inc = ctx.saved_tensors
-        return IncidenceGather.apply(gg, index, inc), None, None
+        return IncidenceGather.apply(gg, index, inc, ctx.columns), None, None, None
 
 
-def gather_rows(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor | None = None) -> torch.Tensor:
+def gather_rows(src: torch.Tensor, index: torch.Tensor, inc: torch.Tensor | None = None,
+                columns: bool = False) -> torch.Tensor:
     """``[B, N, D]`` rows of ``src [B, R, D]`` at ``index [B, N]``; with an incidence table
-    ``inc [B, R, M]`` (:func:`incidence`) the backward is a gather instead of a scatter-add."""
+    ``inc [B, R, M]`` (:func:`incidence`) the backward is a gather instead of a scatter-add.
+    ``columns``: ``[B, D, N]`` columns of ``src [B, D, R]``, with ``inc [B, M, R]``."""
     if inc is None:
-        return _gather_rows(src, index)
-    return IncidenceGather.apply(src, index, inc)
+        return _gather_rows(src, index, columns)
+    return IncidenceGather.apply(src, index, inc, columns)
 
 
 def slot_sum(v: torch.Tensor) -> torch.Tensor:
