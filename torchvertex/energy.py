@@ -332,8 +332,8 @@ def _mark_dynamic(args: tuple, widths: bool = False) -> tuple:
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
-    if widths:  # loops [B, K + 1, C], vinc [B, V, M], mask, wsig, finc [B, K, C]
-        for i, dim in ((0, 1), (1, 2), (2, 1), (3, 1), (9, 1)):
+    if widths:  # loops [B, K + 1, C], vinc [B, M, V], mask, wsig, finc [B, K, C]
+        for i, dim in ((0, 1), (1, 1), (2, 1), (3, 1), (9, 1)):
             if isinstance(args[i], torch.Tensor):
                 torch._dynamo.maybe_mark_dynamic(args[i], dim)
     return args
@@ -358,8 +358,8 @@ def _build_kernel_args(tissue: Tissue, params: Params, topology: tuple) -> tuple
         c = _batched(c, B, tissue.n_edges)
         if not isinstance(c, torch.Tensor):
             c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
-    if vinc is not None:  # the compiled kernel's indices as int32: half the index traffic
-        loops, vinc, finc = loops.int(), vinc.int(), finc.int()
+    if vinc is not None:  # the compiled kernel's indices as int32 (half the index traffic), vinc [B, M, V]
+        loops, vinc, finc = loops.int(), vinc.transpose(1, 2).int().contiguous(), finc.int()
         hface = None if hface is None else hface.int()
     return (loops, vinc, mask, wsig, _batched(params.a, B, C), _batched(params.b, B, C),
             _batched(params.A0, B, C), c, hface, finc, interior)
@@ -392,7 +392,8 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
     ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
-    ``vinc [B, V, M]`` (see :func:`_fitted_topology`); the rest as :func:`_kernel_on_loops`.
+    ``vinc [B, M, V]`` (:func:`_fitted_topology`'s ``[B, V, M]`` transposed, so that its
+    sums vectorise along the vertices); the rest as :func:`_kernel_on_loops`.
     The index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
     """
     # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
@@ -405,13 +406,8 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
         xl = gather_rows(x, loops.view(B, C * K1)).view(B, C, K1, 3).permute(0, 3, 2, 1).contiguous()
     else:
         B, K1, C = loops.shape
-        xl = _slot_major(gather_rows(x, loops.view(B, K1 * C), vinc), B, K1, C)
+        xl = gather_rows(x.transpose(1, 2), loops.view(B, K1 * C), vinc, columns=True).view(B, 3, K1, C)
     return _kernel_on_loops(xl, mask, wsig, a, b, A0, c, hface, finc, interior)
-
-
-def _slot_major(flat: torch.Tensor, B: int, K1: int, C: int) -> torch.Tensor:
-    """``[B, 3, K + 1, C]`` view of the loop positions ``flat [B, (K + 1)·C, 3]`` (slot-major)."""
-    return flat.view(B, K1, C, 3).permute(0, 3, 1, 2)
 
 
 def _kernel_on_loops(xl: torch.Tensor, mask: torch.Tensor, wsig: torch.Tensor, a: Value, b: Value, A0: Value,
@@ -489,13 +485,13 @@ def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Te
         return e, -grad, min_area
     B, K1, C = loops.shape
 
-    def total_on_loops(flat: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
-        e, min_area = _kernel_on_loops(_slot_major(flat, B, K1, C), *args[2:])
+    def total_on_loops(xl: torch.Tensor) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        e, min_area = _kernel_on_loops(xl.view(B, 3, K1, C), *args[2:])
         return e.sum(), (e, min_area)
 
-    flat = gather_rows(x, loops.view(B, K1 * C))
-    g, (e, min_area) = torch.func.grad(total_on_loops, has_aux=True)(flat)
-    return e, -sum_incident(g, vinc), min_area
+    xl = gather_rows(x.transpose(1, 2), loops.view(B, K1 * C), columns=True)  # [B, 3, (K + 1)·C]
+    g, (e, min_area) = torch.func.grad(total_on_loops, has_aux=True)(xl)
+    return e, -sum_incident(g, vinc, columns=True).transpose(1, 2).contiguous(), min_area
 
 
 _COMPILED: dict[str, object] = {}
