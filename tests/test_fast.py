@@ -141,6 +141,25 @@ def test_compiled_kernel_equals_eager():
     assert torch.allclose(e0, e2, rtol=1e-12) and torch.allclose(f0, f2, atol=1e-12)
 
 
+def test_compiled_kernel_runs_no_scatter():
+    """The compiled kernel's backward is gathers over the incidence tables: no aten scatter
+    fallback runs (traced through ``torch.func.grad``, an ``IncidenceGather`` of the
+    function's own input used to be inlined as a plain gather, whose backward was a serial
+    ``scatter_reduce_`` with an int64 copy of the index)."""
+    from torch.profiler import profile
+
+    t = _sheet(batch=3, seed=5)
+    for dynamic in (False, True):
+        args = energy_module._kernel_args(t, tv.Params(c=0.05), with_incidence=True, dynamic_widths=dynamic)
+        fn = energy_module._compiled_any_width if dynamic else energy_module._compiled_energy_and_forces
+        fn(t.x, *args)
+        with profile() as prof:
+            fn(t.x, *args)
+        ops = {e.key for e in prof.key_averages()}
+        assert any(k.startswith("## Call CompiledFxGraph") for k in ops), ops
+        assert not any("scatter" in k or "index_add" in k for k in ops), ops
+
+
 def test_forces_do_not_depend_on_the_widest_cell_of_the_batch():
     """The loops are cut to the batch's widest live cell; a tissue's energy and forces must
     be the same bits alone and beside a tissue with a 7-sided cell (wider loops)."""
