@@ -327,8 +327,8 @@ def _mark_dynamic(args: tuple, widths: bool = False) -> tuple:
     ``widths`` (the compiled kernel's arguments), the slot and incidence widths too: one
     compiled graph then serves every loop width that T1s bring, and its sums over slots
     run as one loop over the slots per vector of cells, so trailing zero slots change no
-    bit (``tests/test_fast.py``). A graph per width (static) is a little faster at a
-    fixed width (README, seventh round: 139 against 144 µs per tissue) but not batch-invariant."""
+    bit (``tests/test_fast.py``). A graph per width (static) is hardly faster at a
+    fixed width (``benchmarks/bench_widths.py``, README) and not batch-invariant."""
     for v in args:
         if isinstance(v, torch.Tensor) and v.dim() >= 1:
             torch._dynamo.maybe_mark_dynamic(v, 0)
@@ -570,7 +570,7 @@ def energy_and_forces(
             memory budget (GPU), see :func:`auto_chunk_size`.
         dynamic_widths: with ``compile``, one compiled graph for every loop width (CPU):
             no recompiles when T1s change the widest cell, and a tissue's forces the same
-            bits in any batch; a little slower than a graph per width at a fixed width.
+            bits in any batch; about as fast as a graph per width at a fixed width.
             :func:`~torchvertex.simulate` sets it when the run has a topology pass.
     The forces are not masked by the constraints (``tissue.free``); the dynamics does that.
     """
