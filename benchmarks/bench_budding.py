@@ -98,6 +98,8 @@ def _phases(compiled: bool = False):
 
     from torchvertex import dynamics, outcomes, topology
 
+    energy = importlib.import_module("torchvertex.energy")
+
     try:  # the pass's own module (a plain topology.py in older code, with ``_resolve``)
         t1pass = importlib.import_module("torchvertex.topology.t1pass")
     except ImportError:
@@ -116,7 +118,13 @@ def _phases(compiled: bool = False):
               ("  pass: T1 kernel (compiled)", t1pass, "resolve_compiled"),
               ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
               ("  pass: pinch detection", outcomes.PinchCriterion, "apply"),
-              ("  pass: pinch detection (compiled)", t1pass, "pinch_compiled")]
+              ("  pass: pinch detection (compiled)", t1pass, "pinch_compiled"),
+              ("  evaluate: topology tables (_fitted_topology)", energy, "_fitted_topology"),
+              ("  evaluate: table comparisons (same_tables)", energy, "same_tables"),
+              ("  evaluate: changed rows rebuilt (_update_rows)", energy, "_update_rows"),
+              ("  evaluate: arguments built (_build_kernel_args)", energy, "_build_kernel_args"),
+              ("  evaluate: kernel choice (_pick_kernel)", energy, "_pick_kernel"),
+              ("  evaluate: compiled kernel calls (_run_compiled)", energy, "_run_compiled")]
     if compiled:  # the fused step (dynamics._fused) calls these inside compiled code: time the calls instead
         owners = [o for o in owners if o[2] not in ("step", "check_status", "stiffness_estimate")]
         owners.insert(1, ("fused step code (euler, settle)", dynamics, "_fused"))
@@ -135,18 +143,20 @@ def profile_job(args: argparse.Namespace) -> None:
     compiled = args.compile or args.topology_compile == "on"  # warm-up: compile every kernel the job runs
     budding.run(job(args.profile_steps if compiled else 20, args.seeds, args.compile, args.topology_compile))
     spent: dict[str, float] = {}
+    calls: dict[str, int] = {}
     saved = []
     from torchvertex import dynamics
 
     for label, owner, name in _phases(args.compile and hasattr(dynamics, "_fused")):
         fn = getattr(owner, name)
         saved.append((owner, name, fn))
-        spent[label] = 0.0
+        spent[label], calls[label] = 0.0, 0
 
         def timed(*a, _fn=fn, _label=label, **k):
             t0 = time.perf_counter()
             out = _fn(*a, **k)
             spent[_label] += time.perf_counter() - t0
+            calls[_label] += 1
             return out
 
         setattr(owner, name, timed)
@@ -158,11 +168,11 @@ def profile_job(args: argparse.Namespace) -> None:
     n = int(out["steps"])
     print(f"\nprofile of this code: {args.profile_steps} steps, {out['tissue_steps']} tissue-steps, {wall:.2f} s, "
           f"{out['tissue_steps'] / wall:.0f} tissue-steps/s (timers on)")
-    print("\n| phase | ms / step | share of the job |\n|---|---|---|")
+    print("\n| phase | ms / step | calls / step | share of the job |\n|---|---|---|---|")
     for label, sec in spent.items():
-        print(f"| {label} | {sec / n * 1e3:.3f} | {100 * sec / wall:.1f} % |")
+        print(f"| {label} | {sec / n * 1e3:.3f} | {calls[label] / n:.2f} | {100 * sec / wall:.1f} % |")
     top = sum(v for k, v in spent.items() if not k.startswith("  "))
-    print(f"| rest (loop, runner, outputs) | {(wall - top) / n * 1e3:.3f} | {100 * (wall - top) / wall:.1f} % |")
+    print(f"| rest (loop, runner, outputs) | {(wall - top) / n * 1e3:.3f} | | {100 * (wall - top) / wall:.1f} % |")
     with profile() as p:
         budding.run(cfg)
     print("\ntop ops by self time:")

@@ -65,8 +65,8 @@ def test_incidence_lists_every_active_slot_once():
 def test_fitted_loops_equal_full_width_energy_and_forces():
     t = _sheet()
     p = tv.Params(c=0.05)
-    loops, mask, vinc, *_ = energy_module._fitted_topology(t, with_incidence=True)
-    assert loops.shape[2] == 6 == live_width(t.loop_mask)
+    closed, mask, vinc, *_ = energy_module._fitted_topology(t, with_incidence=True)
+    assert closed.shape[1] == 7 and mask.shape[1] == 6 == live_width(t.loop_mask)
     assert vinc.shape[2] >= 3
     e, f = tv.energy_and_forces(t, p)
     terms = tv.energy_terms(t, p)
@@ -288,13 +288,16 @@ def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
     assert int(t.n_t2.sum()) > 0 and not bool(t.vertex_alive.all())
     v = energy_module._compiled_topology(t)
     eager = energy_module._incidence_tables(*energy_module._cut_loops(t), t.face, t.origin, t.next, t.edge_alive,
-                                            t.dtype, t.n_vertices, energy_module._walk_length(t))
+                                            t.dtype, t.n_vertices, energy_module._walk_length(t.origin, t.edge_alive,
+                                                                                              t.n_vertices))
     assert eager.keys() == v.keys()
     for k in eager:  # the compiled build gives the eager tables
         assert k == "n_vertices" or torch.equal(eager[k], v[k]), k
     B, K1, C = v["closed_t"].shape
-    active = loop_slots_active(torch.cat([v["mask"], torch.zeros_like(v["mask"][..., :1])], -1))
-    ref = incidence(v["closed"].reshape(B, C * K1), active.reshape(B, C * K1), t.n_vertices)
+    mask = v["mask_t"].transpose(1, 2)
+    active = loop_slots_active(torch.cat([mask, torch.zeros_like(mask[..., :1])], -1))
+    closed = v["closed_t"].transpose(1, 2).long()
+    ref = incidence(closed.reshape(B, C * K1), active.reshape(B, C * K1), t.n_vertices)
     ref = torch.where(ref < C * K1, (ref % K1) * C + ref // K1, K1 * C)
     for b in range(B):
         for i in range(t.n_vertices):
@@ -345,15 +348,15 @@ def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forc
     p = tv.Params(c=0.1)
     energy_module._TOPOLOGY_CACHE.clear()
     value = tables(t)
-    assert value["loops"].shape[2] == 6
+    assert value["mask_t"].shape[1] == 6
     t = t1(t, 1)  # seven-sided cells: wider than the cached tables
     value, old = tables(t), value
-    assert value is not old and value["loops"].shape[2] == 8
+    assert value is not old and value["mask_t"].shape[1] == 8
     K, walk = 8, value["vinc"].shape[2] // 2
     t = t1(t, 2)
     args = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
     assert tables(t) is value  # updated in place, not rebuilt
-    fresh = energy_module._tables_call(t, K, walk)
+    fresh = energy_module._tables_call(energy_module._table_inputs(t), K, walk, t.dtype, t.n_vertices)
     for k in fresh:
         assert k == "n_vertices" or torch.equal(fresh[k], value[k]), k
     e, f, _ = energy_module._compiled_any_width(t.x, *args)

@@ -213,7 +213,7 @@ def step(tissue: Tissue, source: ParamSource, cfg: DynamicsConfig, ext: External
     Returns the new tissue, ``accept[B]`` and the parameters the step used.
     """
     if state is None:
-        params = resolve_params(source, tissue)
+        params = resolve_params(source, tissue, cfg.compile)
         e0, f0, v0 = velocity(tissue, params, cfg, ext)
     else:
         params, e0, f0, v0 = state
@@ -388,7 +388,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
     if state.cache is not None and state.cache[0] is source:
         params, e, f, v = state.cache[1:]
     else:
-        params = resolve_params(source, tissue)
+        params = resolve_params(source, tissue, cfg.compile)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
         tissue = check_status(tissue, e, f, cfg, amin, quiet)
     _sync_pass(topology, state.step)
@@ -409,7 +409,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
         stepped = tissue
         if topology is not None:
             tissue = topology(tissue, params)
-        params = resolve_params(source, tissue)
+        params = resolve_params(source, tissue, cfg.compile)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
         smooth = accept if stepped is tissue else accept & ~_topology_changed(stepped, tissue)
         if fused:

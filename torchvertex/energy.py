@@ -91,37 +91,30 @@ def _batched(v: Value, batch: int, n: int) -> Value:
 _TOPOLOGY_CACHE: dict[str, tuple] = {}
 
 
-def _fitted_topology(tissue: Tissue, with_incidence: bool = False, transposed: bool = False
-                     ) -> tuple[torch.Tensor | None, ...]:
+def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torch.Tensor | None, ...]:
     """Loops cut to the live width (and, on request, their incidence tables), cached per topology.
 
-    Returns loops ``[B, C, K']`` int64 (``K'`` the largest live number of sides, rounded up
-    to even), mask ``[B, C, K']``, the vertex → loop-slot incidence ``[B, V, M]``, the cell →
-    half-edge incidence ``[B, C, K']`` (sentinel ``H``), the tension weights ``[B, C, K']``
-    and the edge of each slot ``[B, C, K']``. The cache holds the last topology seen (a step
+    Returns the loops *closed*, ``[B, C, K' + 1]`` int64 (``K'`` the largest live number of
+    sides, rounded up to even): each loop followed by its first vertex again, so that the
+    edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
+    extra one), whatever the width; the mask ``[B, K', C]``, the vertex → loop-slot
+    incidence ``[B, V, M]``, the cell → half-edge incidence ``[B, K', C]`` (sentinel ``H``),
+    the tension weights ``[B, K', C]`` and the edge of each slot ``[B, K', C]`` (the kernel's
+    layout: slots outside the cells). The cache holds the last topology seen (a step
     without a topology change reuses it; on CPU an equal copy is recognised by comparing
     the tables). The incidence tables are built only ``with_incidence`` and on CPU (``None``
     otherwise: the gathers keep their native scatter backward); off the CPU the width stays
-    ``max_sides``: the width and ``M`` are host syncs. ``transposed``: mask, weights and
-    edges as ``[B, K', C]`` (the kernel's layout, slots outside the cells), and the loops
-    *closed*, ``[B, C, K' + 1]``: each loop followed by its first vertex again, so that the
-    edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
-    extra one), whatever the width. With the incidence tables the closed loops come
-    slot-major, ``[B, K' + 1, C]``, and the vertex incidence indexes them (each vertex's
-    positions in the cell-major order, so the sums are added in the same order): the
-    compiled kernel then loads indices and vectorises along the cells, not along the
-    ``K' + 1`` slots.
+    ``max_sides``: the width and ``M`` are host syncs. With the incidence tables the closed
+    loops come slot-major, ``[B, K' + 1, C]`` int32, and the vertex incidence indexes them
+    (each vertex's positions in the cell-major order, so the sums are added in the same
+    order): the compiled kernel then loads indices and vectorises along the cells, not
+    along the ``K' + 1`` slots.
     """
-    cpu = tissue.device.type == "cpu"
-    if with_incidence and cpu:
+    if with_incidence and tissue.device.type == "cpu":
         value = _cached_topology(tissue, "compiled", _compiled_topology)
-    else:
-        value = _cached_topology(tissue, "eager", _eager_topology)
-    inc = (value.get("vinc"), value.get("finc")) if with_incidence else (None, None)
-    if transposed:
-        closed = value["closed_t"] if with_incidence and cpu else value["closed"]
-        return closed, value["mask_t"], *inc, value["weights_t"], value["edge_t"]
-    return value["loops"], value["mask"], *inc, value["weights"], value["edge"]
+        return value["closed_t"], value["mask_t"], value["vinc"], value["finc"], value["weights_t"], value["edge_t"]
+    value = _cached_topology(tissue, "eager", _eager_topology)
+    return value["closed"], value["mask_t"], None, None, value["weights_t"], value["edge_t"]
 
 
 def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict]) -> dict:
@@ -129,7 +122,7 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
     identity and version of its tables, or on CPU by comparing them."""
     key = (tissue.loops, tissue.loop_he, tissue.face)
     hit = _TOPOLOGY_CACHE.get(kind)
-    fits = hit is not None and hit[2]["weights"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices
+    fits = hit is not None and hit[2]["weights_t"].dtype == tissue.dtype and hit[2]["n_vertices"] == tissue.n_vertices
     if fits and same_tables(hit[0], hit[1], key):
         value = hit[2]
     else:
@@ -138,6 +131,19 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
             value = build(tissue)
     _TOPOLOGY_CACHE[kind] = (key, tuple(t._version for t in key), value)
     return value
+
+
+def _changed_rows(cached: tuple, now: tuple) -> torch.Tensor:
+    """``[B]`` bool, the rows where any of the tables ``now`` differs from ``cached`` (same
+    shapes), compared as int64 words where the rows allow (half the elements of int32)."""
+    changed = None
+    for a, b in zip(cached, now):
+        a, b = a.flatten(1), b.flatten(1)
+        if a.dtype == torch.int32 and a.shape[1] % 2 == 0 and a.is_contiguous() and b.is_contiguous():
+            a, b = a.view(torch.int64), b.view(torch.int64)
+        row = (a != b).any(1)
+        changed = row if changed is None else changed | row
+    return changed
 
 
 def _update_rows(hit: tuple, tissue: Tissue) -> dict | None:
@@ -155,23 +161,26 @@ def _update_rows(hit: tuple, tissue: Tissue) -> dict | None:
     if (tissue.device.type != "cpu" or B < 3 or versions != tuple(t._version for t in cached)
             or any(a.shape != b.shape for a, b in zip(cached, now))):
         return None
-    changed = torch.zeros(B, dtype=torch.bool)
-    for a, b in zip(cached, now):
-        changed |= (a != b).flatten(1).any(1)
+    changed = _changed_rows(cached, now)
     n = int(changed.sum())
-    tables = [t for t in value.values() if isinstance(t, torch.Tensor)]
-    tables += [tissue.loops, tissue.loop_he, tissue.face, tissue.origin, tissue.next, tissue.edge_alive]
+    inputs = _table_inputs(tissue)
+    tables = [t for t in value.values() if isinstance(t, torch.Tensor)] + list(inputs)
     if n > B // 2 or len({t.untyped_storage().data_ptr() for t in tables}) < len(tables):
         return None
     rows = rows_first(changed, n)
-    sub = tissue.select(rows)
-    K, walk = value["loops"].shape[2], value["vinc"].shape[2] // 2
-    if live_width(sub.loop_mask) > K or _walk_length(sub) > walk:
+    sub = tuple(t.index_select(0, rows) for t in inputs)
+    K, walk = value["mask_t"].shape[1], value["vinc"].shape[2] // 2
+    if live_width(sub[0] >= 0) > K or _walk_length(sub[3], sub[5], tissue.n_vertices) > walk:
         return None
-    for name, t in _tables_call(sub, K, walk).items():
+    for name, t in _tables_call(sub, K, walk, tissue.dtype, tissue.n_vertices).items():
         if isinstance(t, torch.Tensor):
             value[name].index_copy_(0, rows, t)
     return value
+
+
+def _table_inputs(tissue: Tissue) -> tuple[torch.Tensor, ...]:
+    """What the compiled tables are built from: ``loop_he, loops, face, origin, next, edge_alive``."""
+    return tissue.loop_he, tissue.loops, tissue.face, tissue.origin, tissue.next, tissue.edge_alive
 
 
 def _eager_topology(tissue: Tissue) -> dict:
@@ -189,14 +198,15 @@ def _cut_loops(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
 
 def _loop_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor, dtype: torch.dtype,
                  n_vertices: int) -> dict:
-    """The eager tables from the cut ``loop_he, loops [B, C, K]`` and ``face [B, H]``."""
+    """The eager tables from the cut ``loop_he, loops [B, C, K]`` and ``face [B, H]``: the
+    closed loops ``[B, C, K + 1]`` (int64) and, slots outside the cells, the mask, tension
+    weights and edges ``[B, K, C]``."""
     he = loop_he.long()
     mask = he >= 0
     weights = half_edge_weights(loop_he, face, dtype)
     loops = loops.long()
     edge = he.clamp_min(0) >> 1
-    return {"loops": loops.contiguous(), "closed": torch.cat([loops, loops[..., :1]], -1), "mask": mask, "he": he,
-            "weights": weights, "edge": edge, "n_vertices": n_vertices,
+    return {"closed": torch.cat([loops, loops[..., :1]], -1), "n_vertices": n_vertices,
             "mask_t": mask.transpose(1, 2).contiguous(), "weights_t": weights.transpose(1, 2).contiguous(),
             "edge_t": edge.transpose(1, 2).contiguous()}
 
@@ -208,42 +218,44 @@ def _compiled_topology(tissue: Tissue) -> dict:
     incidence ``finc [B, K, C]`` (sentinel ``H``, slot-major). Built by a ``torch.compile``-d
     :func:`_incidence_tables` (rebuilt after every T1, many small ops: `benchmarks/bench_widths.py` times the
     rebuild on the budding sheet, README); the tables are the same either way."""
-    loop_he, _ = _cut_loops(tissue)
-    return _tables_call(tissue, loop_he.shape[2], _walk_length(tissue))
+    inputs = _table_inputs(tissue)
+    walk = _walk_length(tissue.origin, tissue.edge_alive, tissue.n_vertices)
+    return _tables_call(inputs, _cut_loops(tissue)[0].shape[2], walk, tissue.dtype, tissue.n_vertices)
 
 
-def _tables_call(tissue: Tissue, K: int, walk: int) -> dict:
-    """The compiled :func:`_incidence_tables` of ``tissue`` at width ``K`` and walk length
-    ``walk`` (batch and width dynamic)."""
-    args = (tissue.loop_he[..., :K], tissue.loops[..., :K], tissue.face, tissue.origin, tissue.next,
-            tissue.edge_alive)
+def _tables_call(inputs: tuple[torch.Tensor, ...], K: int, walk: int, dtype: torch.dtype, n_vertices: int) -> dict:
+    """The compiled :func:`_incidence_tables` of the :func:`_table_inputs` ``inputs`` at width
+    ``K`` and walk length ``walk`` (batch and width dynamic)."""
+    args = (inputs[0][..., :K], inputs[1][..., :K]) + tuple(inputs[2:])
     for a in args:
         torch._dynamo.maybe_mark_dynamic(a, 0)
     for a in args[:2]:
         torch._dynamo.maybe_mark_dynamic(a, 2)
     if "tables" not in _COMPILED:
         _COMPILED["tables"] = torch.compile(_incidence_tables, dynamic=None, options=TABLE_OPTIONS)
-    return _COMPILED["tables"](*args, tissue.dtype, tissue.n_vertices, walk)
+    return _COMPILED["tables"](*args, dtype, n_vertices, walk)
 
 
 def _incidence_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Tensor, origin: torch.Tensor,
                       next_he: torch.Tensor, edge_alive: torch.Tensor, dtype: torch.dtype, n_vertices: int,
                       walk: int) -> dict:
-    """:func:`_loop_tables` and the incidence tables of the compiled kernel (int32: half the
-    index traffic): closed slot-major loops ``closed_t [B, K + 1, C]``, ``vinc [B, V, M]``
-    and ``finc [B, K, C]`` (slot-major, as ``closed_t``)."""
+    """The compiled kernel's tables (int32 indices: half the index traffic): the mask, tension
+    weights and edges of :func:`_loop_tables`, the closed slot-major loops ``closed_t [B, K + 1, C]``,
+    ``vinc [B, V, M]`` and ``finc [B, K, C]`` (slot-major, as ``closed_t``)."""
     value = _loop_tables(loop_he, loops, face, dtype, n_vertices)
-    mask, he = value["mask"], value["he"]
+    he = loop_he.long()
+    mask = he >= 0
     vinc = _incidence(he, mask, face.shape[1], n_vertices, origin, next_he, edge_alive, walk)
-    return dict(value, vinc=vinc.int(), closed_t=value["closed"].transpose(1, 2).int().contiguous(),
+    closed = value.pop("closed")
+    return dict(value, vinc=vinc.int(), closed_t=closed.transpose(1, 2).int().contiguous(),
                 finc=torch.where(mask, he, face.shape[1]).transpose(1, 2).int().contiguous())
 
 
-def _walk_length(tissue: Tissue) -> int:
+def _walk_length(origin: torch.Tensor, edge_alive: torch.Tensor, n_vertices: int) -> int:
     """Steps of the walk round a vertex: the largest number of live half-edges leaving a
-    vertex, at least 3 (a host sync)."""
-    org = torch.where(tissue.edge_alive.repeat_interleave(2, dim=1), tissue.origin.long(), tissue.n_vertices)
-    valence = torch.zeros(tissue.batch_size, tissue.n_vertices + 1, dtype=torch.long, device=tissue.device)
+    vertex, at least 3 (a host sync); ``origin [B, H]``, ``edge_alive [B, E]``."""
+    org = torch.where(edge_alive.repeat_interleave(2, dim=1), origin.long(), n_vertices)
+    valence = torch.zeros(origin.shape[0], n_vertices + 1, dtype=torch.long, device=origin.device)
     valence.scatter_add_(1, org, torch.ones_like(org))
     return max(int(valence[:, :-1].amax()), 3)
 
@@ -305,7 +317,7 @@ def _kernel_args(tissue: Tissue, params: Params, with_incidence: bool = False, d
     without a change rebuilds nothing; its tensors' batch dimension (and with
     ``dynamic_widths`` their widths, :func:`_mark_dynamic`) is marked dynamic once.
     """
-    topology = _fitted_topology(tissue, with_incidence, transposed=True)
+    topology = _fitted_topology(tissue, with_incidence)
     refs, versions = _args_key(tissue, params, topology)
     kind = "dynamic" if dynamic_widths and topology[2] is not None else "static"  # widths: CPU tables only
     hit = _ARGS_CACHE.get(kind)

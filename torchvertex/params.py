@@ -130,11 +130,14 @@ def loop_tension(tissue: Tissue, sigma: Value) -> torch.Tensor:
     return w * sig.gather(1, edge.flatten(1)).view_as(edge)
 
 
-def resolve_params(source: Any, tissue: Tissue) -> Params:
+def resolve_params(source: Any, tissue: Tissue, compile: bool = False) -> Params:
     """Parameters of ``tissue`` now from ``source``: a :class:`Params`, anything with
-    ``resolve`` (a :class:`~torchvertex.Pattern`), or a callable of the tissue."""
+    ``resolve`` (a :class:`~torchvertex.Pattern`), or a callable of the tissue. ``compile``:
+    a :class:`~torchvertex.Pattern` resolves its topology-dependent part compiled (the
+    same values; :meth:`~torchvertex.Pattern.resolve`)."""
     if isinstance(source, Params):
         return source
     if hasattr(source, "resolve"):
-        return source.resolve(tissue)
+        return source.resolve(tissue, compile=True) if compile and getattr(source, "compiles", False) \
+            else source.resolve(tissue)
     return source(tissue)

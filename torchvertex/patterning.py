@@ -88,6 +88,8 @@ class Pattern:
     ramps: tuple[Ramp, ...] = ()
     profiles: tuple[MidlineProfile, ...] = ()
     has_bending: bool | None = None
+    #: :meth:`resolve` takes ``compile`` (:func:`~torchvertex.params.resolve_params`).
+    compiles = True
 
     def __post_init__(self) -> None:
         if self.has_bending is None:  # decided once here, so resolve() needs no host sync
@@ -278,13 +280,7 @@ class Pattern:
     def edge_types(self, tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Types of the cells on the two sides of each edge ``[B, E]`` (clamped) and the
         boundary flag ``[B, E]`` (true where one side is outside the sheet)."""
-        faces = tissue.edge_faces.long()
-        ct = tissue.cell_type
-        t = ct.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
-        outside = faces < 0
-        t0 = torch.where(outside[..., 0], t[..., 1], t[..., 0])
-        t1 = torch.where(outside[..., 1], t[..., 0], t[..., 1])
-        return t0, t1, outside.any(-1)
+        return _edge_types(tissue.face, tissue.cell_type)
 
     def draw_noise(self, tissue: Tissue, mask: torch.Tensor | None = None) -> Tissue:
         """Redraw ``edge_noise`` (uniform in [-1, 1]) on the edges in ``mask`` ``[B, E]``
@@ -299,42 +295,42 @@ class Pattern:
         if self.batch_size not in (1, tissue.batch_size):
             raise ConfigError(f"pattern has batch {self.batch_size}, tissue has {tissue.batch_size}")
 
-    def resolve(self, tissue: Tissue) -> Params:
+    def resolve(self, tissue: Tissue, compile: bool = False) -> Params:
         """Per-element :class:`Params` for the tissue's current types, times and positions.
 
         What depends on the topology, the cell types and the edge noise only is kept and
         used again while those tensors are the same objects, unmodified (a step without a
         topology change); the ramps (times) and profiles (positions) are applied on top at
-        every call."""
+        every call. ``compile``: that part, recomputed after every topology change, runs as
+        one ``torch.compile``-d function (the same values: gathers, selections and one
+        product; the batch dimension dynamic)."""
         key = (tissue.face, tissue.cell_type, tissue.edge_noise)
         hit = _RESOLVED.get("last")
         reuse = hit is not None and hit[0] is self and same_tables(hit[1], hit[2], key)
-        fixed = hit[3] if reuse else self._fixed(tissue)
+        fixed = hit[3] if reuse else self._fixed(tissue, compile)
         _RESOLVED["last"] = (self, key, tuple(t._version for t in key), fixed)
         if not (self.ramps or self.profiles):
             return fixed["params"]
         return self._modulated(tissue, fixed)
 
-    def _fixed(self, tissue: Tissue) -> dict:
+    def _fixed(self, tissue: Tissue, compile: bool = False) -> dict:
         """The parts of :meth:`resolve` that do not change between topology changes."""
         self._check(tissue)
-        B, T = tissue.batch_size, len(self.type_names)
-        ct = tissue.cell_type
-
-        def cellwise(table: torch.Tensor) -> torch.Tensor:
-            return table.expand(B, T).gather(1, ct)
-
-        t0, t1, boundary = self.edge_types(tissue)
-        flat = t0 * T + t1
-        sigma = self.sigma.expand(B, T, T).reshape(B, T * T).gather(1, flat)
-        sigma = torch.where(boundary, self.boundary_sigma.expand(B, T).gather(1, t0), sigma)
-        amp = self.noise.expand(B, T, T).reshape(B, T * T).gather(1, flat)
-        noise = 1 + amp * tissue.edge_noise
-        c = self.c.expand(B, T, T).reshape(B, T * T).gather(1, flat) * ~boundary if self.has_bending else 0.0
-        params = Params.resolved(a=cellwise(self.a), b=cellwise(self.b), sigma=sigma * noise, A0=cellwise(self.A0),
-                                 c=c)
-        return {"params": params, "sigma": sigma, "noise": noise, "lo": torch.minimum(t0, t1),
-                "hi": torch.maximum(t0, t1), "boundary": boundary}
+        args = (tissue.face, tissue.cell_type, tissue.edge_noise, self.a, self.b, self.A0, self.sigma,
+                self.boundary_sigma, self.noise, self.c if self.has_bending else None)
+        if compile:
+            fn = _COMPILED.get("fixed")
+            if fn is None:
+                fn = _COMPILED["fixed"] = torch.compile(_fixed_tables, dynamic=None, options=COMPILE_OPTIONS)
+            for v in args:
+                if isinstance(v, torch.Tensor) and v.shape[0] == tissue.batch_size:
+                    torch._dynamo.maybe_mark_dynamic(v, 0)
+        else:
+            fn = _fixed_tables
+        out = fn(*args)
+        params = Params.resolved(a=out.pop("a"), b=out.pop("b"), sigma=out.pop("tension"),
+                                 A0=out.pop("A0"), c=out.pop("c") if self.has_bending else 0.0)
+        return dict(out, params=params)
 
     def _modulated(self, tissue: Tissue, fixed: dict) -> Params:
         """:meth:`resolve` with ramps or profiles: their tensions on the fixed parts."""
@@ -354,6 +350,51 @@ class Pattern:
 
 
 _RESOLVED: dict[str, tuple] = {}
+_COMPILED: dict[str, Callable] = {}
+
+#: Inductor options of the compiled :func:`_fixed_tables`: a loop of table lookups
+#: (indirect loads), which vectorised code gathers lane by lane, so no vectorisation (on
+#: the budding job's batch, vectorised code was about as slow as eager and this about 3x
+#: faster; ``benchmarks/bench_budding.py``'s profile gives the job's ``resolve_params``).
+COMPILE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False, "cpp.simdlen": 1}
+
+
+def _edge_types(face: torch.Tensor, cell_type: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:meth:`Pattern.edge_types` from ``face [B, H]`` and ``cell_type [B, C]``."""
+    faces = face.long().view(face.shape[0], -1, 2)
+    t = cell_type.gather(1, faces.clamp_min(0).flatten(1)).view_as(faces)
+    outside = faces < 0
+    t0 = torch.where(outside[..., 0], t[..., 1], t[..., 0])
+    t1 = torch.where(outside[..., 1], t[..., 0], t[..., 1])
+    return t0, t1, outside.any(-1)
+
+
+def _fixed_tables(face: torch.Tensor, cell_type: torch.Tensor, edge_noise: torch.Tensor, a: torch.Tensor,
+                  b: torch.Tensor, A0: torch.Tensor, sigma: torch.Tensor, boundary_sigma: torch.Tensor,
+                  noise: torch.Tensor, c: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """:meth:`Pattern._fixed`'s tensors from the tissue's ``face [B, H]``, ``cell_type [B, C]``,
+    ``edge_noise [B, E]`` and the pattern's tables (``[B or 1, T]``, ``[B or 1, T, T]``; ``c``
+    None without bending): the cell parameters ``a, b, A0 [B, C]``, the edge tension before
+    noise ``sigma``, the noise factor ``noise``, their product ``tension``, the sorted type pair
+    ``lo, hi``, the boundary flag and ``c`` (zero on the boundary), all ``[B, E]``."""
+    B, T = cell_type.shape[0], a.shape[-1]
+
+    def cellwise(table: torch.Tensor) -> torch.Tensor:
+        return table.expand(B, T).gather(1, cell_type)
+
+    def pairwise(table: torch.Tensor) -> torch.Tensor:
+        return table.expand(B, T, T).reshape(B, T * T).gather(1, flat)
+
+    t0, t1, boundary = _edge_types(face, cell_type)
+    flat = t0 * T + t1
+    sig = torch.where(boundary, boundary_sigma.expand(B, T).gather(1, t0), pairwise(sigma))
+    factor = 1 + pairwise(noise) * edge_noise
+    out = {"a": cellwise(a), "b": cellwise(b), "A0": cellwise(A0), "sigma": sig, "noise": factor,
+           "tension": sig * factor, "lo": torch.minimum(t0, t1), "hi": torch.maximum(t0, t1),
+           "boundary": boundary}
+    if c is not None:
+        out["c"] = pairwise(c) * ~boundary
+    return out
 
 RAMP_KEYS = frozenset({"pair", "t0", "t1", "start", "end"})
 PROFILE_KEYS = frozenset({"pair", "centre", "base", "amp", "width"})

@@ -298,9 +298,9 @@ class T1Pass:
                  skip: bool) -> Tissue:
         """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
         the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
-        if self.compile:  # the lengths always given: one graph, not one with and one without them
-            length = edge_lengths(tissue) if length is None else length
-            crushed, blocked = t2_candidates_compiled(tissue, threshold, length, params.A0, self.t2_area)
+        if self.compile:  # the lengths always measured inside the graph (fused, cheaper than an eager
+            # edge_lengths after a T1): one graph, not one with and one without them
+            crushed, blocked = t2_candidates_compiled(tissue, threshold, None, params.A0, self.t2_area)
         else:
             if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
                 return tissue
