@@ -9,7 +9,8 @@ default). ``--compile`` runs this checkout with ``dynamics.compile=true`` (the e
 kernel with dynamic widths and its tables, the fused step code, the compiled T1 pass with
 its T2 candidates and pinch measures; their compile or cache load counts in the job's
 time) and the base with the study's default, eager: the base's compiled kernel recompiled
-at every loop width (5x slower). ``--warm`` times a second run of the job in
+at every loop width (5x slower); with ``--base-compile`` the base runs compiled too (an
+earlier compiled commit against this one). ``--warm`` times a second run of the job in
 the same process (both codes), i.e. without the one-off compile. It prints the tissue-steps/s
 of every run, the ratio of the best runs (of wall time, and of the process's CPU time, which a loaded
 machine disturbs less), whether the two codes give bit-identical final
@@ -20,6 +21,7 @@ the topology pass, and the top ops by self time).
     python benchmarks/bench_budding.py --base /tmp/base                # 8 tissues, 600 steps
     python benchmarks/bench_budding.py --base /tmp/base --steps 2000   # with T2s
     python benchmarks/bench_budding.py --base /tmp/base --steps 3000 --compile --no-profile
+    python benchmarks/bench_budding.py --base /tmp/prev --steps 1000 --compile --base-compile --warm --seeds 16
     PYTHONPATH=/tmp/base python benchmarks/bench_budding.py --repeats 0   # the base code's profile
 """
 
@@ -201,6 +203,9 @@ def main() -> None:
     ap.add_argument("--profile-steps", type=int, default=300)
     ap.add_argument("--compile", action="store_true",
                     help="dynamics.compile for this code (the energy; the pass follows it); the base runs eager")
+    ap.add_argument("--base-compile", action="store_true",
+                    help="with --compile, the base runs compiled too: this compiled code against an earlier "
+                         "compiled commit")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of each job")
     ap.add_argument("--warm", action="store_true",
                     help="time a second run of the job in its process (both codes): the rate after the one-off "
@@ -220,7 +225,7 @@ def main() -> None:
         for name, path in (("base", args.base), ("this", HERE.parent)):
             if name == "base" and path is None:
                 continue
-            r = spawn(path, args, args.compile and name == "this")
+            r = spawn(path, args, args.compile and (name == "this" or args.base_compile))
             runs[name].append(r)
             print(f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
                   f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s "

@@ -328,6 +328,31 @@ def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
     assert torch.equal(e_s, e_b) or torch.allclose(f_s, f_b, atol=1e-12)  # (compile may pick eager)
 
 
+def test_chunks_cut_to_their_own_widest_cell_give_the_same_bits():
+    """The compiled kernel's arguments of a chunk are cut to the chunk's widest cell
+    (``_narrowed``): narrower loops, the vertex incidence's sentinel moved, the same energy
+    and forces bit for bit; a chunk as wide as its widest cell is left as it is."""
+    from torchvertex import topology as topo
+
+    t = tv.hex_sheet(8, 8, batch_size=3, seed=[0, 1, 2], z_noise=0.1)
+    for k in (40, 10, 10, 10):  # tissue 2 gets cells of 7 and more sides
+        edge = int(torch.nonzero(topo.eligible_edges(t)[2]).flatten()[k])
+        t, _ = topo.transition(t, torch.tensor([[-1], [-1], [edge]]))
+    p = tv.Params(c=0.1)
+    args = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
+    assert args[2].shape[1] >= 8
+    first = tuple(v[:2] if isinstance(v, torch.Tensor) else v for v in args)
+    cut = energy_module._mark_dynamic(energy_module._narrowed(first), True)
+    assert cut[2].shape[1] == 6 and cut[0].shape[1] == 7 and int(cut[1].max()) == 7 * t.n_cells
+    e_w, f_w, a_w = energy_module._compiled_any_width(t.x[:2], *first)
+    e_n, f_n, a_n = energy_module._compiled_any_width(t.x[:2], *cut)
+    assert torch.equal(e_w, e_n) and torch.equal(f_w, f_n) and torch.equal(a_w, a_n)
+    whole = energy_module._narrowed(args)  # the batch: its widest cell (the tables are even-rounded)
+    assert whole[2].shape[1] == live_width(t.loop_mask) and energy_module._narrowed(whole) is whole
+    parts = energy_module._chunks(args, 3, 2, widths=True, narrow=True)
+    assert [p[0] for p in parts] == [slice(0, 3)]  # no chunk of one tissue
+
+
 def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forces():
     """After a T1 in one tissue of four, the compiled kernel's cached tables are rebuilt for
     that row only (the cached dict kept, in place): they equal a fresh build at the same

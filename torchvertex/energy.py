@@ -678,12 +678,17 @@ def energy_forces_min_area(
     B = x.shape[0]
     if chunk_size is None:
         chunk_size = auto_chunk_size(B, tissue.n_cells, args[2].shape[1], x.dtype, x.device, compile)
-    if chunk_size >= B:
+    narrow = dynamic_widths and args[1] is not None  # the compiled tables, widths dynamic: cut per chunk
+    if chunk_size >= B and not narrow:
         fn, a = _pick_kernel(compile, x, args, dynamic_widths)
+        return fn(x, *a)
+    parts = _chunks(args, B, chunk_size, dynamic_widths, narrow)
+    if len(parts) == 1:
+        fn, a = _pick_kernel(compile, x, parts[0][1], dynamic_widths)
         return fn(x, *a)
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
-    for sl, a in _chunks(args, B, chunk_size, dynamic_widths):  # fixed-size chunks, for cache locality
+    for sl, a in parts:  # chunks, for cache locality
         xs = x[sl]
         fn, a = _pick_kernel(compile, xs, a, dynamic_widths)
         e[sl], f[sl], min_area[sl] = fn(xs, *a)
@@ -693,18 +698,45 @@ def energy_forces_min_area(
 _CHUNKS: dict[str, tuple] = {}
 
 
-def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False) -> list[tuple[slice, tuple]]:
-    """The kernel arguments cut into chunks of ``chunk_size`` tissues, cached for the last
-    ``args`` (batch dimension, and with ``widths`` the widths, marked dynamic once)."""
+def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False, narrow: bool = False
+            ) -> list[tuple[slice, tuple]]:
+    """The kernel arguments cut into chunks of at most ``chunk_size`` tissues (as even as can
+    be, none of one tissue where the batch has more: dynamo would compile a batch of one
+    again), cached for the last ``args`` (batch dimension, and with ``widths`` the widths,
+    marked dynamic once). ``narrow``: each chunk of the compiled kernel's tables cut to its
+    own widest cell (:func:`_narrowed`)."""
     hit = _CHUNKS.get("last")
-    if hit is not None and hit[0] is args and hit[1] == chunk_size:
+    if hit is not None and hit[0] is args and hit[1] == (chunk_size, narrow):
         return hit[2]
+    n = -(-batch // chunk_size)
+    if n > 1 and batch // n < 2:
+        n = batch // 2
+    bounds = [i * batch // n for i in range(n + 1)]
     out = []
-    for lo in range(0, batch, chunk_size):
-        sl = slice(lo, lo + chunk_size)
-        out.append((sl, _mark_dynamic(tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args), widths)))
-    _CHUNKS["last"] = (args, chunk_size, out)
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        sl = slice(lo, hi)
+        part = tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
+        out.append((sl, _mark_dynamic(_narrowed(part) if narrow else part, widths)))
+    _CHUNKS["last"] = (args, (chunk_size, narrow), out)
     return out
+
+
+def _narrowed(args: tuple) -> tuple:
+    """The compiled kernel's arguments (:func:`_build_kernel_args`, with the incidence tables)
+    cut to the widest live cell ``K''`` of their tissues: the loops to ``K'' + 1`` slots, the
+    mask, tension weights and cell incidence to ``K''``, the vertex incidence's sentinel
+    moved to ``(K'' + 1)·C`` (every real entry, a slot up to a cell's closing one, lies below
+    it). The slots cut off are padding (exact zeros), so a tissue's energy and forces are the
+    same bits (``tests/test_fast.py``) at less work: a batch's tables are as wide as its
+    widest cell, and kept wider after an in-place row update (:func:`_update_rows`)."""
+    loops, vinc, mask = args[:3]
+    K, C = mask.shape[1], mask.shape[2]
+    width = max(int(mask.any(2).sum(1).amax()), 1)
+    if width >= K:
+        return args
+    sentinel = (width + 1) * C
+    return (loops[:, :width + 1].contiguous(), vinc.clamp_max(sentinel), mask[:, :width].contiguous(),
+            args[3][:, :width].contiguous()) + args[4:9] + (args[9][:, :width].contiguous(),) + args[10:]
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:
