@@ -184,13 +184,18 @@ def test_compiled_step_tensors_equal_the_eager_ones():
         x1, t1 = eager[0], eager[1]
         energy = torch.ones_like(t1)
         energy[2] = math.nan
-        smooth = torch.tensor([True, False, True, True, True, False])[rows]
-        rest = (x1, v[rows] * 0.5, smooth, stiffness[rows], eager[3], eager[4], t1, energy, v[rows] * 1e-3,
-                torch.full_like(t1, 0.1), None, 1e-3, 1e-5 * 1e-3 * 10, 10.0, FAILED)
+        accept = torch.tensor([True, False, True, True, True, False])[rows]
+        nxt = torch.arange(8).repeat(B, 1)[rows]
+        rewired = nxt.clone()
+        rewired[2, :2] = rewired[2, [1, 0]]  # the pass changed tissue 2's topology: its stiffness is kept
+        rest = (x1, v[rows] * 0.5, accept, stiffness[rows], eager[3], eager[4], t1, energy, v[rows] * 1e-3,
+                torch.full_like(t1, 0.1), None, x1.clone(), nxt, rewired, 1e-3, 1e-5 * 1e-3 * 10, 10.0, FAILED)
         with torch._dynamo.config.patch(error_on_recompile=rows != slice(None)):
             fused = dyn._fused(dyn._settle, x[rows], v[rows], *rest)
         eager = dyn._settle(x[rows], v[rows], *rest)
         assert torch.allclose(fused[0], eager[0], rtol=1e-14, atol=0, equal_nan=True)
+        assert eager[0][1] == stiffness[1] and eager[0][2] == stiffness[2]  # not accepted; rewired
+        assert eager[0][3] != stiffness[3]  # accepted, unchanged: a new estimate
         assert torch.equal(fused[1], eager[1]) and torch.equal(fused[2], eager[2])
         if rows == slice(None):
             seen = set(eager[1].tolist())

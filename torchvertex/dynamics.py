@@ -411,12 +411,13 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
             tissue = topology(tissue, params)
         params = resolve_params(source, tissue, cfg.compile)
         e, f, v, amin = evaluate(tissue, params, cfg, ext)
-        smooth = accept if stepped is tissue else accept & ~_topology_changed(stepped, tissue)
-        if fused:
-            stiffness, status, reason = _fused(_settle, x_old, v_old, tissue.x, v, smooth, stiffness, tissue.status,
-                                               tissue.reason, tissue.t, e, f, amin, quiet, *limits)
+        if fused:  # the topology-change test fused into the settle code
+            stiffness, status, reason = _fused(_settle, x_old, v_old, tissue.x, v, accept, stiffness, tissue.status,
+                                               tissue.reason, tissue.t, e, f, amin, quiet, stepped.x, stepped.next,
+                                               tissue.next, *limits)
             tissue = tissue.replace(status=status, reason=reason)
         else:
+            smooth = accept if stepped is tissue else accept & ~_topology_changed(stepped, tissue)
             lam = stiffness_estimate(x_old, v_old, tissue.x, v)
             stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
             tissue = check_status(tissue, e, f, cfg, amin, quiet)
@@ -513,13 +514,18 @@ def _euler_step(x: torch.Tensor, t: torch.Tensor, dt: torch.Tensor, status: torc
     return euler_update(x, t, dt, status, reason, v, torch.nan_to_num(stiffness, nan=0.0), *limits)
 
 
-def _settle(x_old: torch.Tensor, v_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, smooth: torch.Tensor,
+def _settle(x_old: torch.Tensor, v_old: torch.Tensor, x: torch.Tensor, v: torch.Tensor, accept: torch.Tensor,
             stiffness: torch.Tensor, status: torch.Tensor, reason: torch.Tensor, t: torch.Tensor,
             energy: torch.Tensor, force: torch.Tensor, min_area: torch.Tensor, quiet_after: torch.Tensor | None,
+            x_stepped: torch.Tensor, next_stepped: torch.Tensor, next_now: torch.Tensor,
             *limits: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The end of a step of :func:`_advance`: the new stiffness estimate (kept where not
-    ``smooth``: the topology pass changed something) and :func:`status_update`. Returns
-    ``stiffness, status, reason [B]``."""
+    """The end of a step of :func:`_advance`: the new stiffness estimate (kept where the
+    step was not ``accept``-ed or the topology pass changed something: ``x`` against the
+    stepped positions ``x_stepped``, ``next_now`` against ``next_stepped``, as
+    :func:`_topology_changed`) and :func:`status_update`. Returns ``stiffness, status,
+    reason [B]``."""
+    changed = (x != x_stepped).flatten(1).any(1) | (next_now != next_stepped).any(1)
+    smooth = accept & ~changed
     lam = stiffness_estimate(x_old, v_old, x, v)
     stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
     return stiffness, *status_update(status, reason, x, t, energy, force, min_area, quiet_after, *limits)

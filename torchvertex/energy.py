@@ -712,26 +712,28 @@ def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False, narr
     if n > 1 and batch // n < 2:
         n = batch // 2
     bounds = [i * batch // n for i in range(n + 1)]
+    sides = args[2].any(2).sum(1).tolist() if narrow else None  # each tissue's widest cell (one sync)
     out = []
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         sl = slice(lo, hi)
         part = tuple(v[sl] if isinstance(v, torch.Tensor) else v for v in args)
-        out.append((sl, _mark_dynamic(_narrowed(part) if narrow else part, widths)))
+        out.append((sl, _mark_dynamic(_narrowed(part, max(sides[lo:hi])) if narrow else part, widths)))
     _CHUNKS["last"] = (args, (chunk_size, narrow), out)
     return out
 
 
-def _narrowed(args: tuple) -> tuple:
+def _narrowed(args: tuple, width: int | None = None) -> tuple:
     """The compiled kernel's arguments (:func:`_build_kernel_args`, with the incidence tables)
     cut to the widest live cell ``K''`` of their tissues: the loops to ``K'' + 1`` slots, the
     mask, tension weights and cell incidence to ``K''``, the vertex incidence's sentinel
     moved to ``(K'' + 1)·C`` (every real entry, a slot up to a cell's closing one, lies below
-    it). The slots cut off are padding (exact zeros), so a tissue's energy and forces are the
-    same bits (``tests/test_fast.py``) at less work: a batch's tables are as wide as its
-    widest cell, and kept wider after an in-place row update (:func:`_update_rows`)."""
+    it); ``width``: ``K''`` if known. The slots cut off are padding (exact zeros), so a
+    tissue's energy and forces are the same bits (``tests/test_fast.py``) at less work: a
+    batch's tables are as wide as its widest cell, and kept wider after an in-place row
+    update (:func:`_update_rows`)."""
     loops, vinc, mask = args[:3]
     K, C = mask.shape[1], mask.shape[2]
-    width = max(int(mask.any(2).sum(1).amax()), 1)
+    width = max(int(mask.any(2).sum(1).amax()) if width is None else width, 1)
     if width >= K:
         return args
     sentinel = (width + 1) * C

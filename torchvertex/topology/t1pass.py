@@ -45,6 +45,15 @@ class UnknownPolicyError(ConfigError):
 
 
 # ------------------------------------------------------------------- the pass
+def _has_triangle(tissue: Tissue) -> torch.Tensor:
+    """``[]`` bool, whether any live cell of the batch has three sides (its third loop slot
+    real, its fourth padding: two ``[B, C]`` slices instead of counting every slot)."""
+    he = tissue.loop_he
+    if he.shape[-1] < 4:
+        return (he[..., 2] >= 0).any()
+    return ((he[..., 2] >= 0) & (he[..., 3] < 0)).any()
+
+
 def _policy_codes(policy: str | Sequence[str]) -> tuple[str, ...]:
     names = (policy,) if isinstance(policy, str) else tuple(policy)
     if not names:
@@ -298,12 +307,12 @@ class T1Pass:
                  skip: bool) -> Tissue:
         """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
         the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
+        if skip and not bool(_has_triangle(tissue)):  # no triangle anywhere: nothing to check
+            return tissue
         if self.compile:  # the lengths always measured inside the graph (fused, cheaper than an eager
             # edge_lengths after a T1): one graph, not one with and one without them
             crushed, blocked = t2_candidates_compiled(tissue, threshold, None, params.A0, self.t2_area)
         else:
-            if skip and not bool((tissue.sides == 3).any()):  # no triangle anywhere: nothing to check
-                return tissue
             crushed, blocked = t2_candidates(tissue, threshold, length, params.A0, self.t2_area)
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(crushed.any()):
