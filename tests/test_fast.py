@@ -389,3 +389,23 @@ def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forc
     e0, f0, _ = energy_module._compiled_any_width(t.x, *energy_module._kernel_args(
         t, p, with_incidence=True, dynamic_widths=True))
     assert torch.equal(e, e0) and torch.equal(f, f0)
+
+
+def test_compiled_pattern_tables_equal_the_eager_ones():
+    """Under ``dynamics.compile`` a Pattern resolves its topology-dependent part through one
+    compiled function (``patterning._fixed_tables``): the same tensors as eager, bit for
+    bit, with bending, noise, boundary tensions and two cell types."""
+    from torchvertex.config import SheetConfig
+    from torchvertex.studies import budding
+
+    cfg = budding.Config(T=(2.0, 4.0), n_seeds=2, c=0.1, tissue=SheetConfig(nx=8, ny=8, patch_radius=2.1))
+    tissue, pattern, _ = budding.build(cfg)
+    eager, compiled = pattern._fixed(tissue), pattern._fixed(tissue, compile=True)
+    assert eager.keys() == compiled.keys()
+    for k in eager:
+        if k != "params":
+            assert torch.equal(eager[k], compiled[k]), k
+    for name in ("a", "b", "A0", "sigma", "c"):
+        assert torch.equal(getattr(eager["params"], name), getattr(compiled["params"], name)), name
+    assert bool(eager["boundary"].any()) and bool((eager["noise"] != 1).any())
+    assert bool((eager["params"].c != 0).any())

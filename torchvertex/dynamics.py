@@ -77,7 +77,8 @@ class DynamicsConfig:
     exactly. ``compile``/``chunk_size``/``dynamic_widths`` are passed to
     :func:`~torchvertex.energy_and_forces`; ``compile`` also runs the Euler update and the
     end of each step (stiffness estimate, status checks) compiled, the same statuses as eager
-    and positions to rounding; ``dynamic_widths=None`` (default) takes dynamic
+    and positions to rounding, and a :class:`~torchvertex.Pattern`'s topology-dependent
+    parameters compiled (the same values); ``dynamic_widths=None`` (default) takes dynamic
     widths in a run with a topology pass (one compiled graph for every loop width, forces
     independent of the batch) and a graph per width otherwise.
     ``area_outcome`` is the status of a tissue in which a cell's area fell below

@@ -354,8 +354,8 @@ _COMPILED: dict[str, Callable] = {}
 
 #: Inductor options of the compiled :func:`_fixed_tables`: a loop of table lookups
 #: (indirect loads), which vectorised code gathers lane by lane, so no vectorisation (on
-#: the budding job's batch, vectorised code was about as slow as eager and this about 3x
-#: faster; ``benchmarks/bench_budding.py``'s profile gives the job's ``resolve_params``).
+#: the budding job's batch vectorised code was no faster than eager; the job's
+#: ``resolve_params`` is in ``benchmarks/bench_budding.py``'s profile, README).
 COMPILE_OPTIONS: dict[str, object] = {"assert_indirect_indexing": False, "cpp.simdlen": 1}
 
 
