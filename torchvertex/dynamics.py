@@ -525,8 +525,7 @@ def _settle(x_old: torch.Tensor, v_old: torch.Tensor, x: torch.Tensor, v: torch.
     stepped positions ``x_stepped``, ``next_now`` against ``next_stepped``, as
     :func:`_topology_changed`) and :func:`status_update`. Returns ``stiffness, status,
     reason [B]``."""
-    changed = (x != x_stepped).flatten(1).any(1) | (next_now != next_stepped).any(1)
-    smooth = accept & ~changed
+    smooth = accept & ~_rewired(x_stepped, next_stepped, x, next_now)
     lam = stiffness_estimate(x_old, v_old, x, v)
     stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
     return stiffness, *status_update(status, reason, x, t, energy, force, min_area, quiet_after, *limits)
@@ -553,7 +552,13 @@ def _topology_changed(before: Tissue, after: Tissue) -> torch.Tensor:
     (a T1, a rejected stochastic attempt, a merge)."""
     if after.x is before.x and after.next is before.next:
         return torch.zeros_like(after.status, dtype=torch.bool)
-    return (after.x != before.x).flatten(1).any(1) | (after.next != before.next).any(1)
+    return _rewired(before.x, before.next, after.x, after.next)
+
+
+def _rewired(x_before: torch.Tensor, next_before: torch.Tensor, x: torch.Tensor, next_now: torch.Tensor
+             ) -> torch.Tensor:
+    """``[B]`` whether ``x [B, V, 3]`` or ``next_now [B, H]`` differ from the ``*_before`` ones."""
+    return (x != x_before).flatten(1).any(1) | (next_now != next_before).any(1)
 
 
 def record_row(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor

@@ -731,7 +731,7 @@ def _narrowed(args: tuple, width: int | None = None) -> tuple:
     tissue's energy and forces are the same bits (``tests/test_fast.py``) at less work: a
     batch's tables are as wide as its widest cell, and kept wider after an in-place row
     update (:func:`_update_rows`)."""
-    loops, vinc, mask = args[:3]
+    loops, vinc, mask = args[:3]  # the positions of _build_kernel_args (and _mark_dynamic): wsig 3, finc 9
     K, C = mask.shape[1], mask.shape[2]
     width = max(int(mask.any(2).sum(1).amax()) if width is None else width, 1)
     if width >= K:
