@@ -503,7 +503,11 @@ def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Te
 
     xl = gather_rows(x.transpose(1, 2), loops.view(B, K1 * C), columns=True)  # [B, 3, (K + 1)·C]
     g, (e, min_area) = torch.func.grad(total_on_loops, has_aux=True)(xl)
-    return e, -sum_incident(g, vinc, columns=True).transpose(1, 2).contiguous(), min_area
+    forces = -sum_incident(g, vinc, columns=True).transpose(1, 2)  # [B, V, 3], a view of [B, 3, V]
+    # float64: the [B, V, 3] copy in the graph. float32: out of it (the caller's copy), since
+    # the copy fused into the sums vectorises along the 3 coordinates, 3 of 8 lanes
+    # (benchmarks/bench_layouts.py, README); the same bits either way
+    return e, forces if torch.finfo(x.dtype).bits < 64 else forces.contiguous(), min_area
 
 
 _COMPILED: dict[str, object] = {}
@@ -681,11 +685,11 @@ def energy_forces_min_area(
     narrow = dynamic_widths and args[1] is not None  # the compiled tables, widths dynamic: cut per chunk
     if chunk_size >= B and not narrow:
         fn, a = _pick_kernel(compile, x, args, dynamic_widths)
-        return fn(x, *a)
+        return _contiguous_forces(fn(x, *a))
     parts = _chunks(args, B, chunk_size, dynamic_widths, narrow)
     if len(parts) == 1:
         fn, a = _pick_kernel(compile, x, parts[0][1], dynamic_widths)
-        return fn(x, *a)
+        return _contiguous_forces(fn(x, *a))
     e, f = x.new_empty(B), torch.empty_like(x)
     min_area = x.new_empty(B)
     for sl, a in parts:  # chunks, for cache locality
@@ -693,6 +697,13 @@ def energy_forces_min_area(
         fn, a = _pick_kernel(compile, xs, a, dynamic_widths)
         e[sl], f[sl], min_area[sl] = fn(xs, *a)
     return e, f, min_area
+
+
+def _contiguous_forces(out: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``out`` with the forces ``[B, V, 3]`` contiguous (the float32 kernel returns a view)."""
+    e, f, min_area = out
+    return e, f.contiguous(), min_area
 
 
 _CHUNKS: dict[str, tuple] = {}
