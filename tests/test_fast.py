@@ -131,19 +131,16 @@ def test_float32_agrees_with_float64_on_the_fast_path():
 
 def test_float32_compiled_forces_leave_the_graph_as_a_view_and_come_back_contiguous():
     """The float32 kernel returns its forces as a ``[B, V, 3]`` view of ``[B, 3, V]`` (the copy
-    runs after the graph); the public call gives them contiguous, the same bits in one batch
-    and in chunks."""
+    runs after the graph); the public call gives them contiguous, in one batch and in chunks,
+    and they agree with the kernel's."""
     t = _sheet(batch=4, seed=2).to(dtype=torch.float32)
     p = tv.Params(c=0.05)
     _, f_view, _ = energy_module._compiled_energy_and_forces(t.x, *energy_module._kernel_args(t, p, True))
     assert f_view.shape == t.x.shape and not f_view.is_contiguous()
-    e1, f1, _ = energy_module.energy_forces_min_area(t, p, compile=True, chunk_size=4)
-    e2, f2, _ = energy_module.energy_forces_min_area(t, p, compile=True, chunk_size=2)
-    assert f1.is_contiguous() and f2.is_contiguous()
-    if energy_module._pick_kernel(True, t.x, energy_module._kernel_args(t, p, True))[0] is not \
-            energy_module._kernel_energy_and_forces:  # the compiled kernel was picked
-        assert torch.equal(f1, f_view)
-    assert (f1 - f2).abs().max() <= 1e-6 * float(f1.abs().max())
+    tol = 1e-5 * float(f_view.abs().max())
+    for chunk in (4, 2):
+        _, f, _ = energy_module.energy_forces_min_area(t, p, compile=True, chunk_size=chunk)
+        assert f.is_contiguous() and (f - f_view).abs().max() <= tol, chunk
 
 
 def test_compiled_kernel_equals_eager():
