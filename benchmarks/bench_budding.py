@@ -98,7 +98,7 @@ def _phases(compiled: bool = False):
     topology pass and, inside it, its parts (``compiled``: of the compiled step)."""
     import importlib
 
-    from torchvertex import dynamics, outcomes, topology
+    from torchvertex import dynamics, outcomes, tissue, topology
 
     energy = importlib.import_module("torchvertex.energy")
 
@@ -118,13 +118,18 @@ def _phases(compiled: bool = False):
               ("  pass: edge_lengths", t1pass, "edge_lengths"), ("  pass: thresholds", topology.T1Pass, "thresholds"),
               ("  pass: detection (compiled)", t1pass, "detect_compiled"),
               ("  pass: T1 kernel (compiled)", t1pass, "resolve_compiled"),
+              ("  pass: rows taken (Tissue.select)", tissue.Tissue, "select"),
+              ("  pass: rows put back (Tissue.put)", tissue.Tissue, "put"),
               ("  pass: T2 (_extrude)", topology.T1Pass, "_extrude"),
               ("  pass: pinch detection", outcomes.PinchCriterion, "apply"),
               ("  pass: pinch detection (compiled)", t1pass, "pinch_compiled"),
               ("  evaluate: topology tables (_fitted_topology)", energy, "_fitted_topology"),
               ("  evaluate: table comparisons (same_tables)", energy, "same_tables"),
               ("  evaluate: changed rows rebuilt (_update_rows)", energy, "_update_rows"),
+              ("    rows compared (_changed_rows)", energy, "_changed_rows"),
+              ("    tables of the rows (_tables_call)", energy, "_tables_call"),
               ("  evaluate: arguments built (_build_kernel_args)", energy, "_build_kernel_args"),
+              ("  evaluate: chunks cut and narrowed (_chunks)", energy, "_chunks"),
               ("  evaluate: kernel choice (_pick_kernel)", energy, "_pick_kernel"),
               ("  evaluate: compiled kernel calls (_run_compiled)", energy, "_run_compiled")]
     if compiled:  # the fused step (dynamics._fused) calls these inside compiled code: time the calls instead

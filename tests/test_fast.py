@@ -6,7 +6,7 @@ import torch
 
 import torchvertex as tv
 from torchvertex.geometry import tissue_geometry
-from torchvertex.kernels import cross, gather_rows, incidence, live_width, loop_slots_active, norm
+from torchvertex.kernels import any_true, cross, gather_rows, incidence, live_width, loop_slots_active, norm
 from torchvertex.tissue import build_loops
 
 energy_module = importlib.import_module("torchvertex.energy")
@@ -67,7 +67,7 @@ def test_fitted_loops_equal_full_width_energy_and_forces():
     p = tv.Params(c=0.05)
     closed, mask, vinc, *_ = energy_module._fitted_topology(t, with_incidence=True)
     assert closed.shape[1] == 7 and mask.shape[1] == 6 == live_width(t.loop_mask)
-    assert vinc.shape[2] >= 3
+    assert vinc.shape[1] >= 3 and vinc.shape[2] == t.n_vertices
     e, f = tv.energy_and_forces(t, p)
     terms = tv.energy_terms(t, p)
     assert torch.allclose(e, sum(terms.values()), rtol=1e-12)
@@ -315,7 +315,7 @@ def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
     ref = torch.where(ref < C * K1, (ref % K1) * C + ref // K1, K1 * C)
     for b in range(B):
         for i in range(t.n_vertices):
-            walked = sorted(int(n) for n in v["vinc"][b, i] if n < K1 * C)
+            walked = sorted(int(n) for n in v["vinc"][b, :, i] if n < K1 * C)
             assert walked == sorted(int(n) for n in ref[b, i] if n < K1 * C), (b, i)
 
 
@@ -344,8 +344,9 @@ def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
 
 def test_chunks_cut_to_their_own_widest_cell_give_the_same_bits():
     """The compiled kernel's arguments of a chunk are cut to the chunk's widest cell
-    (``_narrowed``): narrower loops, the vertex incidence's sentinel moved, the same energy
-    and forces bit for bit; a chunk as wide as its widest cell is left as it is."""
+    (``_narrowed``): views of narrower loops and tables (no copies), the vertex incidence
+    kept (its entries past the narrower loops read the zero), the same energy and forces bit
+    for bit, eager's to rounding; a chunk as wide as its widest cell is left as it is."""
     from torchvertex import topology as topo
 
     t = tv.hex_sheet(8, 8, batch_size=3, seed=[0, 1, 2], z_noise=0.1)
@@ -357,10 +358,14 @@ def test_chunks_cut_to_their_own_widest_cell_give_the_same_bits():
     assert args[2].shape[1] >= 8
     first = tuple(v[:2] if isinstance(v, torch.Tensor) else v for v in args)
     cut = energy_module._mark_dynamic(energy_module._narrowed(first), True)
-    assert cut[2].shape[1] == 6 and cut[0].shape[1] == 7 and int(cut[1].max()) == 7 * t.n_cells
+    assert cut[2].shape[1] == 6 and cut[0].shape[1] == 7 and cut[1] is first[1]
+    assert int(cut[1].max()) > 7 * t.n_cells  # entries past the narrower loops: read as zero
+    assert all(c.data_ptr() == f.data_ptr() for c, f in zip(cut, first) if isinstance(c, torch.Tensor))
     e_w, f_w, a_w = energy_module._compiled_any_width(t.x[:2], *first)
     e_n, f_n, a_n = energy_module._compiled_any_width(t.x[:2], *cut)
     assert torch.equal(e_w, e_n) and torch.equal(f_w, f_n) and torch.equal(a_w, a_n)
+    e_e, f_e, _ = energy_module._kernel_energy_and_forces(t.x[:2], *cut)  # eager, the incidence backward
+    assert torch.allclose(e_e, e_w, rtol=1e-12) and torch.allclose(f_e, f_w, atol=1e-12)
     whole = energy_module._narrowed(args)  # the batch: its widest cell (the tables are even-rounded)
     assert whole[2].shape[1] == live_width(t.loop_mask) and energy_module._narrowed(whole) is whole
     parts = energy_module._chunks(args, 3, 2, widths=True, narrow=True)
@@ -391,7 +396,7 @@ def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forc
     t = t1(t, 1)  # seven-sided cells: wider than the cached tables
     value, old = tables(t), value
     assert value is not old and value["mask_t"].shape[1] == 8
-    K, walk = 8, value["vinc"].shape[2] // 2
+    K, walk = 8, value["vinc"].shape[1] // 2
     t = t1(t, 2)
     args = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
     assert tables(t) is value  # updated in place, not rebuilt
@@ -403,6 +408,49 @@ def test_tables_of_a_few_changed_tissues_are_updated_in_place_with_the_same_forc
     e0, f0, _ = energy_module._compiled_any_width(t.x, *energy_module._kernel_args(
         t, p, with_incidence=True, dynamic_widths=True))
     assert torch.equal(e, e0) and torch.equal(f, f0)
+
+
+def test_any_true_equals_torch_any():
+    """``kernels.any_true`` (a max over the bytes) gives ``torch.any``'s result and shape, on
+    sparse and empty masks, strided views, every dimension and the whole tensor."""
+    g = torch.Generator().manual_seed(0)
+    for shape, p in (((5, 7, 3), 0.05), ((4, 9), 0.0), ((3, 0, 2), 0.5), ((6, 11), 0.9)):
+        m = torch.rand(shape, generator=g) < p
+        for v in (m, m.transpose(0, -1), m[..., ::2]):
+            assert torch.equal(any_true(v), v.any())
+            for d in range(v.dim()):
+                assert torch.equal(any_true(v, d), v.any(d)), (shape, d)
+
+
+def test_rows_put_back_are_the_only_rows_compared_and_give_the_full_comparison():
+    """``Tissue.put`` (the T1 pass writing its sub-batch back) remembers the rows it replaced:
+    the table comparison of the compiled kernel's cache looks at those rows only and finds
+    the same changed rows as comparing everything; a tensor modified since, or another
+    source, falls back to the full comparison."""
+    from torchvertex import topology as topo
+    from torchvertex.tissue import replaced_rows, same_tables
+
+    t = tv.hex_sheet(8, 8, batch_size=4, seed=[0, 1, 2, 3], z_noise=0.1)
+    rows = torch.tensor([1, 2])
+    sub = t.select(rows)
+    edges = torch.full((2, 1), -1)
+    edges[0] = int(torch.nonzero(topo.eligible_edges(sub)[0]).flatten()[40])
+    new = t.put(rows, sub, topo.transition(sub, edges)[0])  # a T1 in tissue 1; tissue 2 unchanged
+    cached, now = (t.loops, t.loop_he, t.face), (new.loops, new.loop_he, new.face)
+    assert all(replaced_rows(b, a) is rows for a, b in zip(cached, now))
+    assert replaced_rows(new.loops, t.loop_he) is None and replaced_rows(t.loops, new.loops) is None
+    full = energy_module._rows_differ(cached, now)
+    assert full.tolist() == [False, True, False, False]
+    assert torch.equal(energy_module._changed_rows(cached, now), full)
+    versions = tuple(a._version for a in cached)
+    assert not same_tables(cached, versions, now)
+    same = t.put(rows, sub, sub.replace(loops=sub.loops.clone()))  # a new object, equal rows
+    assert replaced_rows(same.loops, t.loops) is rows and same_tables(cached, versions, (same.loops,) + now[1:2] +
+                                                                      (t.face,)) is False
+    assert same_tables(cached, versions, (same.loops, t.loop_he, t.face))
+    new.loops[3, 0, 0] += 1  # modified after the put: rows outside [1, 2] may differ now
+    assert replaced_rows(new.loops, t.loops) is None
+    assert energy_module._changed_rows(cached, now).tolist() == [False, True, False, True]
 
 
 def test_compiled_pattern_tables_equal_the_eager_ones():

@@ -147,8 +147,23 @@ def evaluate(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalF
                                             dynamic_widths=bool(cfg.dynamic_widths))
     if ext is not None:
         f = f + _external(ext, tissue)
-    f = f.mul_(tissue.free)  # f is this evaluation's own tensor: masked in place
+    f = f.mul_(_free_factor(tissue))  # f is this evaluation's own tensor: masked in place
     return e, f, f if cfg.mobility == 1.0 else cfg.mobility * f, min_area
+
+
+_FREE: dict[str, tuple] = {}
+
+
+def _free_factor(tissue: Tissue) -> torch.Tensor:
+    """``tissue.free`` ``[B, V, 3]`` as 0/1 in the tissue's dtype (a product with the bool mask
+    converts it at every call, 4x the time on CPU; the same bits), kept for the last mask seen."""
+    free = tissue.free
+    hit = _FREE.get("last")
+    if hit is not None and hit[0] is free and hit[1] == free._version and hit[2].dtype == tissue.dtype:
+        return hit[2]
+    factor = free.to(tissue.dtype)
+    _FREE["last"] = (free, free._version, factor)
+    return factor
 
 
 def velocity(tissue: Tissue, params: Params, cfg: DynamicsConfig, ext: ExternalForce = None,

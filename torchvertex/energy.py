@@ -16,10 +16,10 @@ from collections.abc import Callable
 import torch
 
 from .geometry import Geometry, geometry
-from .kernels import gather_rows, live_width, norm, sum_incident
+from .kernels import any_true, gather_rows, live_width, norm, sum_incident
 from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, half_edge_weights, loop_tension
-from .tissue import Tissue, rows_first, same_tables
+from .tissue import Tissue, replaced_rows, rows_first, same_tables
 
 
 def area_elasticity_energy(area: torch.Tensor, a: Value, A0: Value) -> torch.Tensor:
@@ -98,7 +98,8 @@ def _fitted_topology(tissue: Tissue, with_incidence: bool = False) -> tuple[torc
     sides, rounded up to even): each loop followed by its first vertex again, so that the
     edge out of a cell's last slot always ends at a slot of its own (a padded slot or this
     extra one), whatever the width; the mask ``[B, K', C]``, the vertex → loop-slot
-    incidence ``[B, V, M]``, the cell → half-edge incidence ``[B, K', C]`` (sentinel ``H``),
+    incidence ``[B, M, V]`` int32 (the kernel's layout: its sums vectorise along the
+    vertices), the cell → half-edge incidence ``[B, K', C]`` (sentinel ``H``),
     the tension weights ``[B, K', C]`` and the edge of each slot ``[B, K', C]`` (the kernel's
     layout: slots outside the cells). The cache holds the last topology seen (a step
     without a topology change reuses it; on CPU an equal copy is recognised by comparing
@@ -135,13 +136,25 @@ def _cached_topology(tissue: Tissue, kind: str, build: Callable[[Tissue], dict])
 
 def _changed_rows(cached: tuple, now: tuple) -> torch.Tensor:
     """``[B]`` bool, the rows where any of the tables ``now`` differs from ``cached`` (same
-    shapes), compared as int64 words where the rows allow (half the elements of int32)."""
+    shapes). Where a T1 pass put rows back into the cached tables (:meth:`Tissue.put`, the
+    same rows in each), only those rows are compared; all of them otherwise."""
+    rows = [replaced_rows(b, a) for a, b in zip(cached, now)]
+    if rows[0] is None or any(r is not rows[0] for r in rows):
+        return _rows_differ(cached, now)
+    index = rows[0]
+    sub = _rows_differ(tuple(a.index_select(0, index) for a in cached), tuple(b.index_select(0, index) for b in now))
+    return torch.zeros(now[0].shape[0], dtype=torch.int32, device=index.device).index_add_(0, index, sub.int()) > 0
+
+
+def _rows_differ(cached: tuple, now: tuple) -> torch.Tensor:
+    """``[B]`` bool, the rows where any of the tables ``now`` differs from ``cached``, compared
+    as int64 words where the rows allow (half the elements of int32)."""
     changed = None
     for a, b in zip(cached, now):
         a, b = a.flatten(1), b.flatten(1)
         if a.dtype == torch.int32 and a.shape[1] % 2 == 0 and a.is_contiguous() and b.is_contiguous():
             a, b = a.view(torch.int64), b.view(torch.int64)
-        row = (a != b).any(1)
+        row = any_true(a != b, 1)
         changed = row if changed is None else changed | row
     return changed
 
@@ -169,7 +182,7 @@ def _update_rows(hit: tuple, tissue: Tissue) -> dict | None:
         return None
     rows = rows_first(changed, n)
     sub = tuple(t.index_select(0, rows) for t in inputs)
-    K, walk = value["mask_t"].shape[1], value["vinc"].shape[2] // 2
+    K, walk = value["mask_t"].shape[1], value["vinc"].shape[1] // 2
     if live_width(sub[0] >= 0) > K or _walk_length(sub[3], sub[5], tissue.n_vertices) > walk:
         return None
     for name, t in _tables_call(sub, K, walk, tissue.dtype, tissue.n_vertices).items():
@@ -241,13 +254,13 @@ def _incidence_tables(loop_he: torch.Tensor, loops: torch.Tensor, face: torch.Te
                       walk: int) -> dict:
     """The compiled kernel's tables (int32 indices: half the index traffic): the mask, tension
     weights and edges of :func:`_loop_tables`, the closed slot-major loops ``closed_t [B, K + 1, C]``,
-    ``vinc [B, V, M]`` and ``finc [B, K, C]`` (slot-major, as ``closed_t``)."""
+    ``vinc [B, M, V]`` and ``finc [B, K, C]`` (slot-major, as ``closed_t``)."""
     value = _loop_tables(loop_he, loops, face, dtype, n_vertices)
     he = loop_he.long()
     mask = he >= 0
     vinc = _incidence(he, mask, face.shape[1], n_vertices, origin, next_he, edge_alive, walk)
     closed = value.pop("closed")
-    return dict(value, vinc=vinc.int(), closed_t=closed.transpose(1, 2).int().contiguous(),
+    return dict(value, vinc=vinc.transpose(1, 2).int().contiguous(), closed_t=closed.transpose(1, 2).int().contiguous(),
                 finc=torch.where(mask, he, face.shape[1]).transpose(1, 2).int().contiguous())
 
 
@@ -371,7 +384,7 @@ def _build_kernel_args(tissue: Tissue, params: Params, topology: tuple) -> tuple
         if not isinstance(c, torch.Tensor):
             c = torch.full((B, tissue.n_edges), float(c), dtype=tissue.dtype, device=tissue.device)
     if vinc is not None:  # the compiled kernel's indices as int32 (half the index traffic), vinc [B, M, V]
-        loops, vinc, finc = loops.int(), vinc.transpose(1, 2).int().contiguous(), finc.int()
+        loops, vinc, finc = loops.int(), vinc.int(), finc.int()
         hface = None if hface is None else hface.int()
     return (loops, vinc, mask, wsig, _batched(params.a, B, C), _batched(params.b, B, C),
             _batched(params.A0, B, C), c, hface, finc, interior)
@@ -404,8 +417,8 @@ def _kernel_with_area(x: torch.Tensor, loops: torch.Tensor, vinc: torch.Tensor |
     as a by-product for the failure checks, the smallest cell area ``[B]``.
 
     ``x [B, V, 3]``; ``loops`` closed, ``[B, C, K + 1]``, or ``[B, K + 1, C]`` with
-    ``vinc [B, M, V]`` (:func:`_fitted_topology`'s ``[B, V, M]`` transposed, so that its
-    sums vectorise along the vertices); the rest as :func:`_kernel_on_loops`.
+    ``vinc [B, M, V]`` (:func:`_fitted_topology`'s, whose sums vectorise along the vertices);
+    the rest as :func:`_kernel_on_loops`.
     The index tables are int64, or int32 with ``vinc`` (:func:`_build_kernel_args`).
     """
     # [B, 3, K + 1, C]: each coordinate contiguous, the slot axis outside the cells (slot_sum).
@@ -723,7 +736,7 @@ def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False, narr
     if n > 1 and batch // n < 2:
         n = batch // 2
     bounds = [i * batch // n for i in range(n + 1)]
-    sides = args[2].any(2).sum(1).tolist() if narrow else None  # each tissue's widest cell (one sync)
+    sides = any_true(args[2], 2).sum(1).tolist() if narrow else None  # each tissue's widest cell (one sync)
     out = []
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         sl = slice(lo, hi)
@@ -735,21 +748,20 @@ def _chunks(args: tuple, batch: int, chunk_size: int, widths: bool = False, narr
 
 def _narrowed(args: tuple, width: int | None = None) -> tuple:
     """The compiled kernel's arguments (:func:`_build_kernel_args`, with the incidence tables)
-    cut to the widest live cell ``K''`` of their tissues: the loops to ``K'' + 1`` slots, the
-    mask, tension weights and cell incidence to ``K''``, the vertex incidence's sentinel
-    moved to ``(K'' + 1)·C`` (every real entry, a slot up to a cell's closing one, lies below
-    it); ``width``: ``K''`` if known. The slots cut off are padding (exact zeros), so a
-    tissue's energy and forces are the same bits (``tests/test_fast.py``) at less work: a
-    batch's tables are as wide as its widest cell, and kept wider after an in-place row
-    update (:func:`_update_rows`)."""
-    loops, vinc, mask = args[:3]  # the positions of _build_kernel_args (and _mark_dynamic): wsig 3, finc 9
-    K, C = mask.shape[1], mask.shape[2]
-    width = max(int(mask.any(2).sum(1).amax()) if width is None else width, 1)
-    if width >= K:
+    cut to the widest live cell ``K''`` of their tissues: views of the loops' first ``K'' + 1``
+    slots and of the mask, tension weights and cell incidence's first ``K''`` (no copies);
+    the vertex incidence as it is, since :func:`~torchvertex.kernels.sum_incident` maps its
+    entries past the narrower loops (padding: every real entry, a slot up to a cell's
+    closing one, lies below ``(K'' + 1)·C``) to its zero; ``width``: ``K''`` if known. The
+    slots cut off are padding (exact zeros), so a tissue's energy and forces are the same
+    bits (``tests/test_fast.py``) at less work: a batch's tables are as wide as its widest
+    cell, and kept wider after an in-place row update (:func:`_update_rows`)."""
+    mask = args[2]  # the positions of _build_kernel_args (and _mark_dynamic): loops 0, wsig 3, finc 9
+    width = max(int(any_true(mask, 2).sum(1).amax()) if width is None else width, 1)
+    if width >= mask.shape[1]:
         return args
-    sentinel = (width + 1) * C
-    return (loops[:, :width + 1].contiguous(), vinc.clamp_max(sentinel), mask[:, :width].contiguous(),
-            args[3][:, :width].contiguous()) + args[4:9] + (args[9][:, :width].contiguous(),) + args[10:]
+    return (args[0][:, :width + 1], args[1], mask[:, :width], args[3][:, :width]) + args[4:9] + (
+        args[9][:, :width],) + args[10:]
 
 
 def forces(tissue: Tissue, params: Params, x: torch.Tensor | None = None) -> torch.Tensor:

@@ -44,16 +44,18 @@ def _gather_rows(src: torch.Tensor, index: torch.Tensor, columns: bool = False) 
 
 
 def sum_incident(g: torch.Tensor, inc: torch.Tensor, columns: bool = False) -> torch.Tensor:
-    """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc == N``: zero);
-    ``columns``: ``[B, D, R]`` sums ``Σ_m g[b, :, inc[b, m, r]]`` of ``g [B, D, N]``, with
-    ``inc [B, M, R]`` (the sums then vectorise along ``R``)."""
+    """``[B, R, D]`` sums ``Σ_m g[b, inc[b, r, m]]`` of ``g [B, N, D]`` (``inc >= N``: zero, so
+    a table made for a wider ``g`` serves a narrower one whose cut-off rows are all padding;
+    compiled, the clamp fuses into the loads); ``columns``: ``[B, D, R]`` sums
+    ``Σ_m g[b, :, inc[b, m, r]]`` of ``g [B, D, N]``, with ``inc [B, M, R]`` (the sums then
+    vectorise along ``R``)."""
     if columns:
         B, M, R = inc.shape
         padded = torch.cat([g, g.new_zeros(B, g.shape[1], 1)], 2)
-        return _gather_rows(padded, inc.reshape(B, M * R), True).view(B, -1, M, R).sum(2)
+        return _gather_rows(padded, inc.reshape(B, M * R).clamp_max(g.shape[2]), True).view(B, -1, M, R).sum(2)
     B, R, M = inc.shape
     padded = torch.cat([g, g.new_zeros(B, 1, g.shape[-1])], 1)
-    return _gather_rows(padded, inc.reshape(B, R * M)).view(B, R, M, -1).sum(2)
+    return _gather_rows(padded, inc.reshape(B, R * M).clamp_max(g.shape[1])).view(B, R, M, -1).sum(2)
 
 
 class IncidenceGather(torch.autograd.Function):
@@ -152,6 +154,16 @@ def loop_slots_active(mask: torch.Tensor) -> torch.Tensor:
     first padded slot (it closes the loop: the last real edge ends there)."""
     closing = torch.cat([torch.zeros_like(mask[..., :1]), mask[..., :-1]], -1)
     return mask | closing
+
+
+def any_true(mask: torch.Tensor, dim: int | None = None) -> torch.Tensor:
+    """``mask.any()`` (``dim`` ``None``) or ``mask.any(dim)`` of a bool tensor, as a max over
+    its bytes: the same result, 5-15x faster on CPU, where torch's ``any`` reduction is
+    not vectorised (``benchmarks/bench_budding.py`` profile, README)."""
+    if mask.numel() == 0:
+        return mask.any() if dim is None else mask.any(dim)
+    u = mask.view(torch.uint8)
+    return (u.amax() if dim is None else u.amax(dim)).bool()
 
 
 def live_width(mask: torch.Tensor) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -231,12 +232,13 @@ class Tissue:
     def put(self, index: torch.Tensor, before: Tissue, after: Tissue) -> Tissue:
         """This batch with the rows ``index`` ``[n]`` replaced by those of ``after``, the
         result of some step applied to ``before = self.select(index)``: only the fields
-        that the step replaced (other objects in ``after`` than in ``before``) are copied."""
+        that the step replaced (other objects in ``after`` than in ``before``) are copied, and
+        each copy remembers which rows it replaced in which tensor (:func:`replaced_rows`)."""
         fields = {}
         for f in dataclasses.fields(self):
             v, new = getattr(self, f.name), getattr(after, f.name)
             if isinstance(v, torch.Tensor) and new is not getattr(before, f.name):
-                v = v.index_copy(0, index, new)
+                v = _rows_put(v, index, new)
             fields[f.name] = v
         return Tissue(**fields)
 
@@ -383,6 +385,23 @@ def rows_first(mask: torch.Tensor, n: int) -> torch.Tensor:
     return torch.argsort(~mask, stable=True)[:max(n, 2)]
 
 
+def _rows_put(v: torch.Tensor, index: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+    """``v`` with the rows ``index [n]`` replaced by ``new`` (a copy), which records them:
+    the source (weakly), both tensors' versions and ``index``, for :func:`replaced_rows`."""
+    out = v.index_copy(0, index, new)
+    out._tv_rows_put = (weakref.ref(v), v._version, out._version, index)
+    return out
+
+
+def replaced_rows(now: torch.Tensor, before: torch.Tensor) -> torch.Tensor | None:
+    """The rows ``[n]`` outside which ``now`` equals ``before``, where :meth:`Tissue.put` made
+    ``now`` from ``before`` and neither was modified since; ``None`` otherwise (unknown)."""
+    put = getattr(now, "_tv_rows_put", None)
+    if put is None or put[0]() is not before or put[1] != before._version or put[2] != now._version:
+        return None
+    return put[3]
+
+
 def same_tables(cached: Sequence[torch.Tensor], cached_versions: tuple, now: Sequence[torch.Tensor]) -> bool:
     """Whether the tensors ``now`` hold the cached tables ``cached`` (taken at tensor versions
     ``cached_versions``): the same objects, unmodified, or, on CPU, equal copies of cached
@@ -391,7 +410,16 @@ def same_tables(cached: Sequence[torch.Tensor], cached_versions: tuple, now: Seq
     if cached_versions == tuple(t._version for t in now) and all(a is b for a, b in zip(cached, now)):
         return True
     return (all(t.device.type == "cpu" for t in now) and cached_versions == tuple(t._version for t in cached)
-            and all(a.shape == b.shape and a.device == b.device and torch.equal(a, b) for a, b in zip(cached, now)))
+            and all(a.shape == b.shape and a.device == b.device and _equal(a, b) for a, b in zip(cached, now)))
+
+
+def _equal(before: torch.Tensor, now: torch.Tensor) -> bool:
+    """``torch.equal(before, now)``, comparing only the rows a :meth:`Tissue.put` replaced
+    where ``now`` came from ``before`` that way (:func:`replaced_rows`)."""
+    rows = replaced_rows(now, before)
+    if rows is None:
+        return torch.equal(before, now)
+    return torch.equal(before.index_select(0, rows), now.index_select(0, rows))
 
 
 def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:

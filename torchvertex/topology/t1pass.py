@@ -14,6 +14,7 @@ import torch
 from ..errors import ConfigError, MeshError
 from ..extrusion import extrude
 from ..geometry import edge_lengths
+from ..kernels import any_true
 from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
@@ -50,8 +51,8 @@ def _has_triangle(tissue: Tissue) -> torch.Tensor:
     real, its fourth padding: two ``[B, C]`` slices instead of counting every slot)."""
     he = tissue.loop_he
     if he.shape[-1] < 4:
-        return (he[..., 2] >= 0).any()
-    return ((he[..., 2] >= 0) & (he[..., 3] < 0)).any()
+        return any_true(he[..., 2] >= 0)
+    return any_true((he[..., 2] >= 0) & (he[..., 3] < 0))
 
 
 def _policy_codes(policy: str | Sequence[str]) -> tuple[str, ...]:
@@ -253,9 +254,9 @@ class T1Pass:
             length = edge_lengths(tissue)
             threshold = self.thresholds(tissue, params)
             short = (length < threshold) & (tissue.status == RUNNING).unsqueeze(1)
-            if not (skip and not bool(short.any())):  # (no short edge at all: eligibility need not be known)
+            if not (skip and not bool(any_true(short))):  # (no short edge at all: eligibility need not be known)
                 short = short & eligible_edges(tissue)
-        if not (skip and not bool(short.any())):
+        if not (skip and not bool(any_true(short))):
             tissue, log, capacity, rejected = self._resolve(tissue, short, length, skip)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
@@ -284,7 +285,7 @@ class T1Pass:
         codes = self.policy_codes(tissue)
         rows = None
         if skip and self.energy_rule is None and tissue.batch_size > 2:
-            active = short.any(1)
+            active = any_true(short, 1)
             n = int(active.sum())
             if n < tissue.batch_size:
                 rows = rows_first(active, n)
@@ -315,7 +316,7 @@ class T1Pass:
         else:
             crushed, blocked = t2_candidates(tissue, threshold, length, params.A0, self.t2_area)
         self._count_refusals("t2_blocked", blocked.sum(1))
-        if skip and not bool(crushed.any()):
+        if skip and not bool(any_true(crushed)):
             return tissue
         tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds)
         self._count_refusals("t2_refused", refused)
