@@ -1,6 +1,7 @@
 """The fast evaluation path (issue 12): primitives, fitted loops, chunks, compile."""
 
 import importlib
+import math
 
 import torch
 
@@ -424,9 +425,10 @@ def test_any_true_equals_torch_any():
 
 def test_rows_put_back_are_the_only_rows_compared_and_give_the_full_comparison():
     """``Tissue.put`` (the T1 pass writing its sub-batch back) remembers the rows it replaced:
-    the table comparison of the compiled kernel's cache looks at those rows only and finds
-    the same changed rows as comparing everything; a tensor modified since, or another
-    source, falls back to the full comparison."""
+    the table comparisons of the caches look at those rows only and find what comparing
+    everything finds; a tensor modified since, or another source, falls back to the full
+    comparison. A field that comes back with the same bits keeps its tensor."""
+    from torchvertex import tissue as tissue_module
     from torchvertex import topology as topo
     from torchvertex.tissue import replaced_rows, same_tables
 
@@ -444,10 +446,13 @@ def test_rows_put_back_are_the_only_rows_compared_and_give_the_full_comparison()
     assert torch.equal(energy_module._changed_rows(cached, now), full)
     versions = tuple(a._version for a in cached)
     assert not same_tables(cached, versions, now)
-    same = t.put(rows, sub, sub.replace(loops=sub.loops.clone()))  # a new object, equal rows
-    assert replaced_rows(same.loops, t.loops) is rows and same_tables(cached, versions, (same.loops,) + now[1:2] +
-                                                                      (t.face,)) is False
-    assert same_tables(cached, versions, (same.loops, t.loop_he, t.face))
+    kept = t.put(rows, sub, sub.replace(loops=sub.loops.clone(), x=sub.x.clone()))  # new objects, the same bits
+    assert kept.loops is t.loops and kept.x is t.x
+    assert not tissue_module._same_bits(torch.tensor([0.0]), torch.tensor([-0.0]))  # equal, other bits
+    assert tissue_module._same_bits(torch.tensor([math.nan]), torch.tensor([math.nan]))
+    copy = tissue_module._rows_put(t.loops, rows, sub.loops.clone())  # a put copy with equal rows
+    assert replaced_rows(copy, t.loops) is rows and same_tables(cached, versions, (copy, t.loop_he, t.face))
+    assert not same_tables(cached, versions, (copy, new.loop_he, t.face))
     new.loops[3, 0, 0] += 1  # modified after the put: rows outside [1, 2] may differ now
     assert replaced_rows(new.loops, t.loops) is None
     assert energy_module._changed_rows(cached, now).tolist() == [False, True, False, True]

@@ -233,11 +233,15 @@ class Tissue:
         """This batch with the rows ``index`` ``[n]`` replaced by those of ``after``, the
         result of some step applied to ``before = self.select(index)``: only the fields
         that the step replaced (other objects in ``after`` than in ``before``) are copied, and
-        each copy remembers which rows it replaced in which tensor (:func:`replaced_rows`)."""
+        each copy remembers which rows it replaced in which tensor (:func:`replaced_rows`).
+        On CPU, where comparing costs no sync, a replaced field whose rows came back equal
+        keeps this batch's tensor (a compiled step returns new tensors for fields it leaves
+        alone), so the caches keyed on it still hit."""
         fields = {}
         for f in dataclasses.fields(self):
-            v, new = getattr(self, f.name), getattr(after, f.name)
-            if isinstance(v, torch.Tensor) and new is not getattr(before, f.name):
+            v, old, new = getattr(self, f.name), getattr(before, f.name), getattr(after, f.name)
+            if isinstance(v, torch.Tensor) and new is not old and not (v.device.type == "cpu"
+                                                                        and _same_bits(new, old)):
                 v = _rows_put(v, index, new)
             fields[f.name] = v
         return Tissue(**fields)
@@ -383,6 +387,17 @@ def rows_first(mask: torch.Tensor, n: int) -> torch.Tensor:
     the sub-batch a step runs on, never a batch of one (dynamo would compile every function
     it meets again for it)."""
     return torch.argsort(~mask, stable=True)[:max(n, 2)]
+
+
+def _same_bits(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether ``a`` and ``b`` hold the same bits (floats compared as integers: ``-0.0`` is
+    not ``0.0``, a NaN equals itself)."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.is_floating_point():
+        bits = {8: torch.int64, 4: torch.int32, 2: torch.int16}[a.element_size()]
+        a, b = a.view(bits), b.view(bits)
+    return torch.equal(a, b)
 
 
 def _rows_put(v: torch.Tensor, index: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
