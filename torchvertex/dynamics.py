@@ -156,7 +156,8 @@ _FREE: dict[str, tuple] = {}
 
 def _free_factor(tissue: Tissue) -> torch.Tensor:
     """``tissue.free`` ``[B, V, 3]`` as 0/1 in the tissue's dtype (a product with the bool mask
-    converts it at every call, 4x the time on CPU; the same bits), kept for the last mask seen."""
+    converts it at every call, several times the time on CPU, ``benchmarks/bench_reductions.py``;
+    the same bits), kept for the last mask seen."""
     free = tissue.free
     hit = _FREE.get("last")
     if hit is not None and hit[0] is free and hit[1] == free._version and hit[2].dtype == tissue.dtype:

@@ -158,9 +158,9 @@ def loop_slots_active(mask: torch.Tensor) -> torch.Tensor:
 
 def any_true(mask: torch.Tensor, dim: int | None = None) -> torch.Tensor:
     """``mask.any()`` (``dim`` ``None``) or ``mask.any(dim)`` of a bool tensor, as a max over
-    its bytes: the same result, 5-15x faster on CPU, where torch's ``any`` reduction is
-    not vectorised (``benchmarks/bench_budding.py`` profile, README)."""
-    if mask.numel() == 0:
+    its bytes: the same result, several times faster on CPU, where torch's ``any``
+    reduction is slow (``benchmarks/bench_reductions.py``, README)."""
+    if mask.numel() == 0 or mask.dtype != torch.bool:  # (empty: amax has no identity)
         return mask.any() if dim is None else mask.any(dim)
     u = mask.view(torch.uint8)
     return (u.amax() if dim is None else u.amax(dim)).bool()
