@@ -476,3 +476,22 @@ def test_compiled_pattern_tables_equal_the_eager_ones():
         assert torch.equal(getattr(eager["params"], name), getattr(compiled["params"], name)), name
     assert bool(eager["boundary"].any()) and bool((eager["noise"] != 1).any())
     assert bool((eager["params"].c != 0).any())
+
+
+def test_the_graph_of_every_width_is_timed_once_per_batch_and_sheet():
+    """The compiled kernel with dynamic widths is chosen against eager by one timing per
+    device, dtype, batch and sheet size: wider loops after T1s reuse that choice (a timing
+    per width would cost eager runs and could choose differently, i.e. change the bits)."""
+    from torchvertex import topology as topo
+
+    t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
+    energy_module._DECISIONS.clear()
+    energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
+    width = int(t.sides.max())
+    for k in (40, 10, 10, 10):
+        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
+        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    assert int(t.sides.max()) > width
+    energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
+    keys = [k for k in energy_module.compile_decisions() if k[3] == "_compiled_any_width"]
+    assert len(keys) == 1 and keys[0][2] == 2 and keys[0][4] == (t.n_vertices, t.n_cells)

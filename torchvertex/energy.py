@@ -630,7 +630,8 @@ _DECISIONS: dict[tuple, bool] = {}
 
 
 def compile_decisions() -> dict[tuple, bool]:
-    """The measured choices so far: ``(device, dtype, chunk, shapes) -> compiled is faster``."""
+    """The measured choices so far: ``(device, dtype, chunk, kernel, shapes) -> compiled is
+    faster``; for the graph with dynamic widths the shapes are ``(V, C)``, one timing for every width."""
     return dict(_DECISIONS)
 
 
@@ -664,8 +665,11 @@ def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple, dynamic_widths: bo
     if picked is not None and picked[0] is args:
         return picked[1]
     compiled_fn = _compiled_any_width if dynamic_widths and args[1] is not None else _compiled_energy_and_forces
-    key = (str(x.device), x.dtype, x.shape[0], compiled_fn.__name__,
-           tuple(tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor)))
+    # the graph of every width is timed once per batch and sheet size: the widths are its
+    # dynamic dimensions, and a new timing per width risks another choice, i.e. other bits
+    shapes = (x.shape[1], args[2].shape[-1]) if compiled_fn is _compiled_any_width else tuple(
+        tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor))
+    key = (str(x.device), x.dtype, x.shape[0], compiled_fn.__name__, shapes)
     if key not in _DECISIONS:
         compiled_fn(x, *args)  # compiles (or loads the cached code)
         compiled = _best_time(compiled_fn, x, args)
