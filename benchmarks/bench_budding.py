@@ -75,7 +75,10 @@ def fingerprint(out: dict) -> dict:
 
 
 def worker(args: argparse.Namespace) -> None:
-    """One job in this process; prints one JSON line."""
+    """One job in this process; prints one JSON line (with the number of compile/eager
+    timings the process made, :func:`torchvertex.energy.compile_decisions`)."""
+    import importlib
+
     import torch
 
     torch.set_num_threads(args.threads)
@@ -87,7 +90,8 @@ def worker(args: argparse.Namespace) -> None:
     t0, c0 = time.perf_counter(), time.process_time()
     out = budding.run(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(json.dumps({"wall": wall, "cpu": cpu, "tissue_steps": int(out["tissue_steps"]),
+    decisions = getattr(importlib.import_module("torchvertex.energy"), "compile_decisions", dict)()
+    print(json.dumps({"wall": wall, "cpu": cpu, "tissue_steps": int(out["tissue_steps"]), "timings": len(decisions),
                       "tissue_steps_per_second": out["tissue_steps"] / wall,
                       "tissue_steps_per_cpu_second": out["tissue_steps"] / cpu, "steps": int(out["steps"]),
                       "digest": fingerprint(out)}))
@@ -234,7 +238,8 @@ def main() -> None:
             runs[name].append(r)
             print(f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
                   f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s "
-                  f"CPU, {r['steps']} steps, events {r['digest']['kinds']}, load {os.getloadavg()[0]:.1f})",
+                  f"CPU, {r['steps']} steps, events {r['digest']['kinds']}, {r['timings']} compile/eager timings in "
+                  f"the process, load {os.getloadavg()[0]:.1f})",
                   flush=True)
     best = {k: max(r["tissue_steps_per_second"] for r in v) for k, v in runs.items() if v}
     best_cpu = {k: max(r["tissue_steps_per_cpu_second"] for r in v) for k, v in runs.items() if v}
