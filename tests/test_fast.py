@@ -19,6 +19,18 @@ def _sheet(batch=2, seed=0):
     return t.replace(x=t.x + 0.1 * torch.randn(t.x.shape, generator=g, dtype=t.dtype))
 
 
+def _widened(t, row):
+    """``t`` after four T1s in tissue ``row`` (the same edge ranks every time): that tissue
+    gets cells of 7 and more sides, the others stay hexagonal."""
+    from torchvertex import topology as topo
+
+    for k in (40, 10, 10, 10):
+        edges = torch.full((t.batch_size, 1), -1)
+        edges[row] = int(torch.nonzero(topo.eligible_edges(t)[row]).flatten()[k])
+        t, _ = topo.transition(t, edges)
+    return t
+
+
 def test_cross_and_norm_match_torch():
     g = torch.Generator().manual_seed(0)
     u = torch.randn(5, 7, 3, generator=g, dtype=torch.float64)
@@ -178,12 +190,8 @@ def test_compiled_kernel_runs_no_scatter():
 def test_forces_do_not_depend_on_the_widest_cell_of_the_batch():
     """The loops are cut to the batch's widest live cell; a tissue's energy and forces must
     be the same bits alone and beside a tissue with a 7-sided cell (wider loops)."""
-    from torchvertex import topology as topo
-
     t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
-    for k in (40, 10, 10, 10):
-        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
-        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    t = _widened(t, 1)
     assert t.sides[0].max() < t.sides[1].max()
     for c in (0.0, 0.1):
         e_b, f_b = tv.energy_and_forces(t, tv.Params(c=c))
@@ -324,12 +332,8 @@ def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
     """With dynamic widths (the default of runs with a topology pass) the compiled kernel
     too gives a tissue the same bits alone (loop width 6) and beside a tissue with a
     7-sided cell (width 8), from one graph; with a graph per width it does not."""
-    from torchvertex import topology as topo
-
     t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
-    for k in (40, 10, 10, 10):
-        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
-        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    t = _widened(t, 1)
     p = tv.Params(c=0.1)
     both = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
     e_b, f_b, _ = energy_module._compiled_any_width(t.x, *both)
@@ -348,12 +352,8 @@ def test_chunks_cut_to_their_own_widest_cell_give_the_same_bits():
     (``_narrowed``): views of narrower loops and tables (no copies), the vertex incidence
     kept (its entries past the narrower loops read the zero), the same energy and forces bit
     for bit, eager's to rounding; a chunk as wide as its widest cell is left as it is."""
-    from torchvertex import topology as topo
-
     t = tv.hex_sheet(8, 8, batch_size=3, seed=[0, 1, 2], z_noise=0.1)
-    for k in (40, 10, 10, 10):  # tissue 2 gets cells of 7 and more sides
-        edge = int(torch.nonzero(topo.eligible_edges(t)[2]).flatten()[k])
-        t, _ = topo.transition(t, torch.tensor([[-1], [-1], [edge]]))
+    t = _widened(t, 2)  # tissue 2 gets cells of 7 and more sides
     p = tv.Params(c=0.1)
     args = energy_module._kernel_args(t, p, with_incidence=True, dynamic_widths=True)
     assert args[2].shape[1] >= 8
@@ -482,15 +482,11 @@ def test_the_graph_of_every_width_is_timed_once_per_batch_and_sheet():
     """The compiled kernel with dynamic widths is chosen against eager by one timing per
     device, dtype, batch and sheet size: wider loops after T1s reuse that choice (a timing
     per width would cost eager runs and could choose differently, i.e. change the bits)."""
-    from torchvertex import topology as topo
-
     t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
     energy_module._DECISIONS.clear()
     energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
     width = int(t.sides.max())
-    for k in (40, 10, 10, 10):
-        edge = int(torch.nonzero(topo.eligible_edges(t)[1]).flatten()[k])
-        t, _ = topo.transition(t, torch.tensor([[-1], [edge]]))
+    t = _widened(t, 1)
     assert int(t.sides.max()) > width
     energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
     keys = [k for k in energy_module.compile_decisions() if k[3] == "_compiled_any_width"]
