@@ -491,3 +491,26 @@ def test_the_graph_of_every_width_is_timed_once_per_batch_and_sheet():
     energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
     keys = [k for k in energy_module.compile_decisions() if k[3] == "_compiled_any_width"]
     assert len(keys) == 1 and keys[0][2] == 2 and keys[0][4] == (t.n_vertices, t.n_cells)
+
+
+def test_compiled_kernel_stores_the_gathered_loop_positions_once(monkeypatch):
+    """``kernels.stored`` makes inductor write the gathered loop positions into a buffer
+    once, instead of re-gathering them lane by lane from the vertices in every consumer
+    (fewer indirect-load blocks in the generated code); the energy and forces are the
+    same bits."""
+    from torch._inductor.utils import run_and_get_code
+
+    t = _sheet(batch=3, seed=5)
+    args = energy_module._kernel_args(t, tv.Params(c=0.05), with_incidence=True)
+    out, blocks = {}, {}
+    for mode in ("stored", "inlined"):
+        if mode == "inlined":
+            monkeypatch.setattr(energy_module, "stored", lambda v: v)
+        torch._dynamo.reset()
+        fn = torch.compile(energy_module._energy_grad, dynamic=False, options=energy_module.COMPILE_OPTIONS)
+        out[mode], codes = run_and_get_code(fn, t.x, *args)
+        blocks[mode] = sum(code.count("_inner] = in_ptr") for code in codes)
+    torch._dynamo.reset()
+    assert blocks["stored"] < blocks["inlined"], blocks
+    for a, b in zip(out["stored"], out["inlined"]):
+        assert torch.equal(a, b)

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import torch
 
 from .geometry import Geometry, geometry
-from .kernels import any_true, gather_rows, live_width, norm, sum_incident
+from .kernels import any_true, gather_rows, live_width, norm, stored, sum_incident
 from .kernels import slot_sum as kernel_slot_sum
 from .params import Params, Value, half_edge_weights, loop_tension
 from .tissue import Tissue, replaced_rows, rows_first, same_tables
@@ -514,7 +514,7 @@ def _energy_grad(x: torch.Tensor, *args: object) -> tuple[torch.Tensor, torch.Te
         e, min_area = _kernel_on_loops(xl.view(B, 3, K1, C), *args[2:])
         return e.sum(), (e, min_area)
 
-    xl = gather_rows(x.transpose(1, 2), loops.view(B, K1 * C), columns=True)  # [B, 3, (K + 1)·C]
+    xl = stored(gather_rows(x.transpose(1, 2), loops.view(B, K1 * C), columns=True))  # [B, 3, (K + 1)·C]
     g, (e, min_area) = torch.func.grad(total_on_loops, has_aux=True)(xl)
     forces = -sum_incident(g, vinc, columns=True).transpose(1, 2)  # [B, V, 3], a view of [B, 3, V]
     # float64: the [B, V, 3] copy in the graph. float32: out of it (the caller's copy), since

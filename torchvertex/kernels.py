@@ -124,6 +124,20 @@ def slot_sum(v: torch.Tensor) -> torch.Tensor:
     return out + (s - s.detach())
 
 
+def stored(t: torch.Tensor) -> torch.Tensor:
+    """``t`` itself, but inside ``torch.compile`` computed once into a buffer of its own.
+
+    Inductor inlines a gather into every consumer: each load of a gathered loop position
+    becomes a lane-by-lane indirect load from the vertices, repeated wherever the position
+    is used (42 times per slot in the energy kernel's forward and backward). The input of
+    ``as_strided`` must be a realized buffer, so an ``as_strided`` with the tensor's own
+    size and strides stores the gather once; the consumers then load it as contiguous
+    vectors. The values are the same bits (``tests/test_fast.py``)."""
+    if not torch.compiler.is_compiling():
+        return t
+    return torch.as_strided(t, t.shape, t.stride())
+
+
 def incidence(index: torch.Tensor, active: torch.Tensor, n_rows: int) -> torch.Tensor:
     """``[B, R, M]`` the positions ``n`` with ``index[b, n] == r`` and ``active[b, n]``, for
     every row ``r < n_rows``, padded with ``N`` (``M`` the largest count rounded up to even;
