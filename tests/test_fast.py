@@ -514,3 +514,21 @@ def test_compiled_kernel_stores_the_gathered_loop_positions_once(monkeypatch):
     assert blocks["stored"] < blocks["inlined"], blocks
     for a, b in zip(out["stored"], out["inlined"]):
         assert torch.equal(a, b)
+
+
+def test_the_compile_timing_takes_turns_so_a_burst_of_load_does_not_decide_it():
+    """A burst of load over the first three calls of the timing: the faster call still
+    times faster, since the calls take turns (timed one after the other, the burst would
+    have covered all three of the faster call's and picked the slower)."""
+    import time
+
+    burst = [3]
+
+    def call(seconds):
+        def fn(x):
+            time.sleep(seconds + (0.03 if burst[0] > 0 else 0.0))
+            burst[0] -= 1
+        return fn
+
+    fast, slow = energy_module._best_times([(call(0.002), ()), (call(0.008), ())], torch.zeros(1))
+    assert fast < slow < 0.03

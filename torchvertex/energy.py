@@ -635,15 +635,21 @@ def compile_decisions() -> dict[tuple, bool]:
     return dict(_DECISIONS)
 
 
-def _best_time(fn: object, x: torch.Tensor, args: tuple, reps: int = 3) -> float:
+def _best_times(calls: list[tuple[object, tuple]], x: torch.Tensor, reps: int = 5) -> list[float]:
+    """Best seconds per call of each ``fn(x, *args)`` in ``calls``, the calls taking turns
+    ``reps`` times: a burst of load on a shared machine then slows one round of every
+    call, not all the rounds of one of them (timed one after the other, best of 3 each, a
+    burst during the compiled kernel's few milliseconds picked eager now and then at
+    several times the cost)."""
     sync = torch.cuda.synchronize if x.device.type == "cuda" else (lambda: None)
-    best = math.inf
+    best = [math.inf] * len(calls)
     for _ in range(reps):
-        sync()
-        t0 = time.perf_counter()
-        fn(x, *args)
-        sync()
-        best = min(best, time.perf_counter() - t0)
+        for i, (fn, args) in enumerate(calls):
+            sync()
+            t0 = time.perf_counter()
+            fn(x, *args)
+            sync()
+            best[i] = min(best[i], time.perf_counter() - t0)
     return best
 
 
@@ -672,8 +678,8 @@ def _pick_kernel(compile: bool, x: torch.Tensor, args: tuple, dynamic_widths: bo
     key = (str(x.device), x.dtype, x.shape[0], compiled_fn.__name__, shapes)
     if key not in _DECISIONS:
         compiled_fn(x, *args)  # compiles (or loads the cached code)
-        compiled = _best_time(compiled_fn, x, args)
-        _DECISIONS[key] = compiled < _best_time(_kernel_energy_and_forces, x, _without_incidence(args))
+        compiled, eager = _best_times([(compiled_fn, args), (_kernel_energy_and_forces, _without_incidence(args))], x)
+        _DECISIONS[key] = compiled < eager
     choice = (compiled_fn, args) if _DECISIONS[key] else (_kernel_energy_and_forces, _without_incidence(args))
     if len(_PICKED) > 4096:
         _PICKED.clear()
