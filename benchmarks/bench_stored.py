@@ -6,9 +6,11 @@ vertices; ``kernels.stored`` makes it write the positions once into a buffer ins
 (twelfth round, README "Speed and memory"). Both compiled kernels run here in one process,
 taking turns in timed blocks (best of each), on the budding job's own state (the
 benchmark's budding config run for ``--budding-steps`` compiled steps, its last kernel
-call captured) and on the energy benchmark's 304-cell sheet. A third row of the budding
-state times the stored kernel on loops cut to 7 entries (6 sides; the forces of the
-wider cells are then wrong): what the padding of the widest cell costs.
+call captured) and on the energy benchmark's 304-cell sheet. A last line times the stored
+kernel on the budding state at its full width and with the loops cut to 7 entries (6
+sides; the forces of the wider cells are then wrong): what the widest cell's padding costs.
+``_grad_inlined`` is ``energy._energy_grad`` written out without ``stored`` (a module
+global patched at trace time would be guarded on and retraced).
 
     python benchmarks/bench_stored.py --threads 1
 """

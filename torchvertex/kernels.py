@@ -129,7 +129,8 @@ def stored(t: torch.Tensor) -> torch.Tensor:
 
     Inductor inlines a gather into every consumer: each load of a gathered loop position
     becomes a lane-by-lane indirect load from the vertices, repeated wherever the position
-    is used (42 times per slot in the energy kernel's forward and backward). The input of
+    is used (42 such 8-lane loads in the energy kernel's loops over the slots, forward
+    and backward). The input of
     ``as_strided`` must be a realized buffer, so an ``as_strided`` with the tensor's own
     size and strides stores the gather once; the consumers then load it as contiguous
     vectors. The values are the same bits (``tests/test_fast.py``)."""
