@@ -1,21 +1,27 @@
 #!/usr/bin/env bash
-# GPU tables of issue 12 in under 3 minutes: energy+force evaluation against the naive
-# baseline, the phases of a dynamics step, and the default budding job, all on CUDA.
+# GPU checks of issue 30 (item 6) in under 3 minutes: the queued phase-diagram subset (the
+# committed f = 0.5 row of `experiment=pinchoff`, t <= 30) as one batched job, and the bytes
+# per tissue of the budding state and step peak (benchmarks/bench_memory.py), on CUDA.
 # Usage (from the repository root, with a CUDA build of torch and torchvertex installed):
-#   bash benchmarks/gpu.sh [OUT_DIR]        # prints the tables, keeps the logs in OUT_DIR
-# Commit the printed tables with the card's name (the first line names it).
+#   bash benchmarks/gpu.sh [OUT_DIR]      # default: $OUT, else gpu_results
+# Writes under OUT_DIR: card.txt, gpu_pinchoff/ (the job's tables, job_summary.json and
+# figures), pinchoff.log, memory.txt. Commit the printed figures with the card's name
+# (the first line names it). The tables of issue 12 (bench_energy, bench_step) have their
+# own commands in those files' docstrings.
 set -euo pipefail
-OUT=${1:-gpu_results}
+OUT=${1:-${OUT:-gpu_results}}
 mkdir -p "$OUT"
 PY=${PYTHON:-python}
 $PY -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print('card:', torch.cuda.get_device_name(0), '| torch', torch.__version__)" | tee "$OUT/card.txt"
-# 1. energy + forces, float64 and float32, naive baseline vs eager vs compiled (~80 s)
-timeout 110 $PY benchmarks/bench_energy.py --device cuda --batches 1 256 1024 4096 --blocks 4 --no-profile \
-  --json "$OUT/energy.json" 2>&1 | grep -v -i warn | tee "$OUT/energy.txt" || echo "energy table: timed out or failed"
-# 2. the phases of a step of the default budding batch (~25 s)
-timeout 40 $PY benchmarks/bench_step.py --device cuda --steps 200 --no-profile 2>&1 | tee "$OUT/step.txt" \
-  || echo "step table: timed out or failed"
-# 3. the default budding job on the GPU, capped at 1500 steps (~30 s); tissue-steps/s in job_summary.json
-timeout 50 $PY -m torchvertex device=cuda experiment.dynamics.max_steps=1500 progress=false \
-  hydra.run.dir="$OUT/budding" > "$OUT/budding.log" 2>&1 || echo "budding job: timed out or failed"
-[ -f "$OUT/budding/job_summary.json" ] && cat "$OUT/budding/job_summary.json"
+# 1. the queued diagram subset: one job, every (c, T, seed) point of f = 0.5 in one batch (<= 120 s)
+start=$(date +%s)
+timeout 120 $PY -m torchvertex experiment=pinchoff experiment.device=cuda "experiment.f=[0.5]" \
+  experiment.dynamics.t_max=30 progress=false hydra.run.dir="$OUT/gpu_pinchoff" > "$OUT/pinchoff.log" 2>&1 \
+  || echo "pinchoff subset: timed out or failed (tail of $OUT/pinchoff.log below)"
+echo "pinchoff subset: $(( $(date +%s) - start )) s wall"
+tail -n 5 "$OUT/pinchoff.log"
+[ -f "$OUT/gpu_pinchoff/job_summary.json" ] && cat "$OUT/gpu_pinchoff/job_summary.json"
+ls "$OUT"/gpu_pinchoff/*.png 2>/dev/null || true
+# 2. bytes per tissue of the budding state and step peak, float64 and float32, and the batch for 80 GB (<= 45 s)
+timeout 45 $PY benchmarks/bench_memory.py --device cuda --batches 64 256 2>&1 | tee "$OUT/memory.txt" \
+  || echo "memory table: timed out or failed"
