@@ -18,7 +18,7 @@ hydra:
   job:
     chdir: false
   run:
-    dir: outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${tv_run_dir:outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}}   # experiment.run_dir when set
   sweep:
     dir: multirun/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}

@@ -184,6 +184,15 @@ class AppConfig:
     aggregate: Any = None
 
 
+def _run_dir(default: str, *, _root_: Any) -> str:
+    """The app's run directory: ``experiment.run_dir`` when the study has one and it is set,
+    else ``default`` (``outputs/<experiment>/<date>_<time>``); the ``tv_run_dir`` resolver."""
+    from omegaconf import OmegaConf
+
+    value = OmegaConf.select(_root_, "experiment.run_dir", default=None)
+    return str(value) if value else default
+
+
 def register_configs() -> None:
     """Store the app schema and one ``experiment/<name>_schema`` per study in Hydra's ConfigStore.
 
@@ -194,6 +203,9 @@ def register_configs() -> None:
 
     from .studies import STUDIES, load_study
 
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("tv_run_dir", _run_dir, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="app_schema", node=AppConfig)
     for name in STUDIES:

@@ -74,7 +74,9 @@ class DynamicsConfig:
 
     ``dt0`` is the first step of the heun integrator; ``None`` keeps each tissue's own
     ``dt`` (constructors start at 1e-3), so a run resumed from a saved state continues
-    exactly. ``compile``/``chunk_size``/``dynamic_widths`` are passed to
+    exactly. ``compile`` (``None``: the study decides by the job's size,
+    :func:`torchvertex.runner.compile_choice`; :func:`simulate` reads ``None`` as off),
+    ``chunk_size`` and ``dynamic_widths`` are passed to
     :func:`~torchvertex.energy_and_forces`; ``compile`` also runs the Euler update and the
     end of each step (stiffness estimate, status checks) compiled, the same statuses as eager
     and positions to rounding, and a :class:`~torchvertex.Pattern`'s topology-dependent
@@ -108,7 +110,7 @@ class DynamicsConfig:
     progress_window: int = 200
     record_every: int = 20
     check_every: int = 100
-    compile: bool = False
+    compile: bool | None = False
     chunk_size: int | None = None
     dynamic_widths: bool | None = None
 

@@ -27,8 +27,10 @@ last, so a row on disk always comes with all its events and its time series.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,6 +52,7 @@ from .dynamics import (
     record_row,
     timeseries_table,
 )
+from .errors import FileFormatError
 from .geometry import max_height
 from .params import Params, resolve_params
 from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz, write_text
@@ -98,13 +101,17 @@ class Ensemble:
 
 @dataclass
 class Solution:
-    """What :func:`run_ensemble` returns: the job's tables, final ensemble and figures."""
+    """What :func:`run_ensemble` returns: the job's tables, final ensemble and figures.
+
+    ``known`` ``[B]`` bool: the tissues whose final state ``state`` holds (all but those a
+    resumed job found finished on disk, which ``state`` holds at their start)."""
 
     results: pd.DataFrame
     timeseries: pd.DataFrame
     events: pd.DataFrame
     state: RunState
     summary: dict = field(default_factory=dict)
+    known: np.ndarray | None = None
 
     @property
     def tissue(self) -> Tissue:
@@ -122,8 +129,10 @@ def _select_source(source: ParamSource, index: np.ndarray, batch: int) -> ParamS
 
 def _scatter(full: RunState, ids: np.ndarray, sub: RunState) -> RunState:
     """``full`` with the rows ``ids`` replaced by ``sub`` (out of place)."""
-    if len(ids) == full.tissue.batch_size:
+    if len(ids) == full.tissue.batch_size and np.array_equal(ids, np.arange(len(ids))):
         return sub
+    if not len(ids):
+        return full.replace(step=sub.step)
     idx = torch.as_tensor(ids, dtype=torch.long, device=sub.stiffness.device)
 
     def put(a: Any, b: Any) -> Any:
@@ -135,6 +144,10 @@ def _scatter(full: RunState, ids: np.ndarray, sub: RunState) -> RunState:
                     put(full.stop_step, sub.stop_step), sub.step)
 
 
+#: The global step limit of a queued job's loop (each run's own limit is ``cfg.max_steps``).
+_UNBOUNDED = 1 << 62
+
+
 def state_at(trajectory: Any, frame: int = -1) -> RunState:
     """The :class:`RunState` of a trajectory frame (:class:`~torchvertex.trajectory.Trajectory`):
     tissue, global step and the controller state stored with it."""
@@ -142,16 +155,26 @@ def state_at(trajectory: Any, frame: int = -1) -> RunState:
 
 
 class _Job:
-    """The job's tables as they grow; every change rewrites its file atomically."""
+    """The job's tables as they grow; every change rewrites its file atomically.
 
-    def __init__(self, ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, save_geometry: bool) -> None:
+    ``offset[i]`` is the global step at which run ``i`` started (0 unless the work queue
+    started it later): its time series, ``step_end`` and controller steps are counted from it.
+    """
+
+    def __init__(self, ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, save_geometry: bool,
+                 resume: bool = False) -> None:
         self.ensemble, self.cfg, self.out, self.save_geometry = ensemble, cfg, out, save_geometry
         B = ensemble.tissue.batch_size
         self.done = np.zeros(B, dtype=bool)
+        self.loaded = np.zeros(B, dtype=bool)
+        self.offset = np.zeros(B, dtype=np.int64)
+        self.started: list[int] = []
+        self.resumed = 0
         self.rows: list[pd.DataFrame] = []
         self.series: list[pd.DataFrame] = []
         self.written: list[pd.DataFrame] = []
         self.events: list[pd.DataFrame] = []
+        self.written_events: list[pd.DataFrame] = []
         self.geometry: dict[str, np.ndarray] | None = None
         self.start = time.perf_counter()
         self.files = None
@@ -159,8 +182,64 @@ class _Job:
             columns = {"results": list(ensemble.table.columns) + STANDARD_COLUMNS, "timeseries": TIMESERIES_COLUMNS,
                        "events": list(_empty_events(ensemble.topology).columns)}
             self.files = {name: TableFile(out / f"{name}.parquet", cols) for name, cols in columns.items()}
+            if resume:
+                self._load()
             for t in self.files.values():
                 t.touch()
+
+    def _load(self) -> None:
+        """Take the runs a killed job of the same ensemble wrote (resume): their rows,
+        series and events; rows whose keys differ from this ensemble's are refused."""
+        paths = {name: t.path for name, t in self.files.items()}
+        if not paths["results"].exists():
+            return
+        rows = pd.read_parquet(paths["results"])
+        table = self.ensemble.table
+        keys = [c for c in table.columns if c in rows.columns]
+        if len(rows) and ("tissue" not in rows.columns or rows["tissue"].duplicated().any()
+                          or not rows["tissue"].between(0, len(table) - 1).all()):
+            raise FileFormatError(f"{paths['results']}: its tissue ids are not those of this job's {len(table)} runs")
+        if len(rows):
+            mine = table.set_index("tissue").loc[rows["tissue"], [k for k in keys if k != "tissue"]]
+            theirs = rows.set_index("tissue")[mine.columns]
+            if not all(np.array_equal(mine[k].to_numpy(), theirs[k].to_numpy()) for k in mine.columns):
+                raise FileFormatError(f"{paths['results']}: its rows are of another job (their parameters differ "
+                                      "from this job's runs); use another run directory or remove the old one")
+        ids = rows["tissue"].to_numpy(np.int64)
+        self.done[ids] = True
+        self.loaded[ids] = True
+        self.resumed = len(ids)
+        if self.save_geometry and (self.out / "final_geometry.npz").exists():
+            with np.load(self.out / "final_geometry.npz") as old:
+                self.geometry = {k: old[k] for k in old.files}
+        self.rows.append(rows)
+        self.files["results"].replace(rows)
+        for name, into in (("timeseries", self.written), ("events", self.written_events)):
+            if paths[name].exists():
+                part = pd.read_parquet(paths[name])
+                part = part[part["tissue"].isin(ids)]
+                into.append(part)
+                self.files[name].replace(part)
+
+    def adopt(self, ids: np.ndarray, offsets: np.ndarray, series: pd.DataFrame, events: pd.DataFrame) -> None:
+        """Take over the checkpoint's running runs ``ids``: their start steps and records so far."""
+        self.started = [int(i) for i in ids]
+        self.offset[ids] = offsets
+        self.series.append(series.assign(step=series["step"] + self.offset[series["tissue"].to_numpy()])
+                           if len(series) else series)
+        self.events.append(events)
+
+    def checkpoint(self, batch: Any, running: np.ndarray) -> None:
+        """Write the running rows of ``batch`` and their records (:mod:`torchvertex.checkpoint`)."""
+        from . import checkpoint
+
+        rows = np.flatnonzero(running)
+        ids = batch.ids[rows]
+        live = [s[s["tissue"].isin(ids)] for s in self.series if len(s)]
+        series = pd.concat(live, ignore_index=True) if live else pd.DataFrame(columns=TIMESERIES_COLUMNS)
+        series = series.assign(step=series["step"] - self.offset[series["tissue"].to_numpy(np.int64)])
+        ckpt = checkpoint.Checkpoint(ids, self.offset[ids], batch.state.select(rows), series, self.events_of(ids))
+        checkpoint.save(self.out, ckpt, self.ensemble.table)
 
     def events_of(self, ids: np.ndarray) -> pd.DataFrame:
         live = [e for e in self.events if len(e)]
@@ -169,12 +248,13 @@ class _Job:
         ev = pd.concat(live, ignore_index=True)
         return _sort_events(ev[ev["tissue"].isin(ids)])
 
-    def collect(self, state: RunState, ids: np.ndarray, records: list[torch.Tensor]) -> None:
-        """Take the chunk's time-series rows and the pass's new events (local rows -> ids)."""
+    def collect(self, ids: np.ndarray, records: list[torch.Tensor], topology: Any) -> None:
+        """Take the chunk's time-series rows and the pass's new events (batch rows -> ensemble ids)."""
         if records:
             ts = timeseries_table(records)
-            self.series.append(ts.assign(tissue=ids[ts["tissue"].to_numpy()]))
-        take = getattr(self.ensemble.topology, "take_events", None)
+            gid = ids[ts["tissue"].to_numpy()]
+            self.series.append(ts.assign(tissue=gid))
+        take = getattr(topology, "take_events", None)
         if take is not None:
             ev = take()
             self.events.append(ev.assign(tissue=ids[ev["tissue"].to_numpy()]))
@@ -189,10 +269,13 @@ class _Job:
         # eager: a one-off evaluation of a few tissues, not worth a compiled graph of its own
         cfg = dataclasses.replace(self.cfg, compile=False)
         e, f, _, _ = evaluate(sub, params, cfg, _select_ext(self.ensemble.ext, ids[local]))
-        stop = state.stop_step[torch.as_tensor(local, device=state.stop_step.device)]
+        offset = torch.as_tensor(self.offset[gid], device=state.stop_step.device)
+        stop = state.stop_step[torch.as_tensor(local, device=state.stop_step.device)] - offset
         last = timeseries_table([record_row(sub, e, f, torch.ones_like(sub.status, dtype=torch.bool), stop)])
         last = last.assign(tissue=gid[last["tissue"].to_numpy()])
-        series = pd.concat([*[s[s["tissue"].isin(gid)] for s in self.series], last], ignore_index=True)
+        series = [s[s["tissue"].isin(gid)] for s in self.series]
+        series = [s.assign(step=s["step"] - self.offset[s["tissue"].to_numpy(np.int64)]) for s in series if len(s)]
+        series = pd.concat([*series, last], ignore_index=True)
         series = series.drop_duplicates(subset=["tissue", "step"], keep="first").sort_values(["tissue", "step"])
         events = self.events_of(gid)
         rows = self.ensemble.table.iloc[gid].reset_index(drop=True).copy()
@@ -212,6 +295,8 @@ class _Job:
         self.rows.append(rows)
         self.written.append(series[TIMESERIES_COLUMNS])
         self.series = [s[~s["tissue"].isin(gid)] for s in self.series]
+        self.events = [e[~e["tissue"].isin(gid)] for e in self.events]
+        self.written_events.append(events)
         self.done[gid] = True
         if self.files is not None:  # the row last: a row on disk means its events and series are too
             self.files["events"].append(events)
@@ -240,7 +325,8 @@ class _Job:
         """The job's complete tables, in ensemble order (written over the growing files)."""
         results = pd.concat(self.rows, ignore_index=True).sort_values("tissue").reset_index(drop=True)
         series = pd.concat(self.written, ignore_index=True)
-        events = self.events_of(np.arange(len(self.done)))
+        live = [e for e in self.written_events if len(e)]
+        events = _sort_events(pd.concat(live, ignore_index=True)) if live else _empty_events(self.ensemble.topology)
         series = series[TIMESERIES_COLUMNS].sort_values(["tissue", "step"]).reset_index(drop=True)
         if self.files is not None:
             self.files["results"].replace(results)
@@ -264,12 +350,15 @@ def _empty_events(topology: Any) -> pd.DataFrame:
 
 def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | None = None, *,
                  compact_every: int = 0, trajectory_every: int = 0, save_geometry: bool = True,
-                 config: Any = None, state: RunState | None = None, progress: bool = False) -> Solution:
+                 config: Any = None, state: RunState | None = None, progress: bool = False,
+                 batch_size: int | None = None, checkpoint_every: int = 0, resume: bool = False,
+                 summary: dict | None = None, write_summary: bool = True) -> Solution:
     """Run an ensemble to the end and write the job's standard outputs (module docstring).
 
     Args:
-        ensemble: the batch and what the study adds (:class:`Ensemble`).
-        cfg: the dynamics; ``check_every`` sets how often tissues are checked and written.
+        ensemble: the runs and what the study adds (:class:`Ensemble`).
+        cfg: the dynamics; ``check_every`` sets how often tissues are checked and written,
+            ``max_steps`` is each run's own step budget.
         out_dir: where the files go (None: nothing is written).
         compact_every: steps between compactions (a multiple of ``cfg.check_every``; 0: never).
         trajectory_every: steps between frames of ``trajectory.h5`` (multiple of
@@ -279,36 +368,116 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
         state: continue this run state of the whole ensemble (a resumed run) instead of
             starting ``ensemble.tissue``.
         progress: a progress bar of finished tissues.
+        batch_size: slots of the work queue (None: every run at once). A slot whose run
+            stopped takes the next pending run at the next refill step
+            (:func:`refill_period`), so a long job keeps its batch full.
+        checkpoint_every: steps between checkpoints of the running rows (a multiple of the
+            refill period; 0: none; :mod:`torchvertex.checkpoint`).
+        resume: continue the job in ``out_dir``: runs whose row is in ``results.parquet``
+            are skipped, the checkpoint's runs continue from it, the others start.
+        summary: extra entries for ``job_summary.json`` (e.g. the compile decision).
+        write_summary: write ``job_summary.json`` at the end (a study that runs several
+            rounds in one job writes it itself after the last).
     """
     for name, every in (("compact_every", compact_every), ("trajectory_every", trajectory_every)):
         if every < 0 or every % cfg.check_every:
             raise ValueError(f"{name} = {every} must be >= 0 and a multiple of dynamics.check_every = "
                              f"{cfg.check_every}")
+    period = refill_period(cfg, ensemble.topology)
+    if checkpoint_every < 0 or checkpoint_every % period:
+        raise ValueError(f"checkpoint_every = {checkpoint_every} must be >= 0 and a multiple of the refill period "
+                         f"{period} (the least common multiple of the check, record, progress and pinch schedules)")
+    if batch_size is not None and batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1 or None (every run at once), got {batch_size}")
     out = Path(out_dir) if out_dir is not None else None
+    if (resume or checkpoint_every) and out is None:
+        raise ValueError("resume and checkpoint_every need an out_dir")
     if out is not None:
         write_job_files(out, config=config)
     t0 = time.perf_counter()
     full = RunState.start(ensemble.tissue, cfg) if state is None else state
-    job = _Job(ensemble, cfg, out, save_geometry)
+    job = _Job(ensemble, cfg, out, save_geometry, resume=resume)
+    plan = _Plan(batch_size or full.tissue.batch_size, period, checkpoint_every, compact_every)
+    if resume:
+        full = _resume(full, ensemble, job, out)
     rec = _trajectory(out, ensemble, trajectory_every)
-    full, tissue_steps = _loop(full, ensemble, cfg, job, rec, compact_every, trajectory_every, progress)
+    full, tissue_steps = _loop(full, ensemble, cfg, job, rec, plan, trajectory_every, progress)
     tables = job.tables()
     if rec is not None:
         rec.write(full.tissue, full.step, full.controller)
         rec.close()
+    known = ~job.loaded
     if out is not None and save_geometry:
-        from .trajectory import TrajectoryWriter
-
-        with TrajectoryWriter(out / "final.h5", every=None, final=False, source=ensemble.source, run="final",
-                              mode="w") as final:
-            final.write(full.tissue, full.step, full.controller)
+        _write_final(out, full, ensemble, known)
     wall = time.perf_counter() - t0
-    summary = {"tissues": full.tissue.batch_size, "steps": full.step, "tissue_steps": tissue_steps,
-               "wall_time": wall, "steps_per_second": full.step / max(wall, 1e-12),
-               "tissue_steps_per_second": tissue_steps / max(wall, 1e-12), "threads": torch.get_num_threads()}
+    info = {"tissues": full.tissue.batch_size, "steps": full.step, "tissue_steps": tissue_steps,
+            "wall_time": wall, "steps_per_second": full.step / max(wall, 1e-12),
+            "tissue_steps_per_second": tissue_steps / max(wall, 1e-12), "threads": torch.get_num_threads(),
+            "batch_size": plan.slots, "resumed_runs": int(job.resumed), **(summary or {})}
     if out is not None:
-        write_job_files(out, summary=summary)
-    return Solution(tables["results"], tables["timeseries"], tables["events"], full, summary)
+        from . import checkpoint
+
+        checkpoint.clear(out)
+        if write_summary:
+            write_job_files(out, summary=info)
+    return Solution(tables["results"], tables["timeseries"], tables["events"], full, info, known)
+
+
+def _write_final(out: Path, full: RunState, ensemble: Ensemble, known: np.ndarray) -> None:
+    """``final.h5``: the final ensemble; of a resumed job, only the tissues whose final
+    state this process holds (their ensemble ids in the run's metadata ``ids``)."""
+    from .trajectory import TrajectoryWriter
+
+    ids = np.flatnonzero(known)
+    state, source = full, ensemble.source
+    if len(ids) < len(known):
+        state = full.select(ids)
+        source = _select_source(ensemble.source, ids, len(known))
+    if not len(ids):
+        return
+    with TrajectoryWriter(out / "final.h5", every=None, final=False, source=source, run="final", mode="w",
+                          metadata={"ids": [int(i) for i in ids]}) as final:
+        final.write(state.tissue, state.step, state.controller)
+
+
+#: Tissue-steps from which a study compiles by default (:func:`compile_choice`): compiling
+#: costs about a minute once (seconds with a warm cache) and makes the budding step about
+#: three times faster, so a job of this size gains several times what it pays.
+COMPILE_WORK = 200_000
+
+
+def compile_choice(requested: bool | None, n_runs: int, cfg: DynamicsConfig) -> tuple[bool, str]:
+    """Whether a job of ``n_runs`` runs compiles: ``requested`` when set, else by its size.
+
+    The job's work is estimated as ``n_runs · min(max_steps, t_max / dt_max)`` tissue-steps
+    (every run to the end of its window at the largest step); it compiles when that
+    estimate reaches :data:`COMPILE_WORK`. Returns the choice and the
+    reason (for the log and ``job_summary.json``).
+    """
+    if requested is not None:
+        return bool(requested), "set by dynamics.compile"
+    work = n_runs * min(cfg.max_steps, math.ceil(cfg.t_max / cfg.dt_max))
+    verb = "compiles" if work >= COMPILE_WORK else "runs eager"
+    return work >= COMPILE_WORK, (f"auto: {n_runs} runs of about {work // max(n_runs, 1)} steps, {work} "
+                                  f"tissue-steps {'>=' if work >= COMPILE_WORK else '<'} {COMPILE_WORK}: {verb}")
+
+
+def refill_period(cfg: DynamicsConfig, topology: Any = None) -> int:
+    """Steps between the points at which a queued job may start a run: the least common
+    multiple of ``check_every``, ``record_every``, the progress window (when on) and the
+    topology pass's own schedules (pinch test, crushed-cell test). A run started at a
+    multiple of it sees every schedule as a run started at step 0 does, so its result does
+    not depend on when it started."""
+    periods = [cfg.check_every, cfg.record_every]
+    if cfg.min_progress is not None:
+        periods.append(cfg.progress_window)
+    for obj in (topology, getattr(topology, "t1", None)):
+        pinch = getattr(obj, "pinch", None)
+        if pinch is not None:
+            periods.append(int(pinch.every))
+    if topology is not None and isinstance(getattr(topology, "every", None), int):
+        periods.append(int(topology.every))
+    return math.lcm(*periods)
 
 
 def write_job_files(out_dir: Path | str, config: Any = None, summary: dict | None = None) -> None:
@@ -319,7 +488,7 @@ def write_job_files(out_dir: Path | str, config: Any = None, summary: dict | Non
     if config is not None:
         write_text(json.dumps(dataclasses.asdict(config), indent=2, default=str), out / "config.json")
     if summary is not None:
-        write_text(json.dumps(summary, indent=2), out / "job_summary.json")
+        write_text(json.dumps(summary, indent=2, default=str), out / "job_summary.json")
 
 
 def _trajectory(out: Path | None, ensemble: Ensemble, every: int) -> Any:
@@ -342,71 +511,183 @@ def _kept_rows(stopped: np.ndarray, compiled: bool) -> np.ndarray:
     return keep
 
 
-def _padded(status: torch.Tensor, compiled: bool) -> int:
-    """1 if the kept rows ``status [n]`` hold a stopped tissue kept only as the running
-    one's companion (:func:`_kept_rows`; not counted in the tissue-steps), else 0."""
-    return int(compiled and status.numel() == 2 and int((status == RUNNING).sum()) == 1)
+@dataclass
+class _Plan:
+    """The queue's settings: ``slots`` rows, refills every ``period`` steps, checkpoints."""
+
+    slots: int
+    period: int
+    checkpoint_every: int
+    compact_every: int
 
 
-def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, rec: Any, compact_every: int,
+@dataclass
+class _Batch:
+    """The rows in the batch now: their ensemble ids, run state, parameters, forces, pass."""
+
+    ids: np.ndarray
+    state: RunState
+    source: ParamSource
+    ext: ExternalForce
+    topo: Any
+
+    def running(self) -> np.ndarray:
+        """``[n]`` bool: which rows are running (one host sync)."""
+        return (self.state.tissue.status == RUNNING).cpu().numpy()
+
+
+def _row_free(topo: Any) -> bool:
+    """Whether a topology pass holds nothing per row (one policy, no energy rule's pattern)."""
+    for obj in (topo, getattr(topo, "t1", None)):
+        if obj is not None and (len(getattr(obj, "policies", ())) > 1 or getattr(obj, "energy_rule", None) is not None):
+            return False
+    return True
+
+
+def _assemble(full: RunState, ensemble: Ensemble, ids: np.ndarray, state: RunState, topo: Any) -> _Batch:
+    """The batch of the ensemble rows ``ids`` in the run state ``state``; a pass that holds
+    per-row settings is a copy of the ensemble's own pass (``ensemble.topology``) following them."""
+    n = full.tissue.batch_size
+    if topo is not None and not _row_free(topo):
+        topo = copy.deepcopy(ensemble.topology)
+        if len(ids) < n or not np.array_equal(ids, np.arange(n)):
+            topo.select(ids)
+    return _Batch(ids, state, _select_source(ensemble.source, ids, n), _select_ext(ensemble.ext, ids), topo)
+
+
+def _concat(states: list[RunState], step: int) -> RunState:
+    """The run states of several sub-batches as one batch at the global ``step``."""
+    states = [s for s in states if s.tissue.batch_size]
+    if len(states) == 1:
+        return states[0].replace(step=step)
+    return RunState(Tissue.stack([s.tissue for s in states]), torch.cat([s.stiffness for s in states]),
+                    torch.cat([s.t_mark for s in states]), torch.cat([s.stop_step for s in states]), step)
+
+
+def _refill(batch: _Batch, full: RunState, ensemble: Ensemble, job: _Job, pending: list[int], plan: _Plan,
+            compiled: bool, running: np.ndarray) -> _Batch:
+    """Stopped rows leave the batch and the next pending runs take their slots (at the
+    global step of the batch, a multiple of the refill period); without pending runs, a
+    compaction (:func:`_kept_rows`)."""
+    step = batch.state.step
+    free = plan.slots - int(running.sum())
+    new = np.asarray(pending[:max(free, 0)], dtype=np.int64)
+    del pending[:len(new)]
+    if not len(new):
+        keep = _kept_rows(~running, compiled)
+        if len(keep) == len(batch.ids):
+            return batch
+        if hasattr(batch.topo, "select") and _row_free(batch.topo):
+            batch.topo.select(keep)
+        return _assemble(full, ensemble, batch.ids[keep], batch.state.select(keep), batch.topo)
+    keep = np.flatnonzero(running)
+    fresh = full.select(new)
+    fresh = fresh.replace(stop_step=torch.full_like(fresh.stop_step, step))
+    job.offset[new] = step
+    state = _concat([batch.state.select(keep), fresh], step)
+    return _assemble(full, ensemble, np.concatenate([batch.ids[keep], new]), state, batch.topo)
+
+
+def _until(batch: _Batch, job: _Job, cfg: DynamicsConfig, running: np.ndarray) -> int:
+    """The global step the next call integrates to: the next check, or the first end of a
+    running row's step budget (``cfg.max_steps`` steps after it started)."""
+    step = batch.state.step
+    nxt = (step // cfg.check_every + 1) * cfg.check_every
+    if running.any():
+        nxt = min(nxt, int(job.offset[batch.ids[running]].min()) + cfg.max_steps)
+    return max(nxt, step + 1)
+
+
+def _out_of_steps(batch: _Batch, job: _Job, cfg: DynamicsConfig) -> RunState:
+    """Running rows whose run took ``cfg.max_steps`` steps are stopped as ``max_steps``."""
+    state = batch.state
+    offset = torch.as_tensor(job.offset[batch.ids], device=state.tissue.status.device)
+    spent = (state.step - offset >= cfg.max_steps) & (state.tissue.status == RUNNING)
+    return state.replace(tissue=state.tissue.replace(status=torch.where(spent, MAX_STEPS, state.tissue.status)))
+
+
+def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, rec: Any, plan: _Plan,
           trajectory_every: int, progress: bool) -> tuple[RunState, int]:
-    """Step, check, write and compact until every tissue stopped; returns the final
+    """Step, check, write, refill and compact until every run stopped; returns the final
     whole-ensemble state and the tissue-steps taken."""
+    n = full.tissue.batch_size
+    compiled = bool(cfg.compile)
+    run_cfg = dataclasses.replace(cfg, max_steps=_UNBOUNDED)
     stopped = (full.tissue.status != RUNNING).cpu().numpy()
-    ids = _kept_rows(stopped, cfg.compile)
-    padded = _padded(full.tissue.status[torch.as_tensor(ids, device=full.tissue.device)], cfg.compile)
-    job.finish(full, np.arange(full.tissue.batch_size), ensemble.source, np.flatnonzero(stopped))
-    state, source, ext, topo = full.select(ids), _select_source(ensemble.source, ids, full.tissue.batch_size), \
-        _select_ext(ensemble.ext, ids), ensemble.topology
-    if hasattr(topo, "select") and len(ids) < full.tissue.batch_size:
-        topo.select(ids)
+    job.finish(full, np.arange(n), ensemble.source, np.flatnonzero(stopped & ~job.done))
+    started = np.asarray([i for i in job.started if not job.done[i]], dtype=np.int64)
+    pending = [i for i in range(n) if not job.done[i] and i not in set(started.tolist())]
     if rec is not None:
         rec.write(full.tissue, full.step, full.controller)
-    bar = _bar(progress, full.tissue.batch_size)
+    if not len(started) and not pending:
+        return full, 0
+    new = np.asarray(pending[:max(plan.slots - len(started), 0)], dtype=np.int64)
+    del pending[:len(new)]
+    job.offset[new] = full.step  # runs started now count their steps from here
+    fresh = full.select(new)
+    fresh = fresh.replace(stop_step=torch.full_like(fresh.stop_step, full.step))
+    first = np.concatenate([started, new])
+    state = _concat([full.select(started), fresh], full.step)
+    batch = _assemble(full, ensemble, first, state, ensemble.topology)
+    bar = _bar(progress, n, int(job.done.sum()))
     tissue_steps = 0
-    while len(ids) and state.step < cfg.max_steps:
-        until = min((state.step // cfg.check_every + 1) * cfg.check_every, cfg.max_steps)
-        records: list[torch.Tensor] = []
-        tissue_steps += (until - state.step) * (len(ids) - padded)
-        state = integrate(state, source, cfg, ext, topo, until, records)
-        if state.step >= cfg.max_steps:
-            left = state.tissue.status == RUNNING
-            state = state.replace(tissue=state.tissue.replace(status=torch.where(left, MAX_STEPS,
-                                                                                 state.tissue.status)))
-        job.collect(state, ids, records)
-        if ensemble.observe is not None:
-            ensemble.observe(state, ids)
-        stopped = (state.tissue.status != RUNNING).cpu().numpy()
-        job.finish(state, ids, source, np.flatnonzero(stopped & ~job.done[ids]))
-        full = _scatter(full, ids, state)
-        if rec is not None and state.step % trajectory_every == 0:
+    running = batch.running()
+    while running.any() or pending:
+        if not running.any():  # every row stopped: on to the next refill step at once
+            batch.state = batch.state.replace(step=-(-batch.state.step // plan.period) * plan.period)
+        else:
+            until = _until(batch, job, cfg, running)
+            records: list[torch.Tensor] = []
+            tissue_steps += (until - batch.state.step) * int(running.sum())
+            batch.state = integrate(batch.state, batch.source, run_cfg, batch.ext, batch.topo, until, records)
+            batch.state = _out_of_steps(batch, job, cfg)
+            job.collect(batch.ids, records, batch.topo)
+            if ensemble.observe is not None:
+                ensemble.observe(batch.state, batch.ids)
+        running = batch.running()
+        job.finish(batch.state, batch.ids, batch.source, np.flatnonzero(~running & ~job.done[batch.ids]))
+        full = _scatter(full, batch.ids, batch.state)
+        step = batch.state.step
+        if rec is not None and step % trajectory_every == 0:
             rec.write(full.tissue, full.step, full.controller)
         if bar is not None:
             bar.n = int(job.done.sum())
             bar.refresh()
-        if stopped.all():
+        if not running.any() and not pending:
             break
-        if compact_every and state.step % compact_every == 0:
-            keep = _kept_rows(stopped, cfg.compile)
-            if len(keep) < len(ids):
-                if hasattr(topo, "select"):
-                    topo.select(keep)
-                state, source, ext = state.select(keep), _select_source(source, keep, len(ids)), _select_ext(ext,
-                                                                                                              keep)
-                ids = ids[keep]
-            padded = _padded(state.tissue.status, cfg.compile)
+        refill = bool(pending) and step % plan.period == 0
+        if refill or (plan.compact_every and step % plan.compact_every == 0):
+            batch = _refill(batch, full, ensemble, job, pending if refill else [], plan, compiled, running)
+            running = batch.running()
+        if plan.checkpoint_every and step % plan.checkpoint_every == 0:
+            job.checkpoint(batch, running)
     if bar is not None:
         bar.close()
-    return full.replace(step=state.step), tissue_steps
+    return full.replace(step=batch.state.step), tissue_steps
 
 
-def _bar(progress: bool, total: int) -> Any:
+def _resume(full: RunState, ensemble: Ensemble, job: _Job, out: Path) -> RunState:
+    """The whole-ensemble state of a job continued in ``out``: the checkpoint's runs at
+    their saved state (the rest as they start); ``job`` learns which runs are on disk."""
+    from . import checkpoint
+
+    ckpt = checkpoint.load(out, ensemble.table, device=full.tissue.device)
+    if ckpt is None:
+        return full
+    keep = ~job.done[ckpt.ids]
+    ids = ckpt.ids[keep]
+    sub = ckpt.state.select(np.flatnonzero(keep))
+    job.adopt(ids, ckpt.offsets[keep], ckpt.series, ckpt.events)
+    return _scatter(full.replace(step=ckpt.state.step), ids, sub)
+
+
+def _bar(progress: bool, total: int, done: int = 0) -> Any:
     if not progress:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc="tissues", unit="tissue", leave=False)
+    return tqdm(total=total, initial=done, desc="tissues", unit="tissue", leave=False)
 
 
-__all__ = ["Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS", "run_ensemble", "state_at",
-           "write_job_files"]
+__all__ = ["COMPILE_WORK", "Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS",
+           "compile_choice", "refill_period", "run_ensemble", "state_at", "write_job_files"]
