@@ -1,6 +1,6 @@
 """The budding job's tissue-steps/s, this code against a base checkout, back to back (issue 12).
 
-Runs the Fig. 6 budding job (DESIGN.md §8 sheet, 20 x 23 hexagons, 34-cell patch, f = 0.5,
+Runs the Fig. 6 budding job (docs/physics.md §8 sheet, 20 x 23 hexagons, 34-cell patch, f = 0.5,
 T = 5.5, c = 0, ``--seeds`` seeds with their 2D twins, T1 storms and T2s) for ``--steps``
 steps through :func:`torchvertex.studies.budding.run`, alternately with the code of
 ``--base`` (a checkout of the base commit, imported through ``PYTHONPATH`` in a subprocess)

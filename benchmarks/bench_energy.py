@@ -49,7 +49,7 @@ def naive_setup(t: tv.Tissue, p: tv.Params) -> dict:
 
 
 def naive_energy(x: torch.Tensor, s: dict) -> torch.Tensor:
-    """``[B]`` E of DESIGN.md §1 by half-edge gathers and ``index_add_`` (every tissue shares
+    """``[B]`` E of docs/physics.md §1 by half-edge gathers and ``index_add_`` (every tissue shares
     one topology, as in the benchmark sheet)."""
     B, C = x.shape[0], s["C"]
     xs = x.gather(1, s["origin"].unsqueeze(-1).expand(-1, -1, 3))

@@ -1,6 +1,6 @@
 """Cost of the T2 check in the budding job: step time with extrusion on against off.
 
-The budding study's batch (DESIGN.md §8 sheet: 20 × 23 hexagons, 34-cell patch; f = 0.5,
+The budding study's batch (docs/physics.md §8 sheet: 20 × 23 hexagons, 34-cell patch; f = 0.5,
 c = 0; T ∈ {4, 6, 8} × seeds, 3D) runs ``--steps`` steps from t = 0 with the study's
 topology pass, once with ``topology.t2_area = 0.05`` and once with T2 off, alternating
 ``--repeats`` times in one process so that both see the same machine. Prints the time

@@ -1,6 +1,6 @@
 """Is a long budding tissue the same bits in a batch of 2 and a batch of 8?
 
-``python benchmarks/check_batch_invariance.py N`` runs the budding job (DESIGN.md §8 sheet,
+``python benchmarks/check_batch_invariance.py N`` runs the budding job (docs/physics.md §8 sheet,
 f = 0.5, T = 5.5, c = 0) for N steps twice: seed 1 with its 2D twin, and seeds 0–3 with
 their twins; it prints whether seed 1's 3D tissue has the same positions in both, the
 largest difference, both clocks and T1 counts. Measured before the closed loops of

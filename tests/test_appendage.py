@@ -1,4 +1,4 @@
-"""Appendage study (DESIGN.md §6.4): layout, ensemble features, reproducibility.
+"""Appendage study (docs/physics.md §6.4): layout, ensemble features, reproducibility.
 
 The default tests run the study's own sheet (13 × 10 cells) with 3 replicas over a short
 time (the first intercalation happens at t ≈ 0.6); the full 12-replica ensemble, with the

@@ -1,4 +1,4 @@
-"""Cable and stiffness buckling studies (DESIGN.md §6.1-6.2) on a small sheet.
+"""Cable and stiffness buckling studies (docs/physics.md §6.1-6.2) on a small sheet.
 
 10 x 11 hexagons with a 10-cell patch (radius 1.6 spacings): every case crosses in
 T ∈ [1.5, 3.5] and f ∈ [0.1, 0.5]. The critical values of this sheet are larger than

@@ -1,4 +1,4 @@
-"""Energy and forces: autograd against the analytic expressions of DESIGN.md §1."""
+"""Energy and forces: autograd against the analytic expressions of docs/physics.md §1."""
 
 import math
 

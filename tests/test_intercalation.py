@@ -1,4 +1,4 @@
-"""The single-intercalation study (DESIGN.md §6.3), asserted on real runs.
+"""The single-intercalation study (docs/physics.md §6.3), asserted on real runs.
 
 The default run uses a 10 x 11 sheet with the ramp of case D shortened to 2 and t_max 2.6
 (the T1 is local: A and C intercalate at the same times as on the full 16 x 19 sheet; with
@@ -85,7 +85,7 @@ def test_single_intercalation_full_study(tmp_path):
     result = icl.run(config, out_dir=tmp_path)
     check_study(result, config)
     s = result.summary.set_index("case")
-    # DESIGN.md §8: a T1 at a time of order 1 for A and C, shortly before t = 10 for D
+    # docs/physics.md §8: a T1 at a time of order 1 for A and C, shortly before t = 10 for D
     assert 0.5 < s.loc["A", "t1_time"] < 1.5 and 1.0 < s.loc["C", "t1_time"] < 2.0
     assert 0.9 * config.ramp_d < s.loc["D", "t1_time"] < config.ramp_d
     print(f"study wall time {result.wall_time:.1f} s; T1 times {s['t1_time'].to_dict()}")

@@ -1,4 +1,4 @@
-"""Linear stability (DESIGN.md §5): coloured Hessian, eigensolvers, λ_m of the cable study."""
+"""Linear stability (docs/physics.md §5): coloured Hessian, eigensolvers, λ_m of the cable study."""
 
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ def test_hex_sheet_counts_and_orientation():
     t = tv.hex_sheet(16, 19, patch_radius=2.1)
     assert (t.n_cells, t.batch_size) == (304, 1)
     assert t.n_vertices - t.n_edges + t.n_cells == 1  # Euler characteristic of a disc
-    assert int((t.cell_type == 1).sum()) == 14  # DESIGN.md §8: a patch of about 14 cells
+    assert int((t.cell_type == 1).sum()) == 14  # docs/physics.md §8: a patch of about 14 cells
     g = tv.tissue_geometry(t)
     assert torch.all(g.normal[0, :, 2] > 0.999)
     side = tv.equilibrium_side(1, 0.1, 1, 1.5 * math.sqrt(3))

@@ -251,7 +251,7 @@ def test_junction_outside_the_window_is_resolved_deterministically():
 
 def test_t1_storm_is_visible_in_the_log_and_damped_by_the_stochastic_policy():
     """Edges between two 'hot' cells (σ = 4) flip back and forth under the deterministic
-    rule (DESIGN.md §8); the log shows it as many attempts per junction."""
+    rule (docs/physics.md §8); the log shows it as many attempts per junction."""
     sheet = tv.hex_sheet(9, 10, type_names=("cell", "hot"))
     types = (torch.rand(2, sheet.n_cells, generator=torch.Generator().manual_seed(0))[1:] < 0.4).long()
     sheet = sheet.replace(cell_type=types)

@@ -1,4 +1,4 @@
-"""Figures and tables of the Fig. 6C–E case (DESIGN.md §6.5) from its Hydra jobs.
+"""Figures and tables of the Fig. 6C–E case (docs/physics.md §6.5) from its Hydra jobs.
 
 ``python experiments/budding_fig6/figures.py SWEEP_DIR [OUT_DIR]`` reads the jobs of
 ``run.sh`` (one job per c, each 4 seeds in 3D and their 2D-confined twins) and writes into

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The Fig. 6 movie: f = 0.5, T = 5.5, c = 0.1, seed 0 in 3D through the app at DESIGN's step
+# The Fig. 6 movie: f = 0.5, T = 5.5, c = 0.1, seed 0 in 3D through the app at the reference step (docs/physics.md §8)
 # (the phase diagram's settings, where this case pinched 4 of 4), a trajectory every 100
 # steps, t <= 80; then movie.py renders the GIFs here.
 # Usage: experiments/budding_fig6/movie.sh [job dir]   (from anywhere)

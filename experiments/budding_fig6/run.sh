@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fig. 6C–E case of DESIGN.md §6.5 on the §8 sheet: f = 0.5, T = 5.5, c in {0, 0.1, 0.2},
+# Fig. 6C–E case of docs/physics.md §6.5 on the §8 sheet: f = 0.5, T = 5.5, c in {0, 0.1, 0.2},
 # 4 seeds, each in 3D and confined to the plane (one Hydra job per c, 8 tissues), t <= 40;
 # then the figures and tables of this directory.
 # Usage: experiments/budding_fig6/run.sh [sweep dir]   (from anywhere)

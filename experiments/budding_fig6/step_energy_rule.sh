@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Two more ablations of the Fig. 6 case at c = 0 (f = 0.5, T = 5.5, 4 seeds, 3D, t <= 40):
-# DESIGN's step (dt_max 0.01, max_step 0.02) without and with the T1 energy rule, side by
+# the reference step (docs/physics.md §8) (dt_max 0.01, max_step 0.02) without and with the T1 energy rule, side by
 # side; then ablation_step_energy_rule.csv next to this script (kept: the re-extensions).
 # Usage: experiments/budding_fig6/step_energy_rule.sh [out dir]   (from anywhere)
 set -euo pipefail

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The budding phase diagram T_crit(c, f) on the sheet of DESIGN.md §8 (20 x 23 hexagons,
+# The budding phase diagram T_crit(c, f) on the sheet of docs/physics.md §8 (20 x 23 hexagons,
 # 34-cell patch, initial z-noise 0.1): 4 f x 5 c = 20 Hydra jobs (joblib, N_JOBS in
 # parallel, one torch thread each), each one batch of 8 cable tensions x 4 seeds, so 640
 # 3D budding simulations; then the aggregation, whose tables and figure are copied next to

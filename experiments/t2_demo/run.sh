@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# T2 demonstration (issue 11): one budding tissue of the DESIGN.md §8 sheet (f = 0.5, c = 0,
+# T2 demonstration (issue 11): one budding tissue of the docs/physics.md §8 sheet (f = 0.5, c = 0,
 # T = 6, seed 3) through the app twice — without T2 (a cell crushed below min_area ends the
 # run as `collapsed`, as before T2s existed) and with T2 extrusion (the study default),
 # recording a trajectory of the second — then figures.py writes t2_demo.png, t2_demo.csv and
