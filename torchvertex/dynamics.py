@@ -85,12 +85,44 @@ class DynamicsConfig:
     independent of the batch) and a graph per width otherwise.
     ``area_outcome`` is the status of a tissue in which a cell's area fell below
     ``min_area``: ``"failed"``, or ``"collapsed"`` where a crushed cell is a result of the
-    study (a patch crushed by its cable, DESIGN.md §8); the reason is "cell area collapsed"
+    study (a patch crushed by its cable, docs/physics.md §8); the reason is "cell area collapsed"
     either way. ``min_progress`` is a per-tissue progress budget: a running tissue whose
     clock advanced by less than ``min_progress * progress_window`` over a window of
     ``progress_window`` steps (counted from the start of each :func:`simulate` call) stops
     as ``STALLED``, so one tissue crawling with tiny steps (a huge tension) cannot hold the
     batch to ``max_steps``; ``None`` disables it.
+
+    Attributes:
+        integrator: ``"euler"`` (displacement-limited explicit Euler) or ``"heun"``
+            (embedded Heun–Euler with error control); see the module docstring.
+        mobility: η of ``dx/dt = η (f + f_ext)`` (sets the time scale).
+        dt0: the first step of ``heun``; ``None`` keeps each tissue's ``dt``.
+        dt_min: smallest step (time); a step that would have to be smaller fails the
+            tissue with reason "step size underflow". ``dt_min == dt_max``: fixed step.
+        dt_max: largest step (time).
+        max_step: largest displacement of any vertex in one step (length).
+        stability: the step is at most ``stability / λ``, λ the secant stiffness of the
+            last step (explicit steps are stable below ``2 / λ_max``).
+        atol: ``heun``'s error tolerance: the largest vertex displacement difference
+            between the two orders (length).
+        t_max: simulated time at which a running tissue stops as ``max_time``.
+        force_tol: a tissue whose largest free vertex force (energy/length) is below this
+            stops as ``equilibrated``.
+        min_area: a cell area below this fails the tissue (or collapses it, see
+            ``area_outcome``); 0 disables the check.
+        area_outcome: ``"failed"`` or ``"collapsed"``, the status of that tissue.
+        max_steps: steps of the batch after which the still running tissues stop as
+            ``max_steps``.
+        min_progress: simulated time per step below which a tissue stalls (``None``: off).
+        progress_window: steps over which ``min_progress`` is measured.
+        record_every: steps between rows of the time series.
+        check_every: steps between host syncs: the stop test of the loop, the
+            ``on_check`` hook (finished tissues written, trajectory frames), the progress bar.
+        compile: run the energy, the step's own tensor code and the pattern's
+            topology-dependent parameters ``torch.compile``-d (``None``: as the study decides).
+        chunk_size: tissues per chunk of the compiled energy (``None``: sized to the cache).
+        dynamic_widths: one compiled graph for every loop width (``None``: in runs with a
+            topology pass).
     """
 
     integrator: str = "euler"
@@ -605,7 +637,20 @@ def timeseries_table(records: list[torch.Tensor]) -> pd.DataFrame:
 # ------------------------------------------------------------------- relaxer
 @dataclass(frozen=True)
 class FireConfig:
-    """Settings of the batched FIRE minimiser (Bitzek et al. 2006)."""
+    """Settings of the batched FIRE minimiser (Bitzek et al. 2006) of :func:`relax`.
+
+    Attributes:
+        dt0: first step (time). dt_max: largest step.
+        n_min: steps with a positive power before the step grows and the mixing shrinks.
+        f_inc, f_dec: factors by which the step grows (positive power) or shrinks (uphill).
+        alpha0: initial velocity mixing; f_alpha: its factor after ``n_min`` good steps.
+        max_step: largest displacement of any vertex in one step (length).
+        force_tol: a tissue whose largest free vertex force is below this stops as
+            ``equilibrated`` (energy/length).
+        max_steps: steps after which the still running tissues are left ``running``.
+        check_every: steps between convergence checks, where the batch is compacted to the
+            tissues still running.
+    """
 
     dt0: float = 0.01
     dt_max: float = 0.1
