@@ -63,7 +63,7 @@ def cell_quantities(tissue: Tissue, source: Any = None) -> dict[str, torch.Tenso
     Names: ``cell_type``, ``sides``, ``area``, ``perimeter``, ``height`` (centroid z),
     ``normal``, and, when a parameter source (:class:`Params`, :class:`Pattern` or a
     callable) is given, ``energy`` (each cell's share; they sum to the tissue's energy
-    of DESIGN.md §1) and ``energy_density`` (energy / area). Without a source these two
+    of docs/physics.md §1) and ``energy_density`` (energy / area). Without a source these two
     are NaN.
     """
     g = tissue_geometry(tissue)

@@ -1,4 +1,4 @@
-"""T2 transitions: extrusion of crushed three-sided cells (DESIGN.md §3).
+"""T2 transitions: extrusion of crushed three-sided cells (docs/physics.md §3).
 
 A triangle cannot take part in a T1 (it would be left with two sides), so once T1s carve
 one out of a cell it can only shrink. A live three-sided cell is *crushed* when its area

@@ -1,6 +1,6 @@
 """Geometry as one pure function of positions and topology.
 
-All quantities follow DESIGN.md §1. A cell's vector area is
+All quantities follow docs/physics.md §1. A cell's vector area is
 ``A_vec = ½ Σ_k (x_k − x_0) × (x_{k+1} − x_0)`` over its loop (counter-clockwise seen
 from the side its normal points to); subtracting ``x_0`` leaves the sum unchanged (the
 vector area is origin-independent) and keeps float32 accurate far from the origin. The

@@ -1,4 +1,4 @@
-"""The regular hexagonal sheet: energy per cell and equilibrium side (DESIGN.md §4)."""
+"""The regular hexagonal sheet: energy per cell and equilibrium side (docs/physics.md §4)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from .errors import ParameterError
 def hexagon_cell_energy(side: float, a: float, b: float, sigma: float, A0: float) -> float:
     """Energy per cell of an infinite sheet of regular hexagons of side ``side``.
 
-    ``a (3√3/2 ℓ² − A0)² + b (6ℓ)² + 3σℓ`` (DESIGN.md §4; each edge is shared by two cells).
+    ``a (3√3/2 ℓ² − A0)² + b (6ℓ)² + 3σℓ`` (docs/physics.md §4; each edge is shared by two cells).
     """
     return a * (1.5 * math.sqrt(3) * side**2 - A0) ** 2 + b * (6 * side) ** 2 + 3 * sigma * side
 

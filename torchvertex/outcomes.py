@@ -1,4 +1,4 @@
-"""What became of a patch: pinch-off, a ring closed flat, in-plane collapse (DESIGN.md §3).
+"""What became of a patch: pinch-off, a ring closed flat, in-plane collapse (docs/physics.md §3).
 
 The *patch* is the set of live cells of type ``patch``; its *ring* (the cable) the live
 interior edges between a patch cell and a cell of another type, oriented along the patch

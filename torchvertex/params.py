@@ -37,7 +37,7 @@ def _check_nonnegative(name: str, value: Value) -> None:
 
 @dataclass(frozen=True)
 class Params:
-    """Energy parameters of DESIGN.md §1 (reference values by default).
+    """Energy parameters of docs/physics.md §1 (reference values by default).
 
     Attributes:
         a: area stiffness per cell. b: perimeter stiffness per cell.

@@ -1,7 +1,7 @@
 """Spatial patterns of mechanics: cell types, per-type tables and tension modifiers.
 
 A :class:`Pattern` turns a tissue's cell types (and, for active modifiers, its time and
-geometry) into per-element :class:`Params` (DESIGN.md §4):
+geometry) into per-element :class:`Params` (docs/physics.md §4):
 
 * cell parameters ``a, b, A0`` from per-type tables ``[B, T]``;
 * an edge's tension from the pair of types it separates, ``sigma[B, T, T]`` (edges on

@@ -17,7 +17,7 @@ from .errors import ConfigError
 
 @dataclass(frozen=True)
 class SheetConfig:
-    """A hexagonal sheet with a central patch (the ``tissue`` config group; DESIGN.md §4).
+    """A hexagonal sheet with a central patch (the ``tissue`` config group; docs/physics.md §4).
 
     Attributes:
         nx, ny: columns and rows of hexagons.

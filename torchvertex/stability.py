@@ -1,4 +1,4 @@
-"""Batched linear stability of flat equilibria (DESIGN.md §5).
+"""Batched linear stability of flat equilibria (docs/physics.md §5).
 
 At an equilibrium ``x*`` the overdamped dynamics ``dx/dt = −η ∇E`` linearises to
 ``dδ/dt = J δ`` with ``J = −η H``, ``H`` the Hessian of the energy restricted to the free

@@ -1,4 +1,4 @@
-"""Ensemble statistics of simulation outcomes, on pandas tables (DESIGN.md §3, §7).
+"""Ensemble statistics of simulation outcomes, on pandas tables (docs/physics.md §3, §7).
 
 The inputs are the tables a run writes (the Hydra app's ``results.parquet``,
 ``timeseries.parquet`` and ``events.parquet``, or a study's own DataFrames):

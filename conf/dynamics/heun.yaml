@@ -1,4 +1,4 @@
 # @package experiment.dynamics
-# Embedded Heun-Euler pair with error control (DESIGN.md §2).
+# Embedded Heun-Euler pair with error control (docs/physics.md §2).
 integrator: heun
 atol: 1.0e-4

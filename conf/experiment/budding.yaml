@@ -1,6 +1,6 @@
-# Budding (DESIGN.md §6.5): batched T grid x seeds at one (c, f); 3D and 2D-confined twins.
+# Budding (docs/physics.md §6.5): batched T grid x seeds at one (c, f); 3D and 2D-confined twins.
 # The default job is a small ensemble on the tiny sheet (about a minute); the study's own
-# defaults (tissue=budding) are the 20 x 23 sheet with a 34-cell patch of DESIGN.md §8.
+# defaults (tissue=budding) are the 20 x 23 sheet with a 34-cell patch of docs/physics.md §8.
 # Sweep the outer point with multirun: -m experiment.c=0,0.1 experiment.f=1,0.5
 defaults:
   - budding_schema

@@ -1,4 +1,4 @@
-# Cable buckling (DESIGN.md §6.1): scan the cable tension T; h and lambda_m for the four cases.
+# Cable buckling (docs/physics.md §6.1): scan the cable tension T; h and lambda_m for the four cases.
 defaults:
   - cable_buckling_schema
   - _self_

@@ -3,7 +3,7 @@
 # resumable job. `python -m torchvertex experiment=pinchoff` runs it into outputs/pinchoff/;
 # the same command again continues it (finished runs are skipped, running ones continue
 # from their last checkpoint); `python -m torchvertex.sweep outputs/pinchoff` tabulates
-# T_crit. The 20 x 23 sheet with its 34-cell patch, 3D only, DESIGN's step (dt <= 0.01,
+# T_crit. The 20 x 23 sheet with its 34-cell patch, 3D only, the reference step of docs/physics.md §8 (dt <= 0.01,
 # max_step 0.02), window t <= 120: 5 cable tensions per f x 5 bending stiffnesses x 4 seeds
 # = 400 grid runs, then the 22 refinement points (88 runs) inside each (f, c)'s closure
 # bracket. A subset: experiment.points=null experiment.f=0.5 experiment.c=[0,0.1]

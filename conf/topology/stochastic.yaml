@@ -1,3 +1,3 @@
 # @package experiment.topology
-# Noisy resolution of stubborn junctions (breaks T1 storms on the cable; DESIGN.md §3, §8).
+# Noisy resolution of stubborn junctions (breaks T1 storms on the cable; docs/physics.md §3, §8).
 policy: stochastic

@@ -1,4 +1,4 @@
-"""The studies of DESIGN.md §6, one module each, and the registry that names them.
+"""The studies of docs/physics.md §6, one module each, and the registry that names them.
 
 Every study module exposes a frozen dataclass ``Config`` (all fields typed, with
 defaults) and ``run(config, out_dir=None, progress=False)`` that runs the whole study,

@@ -1,4 +1,4 @@
-"""Appendage (DESIGN.md §6.4): a row of stiff cells on a row of floor cells, pulled by a
+"""Appendage (docs/physics.md §6.4): a row of stiff cells on a row of floor cells, pulled by a
 midline cable, with stochastic T1 resolution; an ensemble of replicas in one batch.
 
 The paper's figure is not available; :class:`Config` states our reading of its legend. In
@@ -63,7 +63,7 @@ def _default_dynamics() -> DynamicsConfig:
 
 @dataclass(frozen=True)
 class Config:
-    """Settings of the appendage study, with our reading of DESIGN.md §6.4.
+    """Settings of the appendage study, with our reading of docs/physics.md §6.4.
 
     Sheet: ``nx × ny`` flat-top regular hexagons (hex_sheet: columns of cells, odd columns
     half a cell up) at the reference equilibrium side ℓ0, outer boundary fixed. Column

@@ -1,4 +1,4 @@
-"""Buckling of a patch by a cable (scan T) or by soft surroundings (scan f), DESIGN.md §6.1-6.2.
+"""Buckling of a patch by a cable (scan T) or by soft surroundings (scan f), docs/physics.md §6.1-6.2.
 
 Both studies live in this module: :class:`CableConfig` + :func:`run_cable` and
 :class:`StiffnessConfig` + :func:`run_stiffness` (the study contract of
@@ -150,7 +150,7 @@ class _Common:
 
 @dataclass(frozen=True)
 class CableConfig(_Common):
-    """Cable buckling (DESIGN.md §6.1): scan the tension ``T`` of the patch-boundary edges.
+    """Cable buckling (docs/physics.md §6.1): scan the tension ``T`` of the patch-boundary edges.
 
     Attributes:
         T_values: increasing grid of cable tensions.
@@ -178,7 +178,7 @@ class CableConfig(_Common):
 
 @dataclass(frozen=True)
 class StiffnessConfig(_Common):
-    """Stiffness buckling (DESIGN.md §6.2): scan the softening factor ``f`` of outside cells.
+    """Stiffness buckling (docs/physics.md §6.2): scan the softening factor ``f`` of outside cells.
 
     Attributes:
         f_values: increasing grid of factors in (0, ∞).
@@ -429,7 +429,7 @@ def _bisect_lambda(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndar
 
 def run_cable(config: CableConfig = CableConfig(), out_dir: str | Path | None = None,
               progress: bool = False) -> BucklingResult:
-    """Run the cable-buckling scan (DESIGN.md §6.1); see the module docstring for outputs."""
+    """Run the cable-buckling scan (docs/physics.md §6.1); see the module docstring for outputs."""
     def make(T: float, c: float) -> Pattern:
         return cable_pattern(T, c, **config.tensors)
 
@@ -438,7 +438,7 @@ def run_cable(config: CableConfig = CableConfig(), out_dir: str | Path | None = 
 
 def run_stiffness(config: StiffnessConfig = StiffnessConfig(), out_dir: str | Path | None = None,
                   progress: bool = False) -> BucklingResult:
-    """Run the stiffness-buckling scan (DESIGN.md §6.2); see the module docstring for outputs."""
+    """Run the stiffness-buckling scan (docs/physics.md §6.2); see the module docstring for outputs."""
     def make(f: float, c: float) -> Pattern:
         return stiffness_pattern(f, c, config.cable_tension, **config.tensors)
 

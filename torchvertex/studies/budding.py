@@ -1,9 +1,9 @@
-"""Budding (DESIGN.md §6.5): a stiff patch ringed by a noisy cable buckles, then may pinch off.
+"""Budding (docs/physics.md §6.5): a stiff patch ringed by a noisy cable buckles, then may pinch off.
 
 One job is one batch: every cable tension of ``Config.T`` times ``Config.n_seeds`` seeds,
 each in 3D and (``compare_2d``) again confined to the plane, as ``B`` tissues in one tensor.
 
-The pattern (DESIGN.md §4): patch cells keep the reference ``a = 1, b = 0.1``; outside cells
+The pattern (docs/physics.md §4): patch cells keep the reference ``a = 1, b = 0.1``; outside cells
 are softer, ``a = f, b = 0.1 f``, with ``σ = f`` between two outside cells and on the sheet's
 outer boundary; ``σ = 1`` between patch cells; the cable (edges between patch and outside)
 has tension ``T (1 + 0.15 u)``, ``u`` uniform in [−1, 1] per edge, redrawn when a T1 creates

@@ -1,4 +1,4 @@
-"""Single intercalation (DESIGN.md §6.3): one edge of raised tension in a flat sheet.
+"""Single intercalation (docs/physics.md §6.3): one edge of raised tension in a flat sheet.
 
 A flat sheet of ``nx × ny`` flat-top hexagons (16 × 19 = 304 cells) at the equilibrium
 side ℓ0 of the reference parameters, boundary fixed. The two cells that share the
@@ -52,7 +52,7 @@ TYPES = ("cell", "pair")
 
 @dataclass(frozen=True)
 class Config:
-    """Settings of the single-intercalation study (defaults: DESIGN.md §6.3, §8)."""
+    """Settings of the single-intercalation study (defaults: docs/physics.md §6.3, §8)."""
 
     nx: int = 16
     ny: int = 19

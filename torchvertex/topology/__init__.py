@@ -1,4 +1,4 @@
-"""Topology changes between accepted steps: T1 transitions, merges, pinch-off (DESIGN.md §3).
+"""Topology changes between accepted steps: T1 transitions, merges, pinch-off (docs/physics.md §3).
 
 One :class:`T1Pass` object is the ``topology`` callable of :func:`torchvertex.simulate`.
 After every step it handles all tissues of the batch at once, without a Python loop over
