@@ -37,7 +37,7 @@ def __getattr__(name: str) -> object:
     raise AttributeError(f"module 'torchvertex' has no attribute {name!r}")
 
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "STATUS_NAMES", "ConfigError", "DynamicsConfig", "FileFormatError", "FireConfig", "Geometry", "MeshError",
