@@ -15,7 +15,8 @@ PY=${PYTHON:-python}
 $PY -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'; print('card:', torch.cuda.get_device_name(0), '| torch', torch.__version__)" | tee "$OUT/card.txt"
 # 1. the queued diagram subset: one job, every (c, T, seed) point of f = 0.5 in one batch (<= 120 s)
 start=$(date +%s)
-timeout 120 $PY -m torchvertex experiment=pinchoff experiment.device=cuda "experiment.f=[0.5]" \
+timeout 120 $PY -m torchvertex experiment=pinchoff experiment.device=cuda experiment.points=null experiment.f=0.5 \
+  "experiment.c=[0,0.05,0.1,0.15,0.2]" "experiment.T=[3.5,4.5,5.5,6.5,7.5]" \
   experiment.dynamics.t_max=30 progress=false hydra.run.dir="$OUT/gpu_pinchoff" > "$OUT/pinchoff.log" 2>&1 \
   || echo "pinchoff subset: timed out or failed (tail of $OUT/pinchoff.log below)"
 echo "pinchoff subset: $(( $(date +%s) - start )) s wall"

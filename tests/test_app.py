@@ -18,7 +18,7 @@ from torchvertex.__main__ import CONFIG_DIR
 from torchvertex.app import job_threads, show_progress, study_config
 from torchvertex.config import register_configs
 from torchvertex.errors import ConfigError
-from torchvertex.studies import STUDIES
+from torchvertex.studies import PRESETS, STUDIES
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
@@ -41,17 +41,18 @@ def _app(args: list[str], **kw) -> subprocess.CompletedProcess:
 
 
 def test_every_registered_study_has_an_experiment_config():
-    assert set(STUDIES) == set(EXPERIMENTS)
+    assert set(STUDIES) | set(PRESETS) == set(EXPERIMENTS) and set(PRESETS.values()) <= set(STUDIES)
 
 
 @pytest.mark.parametrize("name", EXPERIMENTS)
 def test_each_experiment_composes_into_its_study_config(name):
-    pytest.importorskip(STUDIES[name].module)
+    study_name = PRESETS.get(name, name)
+    pytest.importorskip(STUDIES[study_name].module)
     cfg = _compose([f"experiment={name}"])
-    assert cfg.experiment.name == name
+    assert cfg.experiment.name == study_name
     study, config = study_config(cfg)
     assert isinstance(config, study.Config)
-    assert study.module == STUDIES[name].module and study.name == name
+    assert study.module == STUDIES[study_name].module and study.name == study_name
 
 
 def test_default_is_budding_and_groups_overlay_the_study_defaults():

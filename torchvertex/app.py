@@ -96,14 +96,29 @@ def output_dir() -> Path:
         return Path.cwd()
 
 
+def compile_cache(environ: dict | None = None) -> Path:
+    """Point torch's inductor and FX-graph caches at one per-user directory shared by every
+    job and multirun worker (``$TORCHINDUCTOR_CACHE_DIR`` when set, else
+    ``$XDG_CACHE_HOME/torchvertex/inductor``, default ``~/.cache/torchvertex/inductor``), so
+    that a job compiles in seconds once another has compiled the same kernels; returns it."""
+    env = os.environ if environ is None else environ
+    base = Path(env.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    path = Path(env.setdefault("TORCHINDUCTOR_CACHE_DIR", str(base / "torchvertex" / "inductor")))
+    env.setdefault("TORCHINDUCTOR_FX_GRAPH_CACHE", "1")
+    env.setdefault("TORCHINDUCTOR_AUTOGRAD_CACHE", "1")
+    return path
+
+
 def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     """Run the study that ``cfg`` (the composed app config) names; returns what the study returns."""
+    cache = compile_cache()
     threads = job_threads(int(cfg.threads))
     torch.set_num_threads(threads)
     study, config = study_config(cfg)
     out = Path(out_dir) if out_dir is not None else output_dir()
     out.mkdir(parents=True, exist_ok=True)
-    log.info("experiment %s, %d torch thread(s), output %s", cfg.experiment.name, threads, out)
+    log.info("experiment %s, %d torch thread(s), output %s, compile cache %s", cfg.experiment.name, threads, out,
+             cache)
     result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
     summarize = getattr(importlib.import_module(study.module), "summarize", None)
     if summarize is not None:
@@ -111,4 +126,4 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     return result
 
 
-__all__ = ["job_threads", "output_dir", "run_job", "show_progress", "study_config"]
+__all__ = ["compile_cache", "job_threads", "output_dir", "run_job", "show_progress", "study_config"]

@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -144,6 +145,11 @@ def _scatter(full: RunState, ids: np.ndarray, sub: RunState) -> RunState:
                     put(full.stop_step, sub.stop_step), sub.step)
 
 
+log = logging.getLogger(__name__)
+
+#: Seconds between the progress lines a job logs (finished runs, running ones, rate).
+PROGRESS_EVERY = 60.0
+
 #: The global step limit of a queued job's loop (each run's own limit is ``cfg.max_steps``).
 _UNBOUNDED = 1 << 62
 
@@ -240,6 +246,16 @@ class _Job:
         series = series.assign(step=series["step"] - self.offset[series["tissue"].to_numpy(np.int64)])
         ckpt = checkpoint.Checkpoint(ids, self.offset[ids], batch.state.select(rows), series, self.events_of(ids))
         checkpoint.save(self.out, ckpt, self.ensemble.table)
+
+    def report(self, step: int, running: int, pending: int, tissue_steps: int) -> None:
+        """Log a progress line (runs finished, running, pending; tissue-steps/s) at most
+        every :data:`PROGRESS_EVERY` seconds."""
+        now = time.perf_counter()
+        if now - getattr(self, "_reported", self.start) < PROGRESS_EVERY:
+            return
+        self._reported = now
+        log.info("step %d: %d of %d runs finished, %d running, %d pending; %.0f tissue-steps/s", step,
+                 int(self.done.sum()), len(self.done), running, pending, tissue_steps / max(now - self.start, 1e-9))
 
     def events_of(self, ids: np.ndarray) -> pd.DataFrame:
         live = [e for e in self.events if len(e)]
@@ -653,6 +669,7 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
         if bar is not None:
             bar.n = int(job.done.sum())
             bar.refresh()
+        job.report(step, int(running.sum()), len(pending), tissue_steps)
         if not running.any() and not pending:
             break
         refill = bool(pending) and step % plan.period == 0

@@ -218,7 +218,7 @@ def collect(sweep_dir: Path | str, swept: Sequence[str] | None = None) -> pd.Dat
     swept = swept_parameters(root) if swept is None else list(swept)
     frames = []
     for path in sorted(root.rglob(RESULTS)):
-        if path.parent == root:
+        if any(part.startswith(".") for part in path.parent.relative_to(root).parts):
             continue
         try:
             df = pd.read_parquet(path)
@@ -257,6 +257,8 @@ def _job_dirs(root: Path) -> list[Path]:
             job = path.parent
             if job != root and not any(part.startswith(".") for part in job.relative_to(root).parts):
                 dirs.add(job)
+    if (root / RESULTS).is_file() or (root / SUMMARY).is_file():  # a single (batched) job's own directory
+        dirs.add(root)
     return sorted(dirs, key=lambda d: (len(d.parts), int(d.name) if d.name.isdigit() else math.inf, str(d)))
 
 
@@ -598,9 +600,12 @@ def aggregate(sweep_dir: Path | str, spec: Aggregation | None = None, plot: bool
 
 
 def sweep_spec(sweep_dir: Path | str) -> Aggregation:
-    """The :class:`Aggregation` of a sweep: the ``aggregate`` node of its ``multirun.yaml``
-    (empty without the file or the node)."""
+    """The :class:`Aggregation` of a sweep: the ``aggregate`` node of its ``multirun.yaml``, or
+    of a single job's ``.hydra/config.yaml`` (a batched job is a sweep of its own; empty
+    without the file or the node)."""
     path = Path(sweep_dir) / "multirun.yaml"
+    if not path.is_file():
+        path = Path(sweep_dir) / ".hydra" / "config.yaml"  # a single job's own directory
     if not path.is_file():
         return Aggregation()
     from omegaconf import OmegaConf
@@ -672,7 +677,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Command line: ``python -m torchvertex.sweep SWEEP_DIR [--by C ...] [--onset NAME PARAM OUTCOME,...]
     [--where COL=VALUE ...] [--no-plot]``."""
     parser = argparse.ArgumentParser(prog="python -m torchvertex.sweep", description=__doc__.split("\n")[0])
-    parser.add_argument("sweep_dir", type=Path, help="a Hydra multirun directory (hydra.sweep.dir)")
+    parser.add_argument("sweep_dir", type=Path,
+                        help="a Hydra multirun directory (hydra.sweep.dir) or one batched job's run directory")
     parser.add_argument("--by", nargs="*", default=None,
                         help="outer parameters (default: the sweep's aggregate node, else its swept parameters)")
     parser.add_argument("--onset", nargs=3, action="append", metavar=("NAME", "PARAMETER", "OUTCOMES"),

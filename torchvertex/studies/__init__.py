@@ -45,6 +45,10 @@ STUDIES: dict[str, Study] = {
     "appendage": Study("torchvertex.studies.appendage"),
 }
 
+#: Experiment configs that are presets of a study (``conf/experiment/<preset>.yaml`` sets
+#: that study's fields): preset name -> study name.
+PRESETS: dict[str, str] = {"pinchoff": "budding"}
+
 
 def load_study(name: str) -> LoadedStudy:
     """Import the study ``name`` (a key of :data:`STUDIES`).
@@ -63,4 +67,4 @@ def load_study(name: str) -> LoadedStudy:
     return LoadedStudy(name, entry.module, getattr(module, entry.config), getattr(module, entry.run))
 
 
-__all__ = ["STUDIES", "LoadedStudy", "Study", "load_study"]
+__all__ = ["PRESETS", "STUDIES", "LoadedStudy", "Study", "load_study"]
