@@ -16,7 +16,9 @@ name of :func:`torchvertex.export.cell_quantities` (``area``, ``perimeter``, ``h
 Edges (``edge_color``): ``"tension"`` (colour map over σ; black where unknown),
 ``"black"``/any matplotlib colour, or None for none.
 
-Command line: ``python -m torchvertex.render <run dir or .h5> [options]`` (``--help``).
+Command line: ``python -m torchvertex.render <run dir or .h5> [options]`` (``--help``);
+with ``--html``, one self-contained HTML page of the run in 3D instead
+(:mod:`torchvertex.html_view`).
 """
 
 from __future__ import annotations
@@ -43,10 +45,10 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from .errors import TorchvertexError  # noqa: E402
 from .export import cell_quantities, edge_quantities  # noqa: E402
+from .html_view import TYPE_COLOURS, write_html  # noqa: E402
 from .tissue import STATUS_NAMES, Tissue  # noqa: E402
 from .trajectory import Trajectory, list_runs  # noqa: E402
 
-TYPE_COLOURS = ("#c9d6df", "#e4572e", "#29335c", "#f3a712", "#669bbc", "#a8c686", "#8e5572", "#3d5a80")
 TENSION_CMAP = "plasma"
 QUANTITY_CMAP = "viridis"
 
@@ -569,7 +571,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("path", help="run directory (with trajectory.h5 or one *.h5) or an .h5 trajectory file")
     p.add_argument("--run", default=None, help="run group in the file (default: its only one)")
     p.add_argument("--frame", type=int, default=-1, help="recorded frame for the figures (default: last)")
-    p.add_argument("--tissues", type=int, nargs="+", default=None, help="tissues to show (default: first 4)")
+    p.add_argument("--tissues", type=int, nargs="+", default=None,
+                   help="tissues to show (default: first 4; with --html first 16)")
     p.add_argument("--views", nargs="+", default=["3d", "top", "side"], choices=VIEWS)
     p.add_argument("--color-by", default="type", help="type, area, perimeter, height, sides, energy, "
                    "energy_density, normal_z")
@@ -581,16 +584,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fps", type=int, default=10)
     p.add_argument("--dpi", type=int, default=100)
     p.add_argument("--out", default=None, help="output folder (default: <trajectory folder>/render)")
+    p.add_argument("--html", action="store_true", help="write one self-contained HTML page of the run in 3D "
+                   "(view.html: rotate, zoom, frames, colours) instead of the figures")
+    p.add_argument("--max-frames", type=int, default=200, help="frames in the HTML page, evenly spread")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        written = _render_run(args)
+        written = _write_html(args) if args.html else _render_run(args)
     except (TorchvertexError, FileNotFoundError, IndexError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for w in written:
         print(w)
     return 0
+
+
+def _write_html(args: argparse.Namespace) -> list[Path]:
+    """The ``--html`` page of the run at ``args.path`` (its first 16 tissues unless ``--tissues``)."""
+    out = None if args.out is None else Path(args.out) / "view.html"
+    return [write_html(args.path, out, run=args.run, tissues=args.tissues, max_frames=args.max_frames)]
 
 
 def _render_run(args: argparse.Namespace) -> list[Path]:
