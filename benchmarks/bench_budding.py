@@ -104,7 +104,11 @@ def _phases(compiled: bool = False):
 
     from torchvertex import dynamics, outcomes, tissue, topology
 
-    energy = importlib.import_module("torchvertex.energy")
+    try:  # the energy's engine (inside energy.py in older code)
+        energy = importlib.import_module("torchvertex.engine")
+    except ImportError:
+        energy = importlib.import_module("torchvertex.energy")
+    run_compiled = "run_compiled" if hasattr(energy, "run_compiled") else "_run_compiled"
 
     try:  # the pass's own module (a plain topology.py in older code, with ``_resolve``)
         t1pass = importlib.import_module("torchvertex.topology.t1pass")
@@ -135,7 +139,7 @@ def _phases(compiled: bool = False):
               ("  evaluate: arguments built (_build_kernel_args)", energy, "_build_kernel_args"),
               ("  evaluate: chunks cut and narrowed (_chunks)", energy, "_chunks"),
               ("  evaluate: kernel choice (_pick_kernel)", energy, "_pick_kernel"),
-              ("  evaluate: compiled kernel calls (_run_compiled)", energy, "_run_compiled")]
+              ("  evaluate: compiled kernel calls (run_compiled)", energy, run_compiled)]
     if compiled:  # the fused step (dynamics._fused) calls these inside compiled code: time the calls instead
         owners = [o for o in owners if o[2] not in ("step", "check_status", "stiffness_estimate")]
         owners.insert(1, ("fused step code (euler, settle)", dynamics, "_fused"))
