@@ -16,8 +16,8 @@ What is read, in order of preference: ``trajectory.h5`` (every recorded frame, t
 ``max_frames``), else ``final.h5`` (the final batch, one frame), else
 ``final_geometry.npz`` (one frame, no times or statuses), else the only ``*.h5`` in the
 directory. The page holds the first :data:`MAX_TISSUES` tissues of the batch unless told
-which (``tissues``, ``--tissues``). Positions are stored to 4 decimals in the units of the run (the equilibrium
-hexagon side is 1), quantities to 4 significant digits.
+which (``tissues``, ``--tissues``). Positions are stored to 4 decimals in the units of the
+run (the equilibrium hexagon side is 1), quantities to 4 significant digits.
 
 Command line: ``python -m torchvertex.render RUN_DIR --html [--out DIR]`` writes
 ``RUN_DIR/render/view.html`` (see :func:`torchvertex.render.main`).
