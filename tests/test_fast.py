@@ -11,6 +11,7 @@ from torchvertex.kernels import any_true, cross, gather_rows, incidence, live_wi
 from torchvertex.tissue import build_loops
 
 energy_module = importlib.import_module("torchvertex.energy")
+engine_module = importlib.import_module("torchvertex.engine")
 
 
 def _sheet(batch=2, seed=0):
@@ -478,10 +479,15 @@ def test_compiled_pattern_tables_equal_the_eager_ones():
     assert bool((eager["params"].c != 0).any())
 
 
-def test_the_graph_of_every_width_is_timed_once_per_batch_and_sheet():
-    """The compiled kernel with dynamic widths is chosen against eager by one timing per
-    device, dtype, batch and sheet size: wider loops after T1s reuse that choice (a timing
-    per width would cost eager runs and could choose differently, i.e. change the bits)."""
+def test_the_graph_of_every_width_is_chosen_once_per_batch_and_sheet_without_a_timing(monkeypatch):
+    """The compiled kernel with dynamic widths (runs with topology changes) is chosen
+    without a timing, so the choice, and the bits, cannot depend on the machine's load;
+    one decision is recorded per device, dtype, batch and sheet size, and wider loops
+    after T1s reuse it."""
+    def no_timing(*args, **kw):
+        raise AssertionError("the dynamic-width graph must not be timed")
+
+    monkeypatch.setattr(engine_module, "_best_times", no_timing)
     t = tv.hex_sheet(8, 8, batch_size=2, seed=[0, 1], z_noise=0.1)
     energy_module._DECISIONS.clear()
     energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
@@ -489,8 +495,9 @@ def test_the_graph_of_every_width_is_timed_once_per_batch_and_sheet():
     t = _widened(t, 1)
     assert int(t.sides.max()) > width
     energy_module.energy_forces_min_area(t, tv.Params(), compile=True, dynamic_widths=True)
-    keys = [k for k in energy_module.compile_decisions() if k[3] == "_compiled_any_width"]
-    assert len(keys) == 1 and keys[0][2] == 2 and keys[0][4] == (t.n_vertices, t.n_cells)
+    decisions = energy_module.compile_decisions()
+    keys = [k for k in decisions if k[3] == "_compiled_any_width"]
+    assert len(keys) == 1 and keys[0][2] == 2 and keys[0][4] == (t.n_vertices, t.n_cells) and decisions[keys[0]]
 
 
 def test_compiled_kernel_stores_the_gathered_loop_positions_once(monkeypatch):

@@ -3,6 +3,7 @@ resume, the compile choice, and one batched job read as a sweep (real runs, tiny
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -199,3 +200,18 @@ def test_one_batched_job_and_a_multirun_of_its_shards_give_the_same_onset_table(
     assert len(a) == 1 and a[cols].equals(b[cols])
     assert (one["job_status"]["status"] == "complete").all() and (multi["job_status"]["status"] == "complete").all()
     assert np.array_equal(np.sort(one["results"]["energy"]), np.sort(multi["results"]["energy"]))
+
+
+@pytest.mark.slow
+def test_compiled_queued_and_resumed_runs_equal_the_runs_of_one_batch_bit_for_bit(tmp_path):
+    """Under ``dynamics.compile`` (the budding job's default at the phase diagram's size)
+    the queue and a resume in another process give the runs of one batch bit for bit: the
+    dynamic-width kernel is chosen without a timing, and a run's forces do not depend on
+    its batch. (Slow: compiling the tiny sheet's kernels takes minutes on a cold cache.)"""
+    dyn = dataclasses.replace(DYN, compile=True)
+    whole = budding.run(_config(dynamics=dyn, T=(7.0, 2.0, 4.5)))
+    queued = budding.run(_config(dynamics=dyn, T=(7.0, 2.0, 4.5), batch_size=2))
+    assert whole["results"][SAME].equals(queued["results"][SAME])
+    assert (whole["results"]["n_t1"] > 0).any()
+    for name, keys in (("timeseries", ["tissue", "step"]), ("events", ["tissue", "time", "edge", "kind"])):
+        assert _sorted(whole[name], keys).equals(_sorted(queued[name], keys)), name

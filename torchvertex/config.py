@@ -200,10 +200,9 @@ def register_configs() -> None:
     dependency) are skipped; composing their experiment then fails naming the schema.
     """
     from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
 
     from .studies import STUDIES, load_study
-
-    from omegaconf import OmegaConf
 
     OmegaConf.register_new_resolver("tv_run_dir", _run_dir, replace=True)
     cs = ConfigStore.instance()

@@ -576,9 +576,9 @@ def _without_incidence(args: tuple) -> tuple:
 
 def _pick_kernel(kernel: Kernel, compile: bool, x: torch.Tensor, args: tuple, dynamic_widths: bool = False
                  ) -> tuple[KernelFn, tuple]:
-    """``kernel.eager`` (native scatter backward), or its compiled form (incidence backward)
-    where a one-off timing on these shapes found it faster; returns the function and its
-    arguments."""
+    """``kernel.eager`` (native scatter backward), or its compiled form (incidence backward):
+    the graph of every width (runs with topology changes) always, the others where a
+    one-off timing on these shapes found it faster; returns the function and its arguments."""
     if not compile:
         return kernel.eager, _without_incidence(args)
     picked = _PICKED.get(id(args))
@@ -590,6 +590,12 @@ def _pick_kernel(kernel: Kernel, compile: bool, x: torch.Tensor, args: tuple, dy
     shapes = (x.shape[1], args[2].shape[-1]) if compiled_fn is kernel.any_width else tuple(
         tuple(a.shape[1:]) for a in args if isinstance(a, torch.Tensor))
     key = (str(x.device), x.dtype, x.shape[0], compiled_fn.__name__, shapes)
+    if key not in _DECISIONS and compiled_fn is kernel.any_width:
+        # a run with topology changes (the dynamic-width graph): always compiled, never
+        # timed, so that its bits do not depend on the machine's load: a run continued
+        # from a checkpoint in another process, or moved to another batch by the work
+        # queue, takes the kernel it took before (compiled is 3x eager on the budding step)
+        _DECISIONS[key] = True
     if key not in _DECISIONS:
         compiled_fn(x, *args)  # compiles (or loads the cached code)
         compiled, eager = _best_times([(compiled_fn, args), (kernel.eager, _without_incidence(args))], x)

@@ -1,7 +1,8 @@
-"""Tables of the pinch-off phase diagram from whatever jobs of ``run.sh`` exist so far.
+"""Tables of the pinch-off phase diagram from its run directory.
 
-``python experiments/pinchoff_phase_diagram/summarize.py SWEEP_DIR [OUT_DIR]`` writes into
-OUT_DIR (default: this directory):
+``python experiments/pinchoff_phase_diagram/summarize.py RUN_DIR [OUT_DIR]`` (RUN_DIR: the
+``experiment=pinchoff`` job's directory, or any directory of finished jobs below it) writes
+into OUT_DIR (default: this directory):
 
 * ``runs.csv``: one row per simulation (f, c, T, seed, outcome, times, heights, counts, and
   the T1-storm measures below);
@@ -11,17 +12,17 @@ OUT_DIR (default: this directory):
   junctions, the fraction of attempts that re-form a junction seen before (flip-backs), the
   largest number of attempts of one junction;
 * ``jobs.csv``: per job, tissues, steps, wall time and tissue-steps/s (``job_summary.json``);
-* ``onsets.csv`` (when OUT_DIR holds ``torchvertex.sweep``'s ``tcrit.csv`` and
-  ``tcrit_closure.csv``, as ``run.sh`` leaves it): per (f, c), the T values run, the onsets
+* ``onsets.csv`` (when OUT_DIR holds the ``tcrit.csv`` and ``tcrit_closure.csv`` that
+  ``python -m torchvertex.sweep RUN_DIR`` writes): per (f, c), the T values run, the onsets
   of ring closure and of pinch-off with their intervals, whether the pinch-off fraction is
   monotone in T, the outcome counts, and the runs still open at the end (in all and at
   T >= the closure onset) — the README's table.
 
 ``python experiments/pinchoff_phase_diagram/summarize.py --ablation [DIR]`` (DIR: this
-directory) reads ``DIR/ablation/<choice>/`` and the baseline jobs of the same points in
-``DIR/jobs/`` and writes ``ablation.csv`` (one row per simulation, with its choice) and
-``ablation_summary.csv`` (per choice and c: simulations per outcome, median times, T1s,
-kept re-extensions and merges, bud height).
+directory) reads the jobs ``DIR/ablation/<choice>/`` of ``ablation.sh`` and writes
+``ablation.csv`` (one row per simulation, with its choice) and ``ablation_summary.csv`` (per
+choice and c: simulations per outcome, median times, T1s, kept re-extensions and merges,
+bud height).
 """
 
 from __future__ import annotations
@@ -124,15 +125,12 @@ def main(sweep: Path, out: Path) -> None:
     print(f"{len(jobs)} jobs, {len(runs)} simulations, {jobs['wall_time'].sum():.0f} s of job wall time")
 
 
-ABLATION_POINTS = ("f0.5_c0_T5.5", "f0.5_c0.1_T5.5", "f0.5_c0.2_T5.5")
-
-
 def ablation(here: Path) -> None:
-    """``ablation.csv`` and ``ablation_summary.csv`` of ``ablation.sh``'s choices."""
-    parts = [collect(here / "jobs", ABLATION_POINTS)[0].assign(choice="baseline")]
-    for d in sorted(p for p in (here / "ablation").iterdir() if p.is_dir()):
-        if any(d.rglob("job_summary.json")):
-            parts.append(collect(d, ABLATION_POINTS)[0].assign(choice=d.name))
+    """``ablation.csv`` and ``ablation_summary.csv`` of ``ablation.sh``'s choices (one
+    batched job each in ``ablation/<choice>/``; ``baseline`` first)."""
+    dirs = sorted((p for p in (here / "ablation").iterdir() if p.is_dir() and (p / "job_summary.json").exists()),
+                  key=lambda p: (p.name != "baseline", p.name))
+    parts = [collect(d)[0].assign(choice=d.name) for d in dirs]
     runs = pd.concat(parts, ignore_index=True)
     cols = ["choice", "c", "seed", "outcome", "reason", "t_end", "bud_height", "overhang", "neck_radius", "n_t1",
             "kept", "merges", "n_t2", "repeat_fraction", "max_attempts"]
