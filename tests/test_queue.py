@@ -215,3 +215,30 @@ def test_compiled_queued_and_resumed_runs_equal_the_runs_of_one_batch_bit_for_bi
     assert (whole["results"]["n_t1"] > 0).any()
     for name, keys in (("timeseries", ["tissue", "step"]), ("events", ["tissue", "time", "edge", "kind"])):
         assert _sorted(whole[name], keys).equals(_sorted(queued[name], keys)), name
+
+
+def test_the_pinchoff_experiment_holds_the_committed_diagram_in_one_job():
+    """``experiment=pinchoff`` composes into one budding job of the replaced diagram's 488
+    runs (122 points x 4 seeds, the same (f, c, T) points), on its sheet, step and window,
+    compiled by the job-size rule, checkpointed, in a fixed run directory (so the same
+    command resumes it)."""
+    from hydra import compose, initialize_config_dir
+
+    from torchvertex.__main__ import CONFIG_DIR
+    from torchvertex.app import study_config
+    from torchvertex.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose("config", overrides=["experiment=pinchoff"], return_hydra_config=True)
+    study, config = study_config(cfg)
+    table = budding.ensemble(config)
+    previous = pd.read_csv(ROOT / "experiments" / "pinchoff_phase_diagram" / "previous" / "runs.csv")
+    key = ["f", "c", "T", "seed"]
+    assert len(table) == len(previous) == 488
+    assert _sorted(table[key], key).equals(_sorted(previous[key].astype(table[key].dtypes.to_dict()), key))
+    sheet = config.tissue
+    assert (sheet.nx, sheet.ny, sheet.patch_radius, sheet.max_sides) == (20, 23, 3.1, 16)
+    assert (config.dynamics.dt_max, config.dynamics.max_step, config.dynamics.t_max) == (0.01, 0.02, 120.0)
+    assert not config.compare_2d and config.checkpoint_every > 0 and budding.resolved(config)[0].dynamics.compile
+    assert cfg.hydra.run.dir == "outputs/pinchoff"
