@@ -242,3 +242,17 @@ def test_the_pinchoff_experiment_holds_the_committed_diagram_in_one_job():
     assert (config.dynamics.dt_max, config.dynamics.max_step, config.dynamics.t_max) == (0.01, 0.02, 120.0)
     assert not config.compare_2d and config.checkpoint_every > 0 and budding.resolved(config)[0].dynamics.compile
     assert cfg.hydra.run.dir == "outputs/pinchoff"
+
+
+def test_the_appendage_batches_its_cable_amplitude_with_its_replicas():
+    from torchvertex.studies import appendage
+
+    config = appendage.Config(cable_amp=(1.0, 2.5), replicas=3)
+    ens, _ = appendage.ensemble_of(config)
+    assert ens.tissue.batch_size == 6 and ens.table["cable_amp"].tolist() == [1.0] * 3 + [2.5] * 3
+    assert ens.table["seed"].tolist() == [0, 1, 2, 0, 1, 2] and ens.table["replica"].tolist() == [0, 1, 2] * 2
+    assert ens.source.profiles[0].amp.tolist() == [1.0] * 3 + [2.5] * 3
+    one, _ = appendage.ensemble_of(appendage.Config(cable_amp=2.0, replicas=2))
+    assert one.table["cable_amp"].tolist() == [2.0, 2.0]
+    with pytest.raises(ConfigError, match="cable_amp"):
+        appendage.Config(cable_amp=())

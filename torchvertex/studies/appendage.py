@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -144,7 +145,7 @@ class Config:
     floor_surrounding_sigma: float = 1.4
     appendage_surrounding_sigma: float = 1.4
     cable_base: float = 1.4
-    cable_amp: float = 2.0
+    cable_amp: float | tuple[float, ...] = 2.0
     cable_width: float = 200.0
     stubborn_steps: float = 20.0
     flip_probability: float = 0.5
@@ -177,6 +178,13 @@ class Config:
                               f"surrounding cells around both), got {self.appendage_row}")
         if self.replicas < 1:
             raise ConfigError(f"appendage.replicas must be >= 1, got {self.replicas}")
+        amps = self.cable_amp if isinstance(self.cable_amp, (list, tuple)) else (self.cable_amp,)
+        if not amps or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                               for v in amps):
+            raise ConfigError(f"appendage.cable_amp must be a number or a non-empty list of numbers, got "
+                              f"{self.cable_amp!r}")
+        if len(amps) > 1 or isinstance(self.cable_amp, (list, tuple)):
+            object.__setattr__(self, "cable_amp", tuple(float(v) for v in amps))
         if not self.cable_width > 0:
             raise ConfigError(f"appendage.cable_width must be positive, got {self.cable_width}")
         if self.z_noise < 0:
@@ -189,9 +197,14 @@ class Config:
             raise ConfigError(f"appendage.crush_fraction must lie in [0, 1), got {self.crush_fraction}")
 
     @property
+    def amps(self) -> tuple[float, ...]:
+        """The cable profile amplitudes of the job (one, or the list ``cable_amp``)."""
+        return self.cable_amp if isinstance(self.cable_amp, tuple) else (float(self.cable_amp),)
+
+    @property
     def seeds(self) -> list[int]:
-        """Seed of each replica."""
-        return [self.seed + k for k in range(self.replicas)]
+        """Seed of each tissue of the batch: ``replicas`` seeds per amplitude (amplitudes outer)."""
+        return [self.seed + k for _ in self.amps for k in range(self.replicas)]
 
 
 # ----------------------------------------------------------------- building
@@ -210,12 +223,14 @@ def cell_types(config: Config) -> np.ndarray:
 
 
 def build(config: Config) -> tuple[Tissue, Pattern]:
-    """The batch of ``config.replicas`` sheets (one seed each, z-noise drawn) and its pattern."""
+    """The batch (``config.replicas`` sheets per cable amplitude, one seed each, z-noise
+    drawn) and its pattern, the profile amplitude per tissue."""
     dtype = torch_dtype(config.dtype)
-    tissue = hex_sheet(config.nx, config.ny, z_noise=config.z_noise, batch_size=config.replicas, seed=config.seeds,
+    B = len(config.seeds)
+    tissue = hex_sheet(config.nx, config.ny, z_noise=config.z_noise, batch_size=B, seed=config.seeds,
                        device=config.device,
                        type_names=TYPES, dtype=dtype)
-    types = torch.as_tensor(cell_types(config), device=tissue.device).expand(config.replicas, -1).clone()
+    types = torch.as_tensor(cell_types(config), device=tissue.device).expand(B, -1).clone()
     tissue = tissue.replace(cell_type=types)
     s, f, a = TYPES
     pat = Pattern.build(
@@ -226,11 +241,14 @@ def build(config: Config) -> tuple[Tissue, Pattern]:
         tension={(s, s): config.surrounding_sigma, (f, f): config.floor_sigma, (a, a): config.appendage_sigma,
                  (f, s): config.floor_surrounding_sigma, (a, s): config.appendage_surrounding_sigma,
                  (a, f): config.cable_base},
-        profiles=[{"pair": (a, f), "base": config.cable_base, "amp": config.cable_amp,
+        profiles=[{"pair": (a, f), "base": config.cable_base, "amp": config.amps[0],
                    "width": config.cable_width}],
         dtype=dtype, device=config.device,
     )
-    pat = pat.expand(config.replicas).with_centre_from(tissue, a)
+    pat = pat.expand(B).with_centre_from(tissue, a)
+    if len(config.amps) > 1:
+        amp = torch.tensor(config.amps, dtype=dtype, device=tissue.device).repeat_interleave(config.replicas)
+        pat = dataclasses.replace(pat, profiles=(dataclasses.replace(pat.profiles[0], amp=amp),))
     return tissue, pat
 
 
@@ -363,9 +381,9 @@ def ensemble_of(config: Config) -> tuple[Ensemble, HeightSamples]:
     tissue, pat = build(config)
     e_start = energy(tissue, pat.resolve(tissue)).detach().cpu().double().numpy()
     B = tissue.batch_size
-    table = pd.DataFrame({"tissue": np.arange(B), "replica": np.arange(B),
+    table = pd.DataFrame({"tissue": np.arange(B), "replica": np.arange(B) % config.replicas,
                           "seed": tissue.seed.cpu().numpy().astype(np.int64), "z_noise": config.z_noise,
-                          "cable_amp": config.cable_amp})
+                          "cable_amp": np.repeat(config.amps, config.replicas)})
     heights = HeightSamples()
     ens = Ensemble(tissue, pat, table, topology=topology_pass(config), measures=measures(config, e_start),
                    observe=heights)
@@ -395,7 +413,8 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     ts = sol.timeseries.copy()
     ts["energy_change"] = ts["energy"] - ts["tissue"].map(e_start)
     hz = heights.table()[["tissue", "step", "t", "appendage_height"]]
-    report = stats.ensemble_report(results, sol.events, ts, by=(), rng=config.seed)
+    report = stats.ensemble_report(results, sol.events, ts, by=("cable_amp",) if len(config.amps) > 1 else (),
+                                   rng=config.seed)
     tables = {k: v for k, v in report.items() if isinstance(v, pd.DataFrame)}
     top = int(results["appendage_height"].to_numpy().argmax())
     pat = ens.source
