@@ -256,3 +256,36 @@ def test_the_appendage_batches_its_cable_amplitude_with_its_replicas():
     assert one.table["cable_amp"].tolist() == [2.0, 2.0]
     with pytest.raises(ConfigError, match="cable_amp"):
         appendage.Config(cable_amp=())
+
+
+def test_refinement_adds_a_tension_where_the_onset_interval_is_wide_and_stops_on_target_or_budget():
+    """One round of ``experiment.refine``: a point whose closure-onset interval is wider than
+    the target gets ``n_seeds`` runs at one new tension inside it (the posterior median, or
+    the middle of the widest gap); a point already narrow gets none; the run budget is kept."""
+    rows = []
+    for c, flips in ((0.0, {3.0: 0, 4.0: 2, 5.0: 4}), (0.1, {3.0: 0, 3.1: 0, 3.2: 4, 5.0: 4})):
+        for T, closed in flips.items():
+            rows += [{"dim": 3, "c": c, "f": 0.5, "noise": 0.15, "T": T,
+                      "outcome": "closed_flat" if k < closed else "max_time"} for k in range(4)]
+    results = pd.DataFrame(rows)
+    config = budding.Config(n_seeds=4, compare_2d=False, refine=budding.RefineConfig(enabled=True, width=0.5,
+                                                                                     max_runs=40))
+    new = budding.refinement(config, results)
+    assert [p["c"] for p in new] == [0.0]  # c = 0.1 is bracketed within 0.1
+    assert 3.0 < new[0]["T"] < 5.0 and new[0]["T"] not in (3.0, 4.0, 5.0) and new[0]["seeds"] == (0, 1, 2, 3)
+    assert budding.refinement(dataclasses.replace(config, refine=dataclasses.replace(config.refine, max_runs=3)),
+                              results) == []
+    table = budding.ensemble(config, [new])
+    assert len(table) == len(budding.ensemble(config)) + 4 and (table.tail(4)["T"] == new[0]["T"]).all()
+    with pytest.raises(ConfigError, match="shards"):
+        budding.run(budding.Config(refine=budding.RefineConfig(enabled=True), shards=2))
+
+
+def test_a_refined_job_runs_its_new_tensions_in_the_same_job_and_files(tmp_path):
+    refine = budding.RefineConfig(enabled=True, width=0.1, rounds=1, max_runs=8)
+    out = budding.run(_config(T=(2.0, 7.0), c=0.0, n_seeds=2, refine=refine), out_dir=tmp_path)
+    res = pd.read_parquet(tmp_path / "results.parquet")
+    assert out["refinement_rounds"] == 1 and len(res) == len(out["results"]) == 6 and res["tissue"].is_unique
+    new = res[~res["T"].isin([2.0, 7.0])]
+    assert len(new) == 2 and 2.0 < new["T"].iloc[0] < 7.0
+    assert json.loads((tmp_path / "job_summary.json").read_text())["tissues"] == 6

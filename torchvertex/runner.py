@@ -217,7 +217,7 @@ class _Job:
         self.resumed = len(ids)
         if self.save_geometry and (self.out / "final_geometry.npz").exists():
             with np.load(self.out / "final_geometry.npz") as old:
-                self.geometry = {k: old[k] for k in old.files}
+                self.geometry = _grown({k: old[k] for k in old.files}, len(self.done))
         self.rows.append(rows)
         self.files["results"].replace(rows)
         for name, into in (("timeseries", self.written), ("events", self.written_events)):
@@ -349,6 +349,19 @@ class _Job:
             self.files["timeseries"].replace(series)
             self.files["events"].replace(events)
         return {"results": results, "timeseries": series, "events": events}
+
+
+def _grown(geometry: dict[str, np.ndarray], batch: int) -> dict[str, np.ndarray]:
+    """The arrays of a ``final_geometry.npz`` with rows for ``batch`` tissues (a resumed job
+    whose ensemble grew, e.g. by a refinement round): new rows unfinished (NaN positions)."""
+    out = {}
+    for name, a in geometry.items():
+        if name == "type_names" or a.shape[0] >= batch:
+            out[name] = a
+            continue
+        fill = np.nan if a.dtype.kind == "f" else 0
+        out[name] = np.concatenate([a, np.full((batch - a.shape[0], *a.shape[1:]), fill, dtype=a.dtype)])
+    return out
 
 
 def _select_ext(ext: ExternalForce, ids: np.ndarray) -> ExternalForce:
