@@ -289,3 +289,22 @@ def test_a_refined_job_runs_its_new_tensions_in_the_same_job_and_files(tmp_path)
     new = res[~res["T"].isin([2.0, 7.0])]
     assert len(new) == 2 and 2.0 < new["T"].iloc[0] < 7.0
     assert json.loads((tmp_path / "job_summary.json").read_text())["tissues"] == 6
+
+
+def test_a_second_job_in_a_running_jobs_directory_is_refused(tmp_path):
+    """Two jobs in one directory would mix their rows: the second fails at once, naming the
+    directory, while the first holds its lock; the first's files are untouched."""
+    from torchvertex.errors import RunDirectoryBusyError
+    from torchvertex.runner import locked
+
+    with locked(tmp_path):
+        with pytest.raises(RunDirectoryBusyError, match="another job is running"):
+            proc = subprocess.run([sys.executable, "-c", "from torchvertex.runner import locked\n"
+                                   f"with locked({str(tmp_path)!r}): pass"], capture_output=True, text=True,
+                                  timeout=120)
+            if proc.returncode:
+                raise RunDirectoryBusyError(proc.stderr)
+        with locked(tmp_path):  # the holder may take it again
+            pass
+    with locked(tmp_path):  # released
+        pass

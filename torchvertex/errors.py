@@ -25,3 +25,7 @@ class ConfigError(TorchvertexError):
 
 class FileFormatError(TorchvertexError):
     """A file is truncated, corrupt or not a torchvertex file."""
+
+
+class RunDirectoryBusyError(TorchvertexError):
+    """Another job is running in the same run directory (its lock is held)."""

@@ -32,8 +32,10 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,7 +55,7 @@ from .dynamics import (
     record_row,
     timeseries_table,
 )
-from .errors import FileFormatError
+from .errors import FileFormatError, RunDirectoryBusyError
 from .geometry import max_height
 from .params import Params, resolve_params
 from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz, write_text
@@ -421,6 +423,50 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
     out = Path(out_dir) if out_dir is not None else None
     if (resume or checkpoint_every) and out is None:
         raise ValueError("resume and checkpoint_every need an out_dir")
+    with locked(out):
+        return _run(ensemble, cfg, out, compact_every, trajectory_every, save_geometry, config, state, progress,
+                    batch_size, checkpoint_every, resume, summary, write_summary, period)
+
+
+#: Run directories whose lock this process holds (:func:`locked` is re-entrant).
+_HELD: set[Path] = set()
+
+
+@contextmanager
+def locked(out: Path | str | None) -> Iterator[None]:
+    """Hold ``out/.lock`` (an exclusive ``flock``) while a job writes into ``out``: a second
+    job started in the same directory fails at once with :class:`RunDirectoryBusyError`
+    instead of mixing its rows with the first one's. The lock goes with the process, so a
+    killed job leaves none behind; a job holding it may take it again (a study's rounds)."""
+    if out is None or Path(out).resolve() in _HELD:
+        yield
+        return
+    import fcntl
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            fh.seek(0)
+            raise RunDirectoryBusyError(f"{out}: another job is running in this directory ({fh.read().strip()}); "
+                                        "wait for it to end or use another run directory") from err
+        fh.truncate(0)
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        _HELD.add(out.resolve())
+        try:
+            yield
+        finally:
+            _HELD.discard(out.resolve())
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _run(ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, compact_every: int, trajectory_every: int,
+         save_geometry: bool, config: Any, state: RunState | None, progress: bool, batch_size: int | None,
+         checkpoint_every: int, resume: bool, summary: dict | None, write_summary: bool, period: int) -> Solution:
+    """:func:`run_ensemble` once its settings are checked and its directory is locked."""
     if out is not None:
         write_job_files(out, config=config)
     t0 = time.perf_counter()
@@ -720,4 +766,4 @@ def _bar(progress: bool, total: int, done: int = 0) -> Any:
 
 
 __all__ = ["COMPILE_WORK", "Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS",
-           "compile_choice", "refill_period", "run_ensemble", "state_at", "write_job_files"]
+           "compile_choice", "locked", "refill_period", "run_ensemble", "state_at", "write_job_files"]

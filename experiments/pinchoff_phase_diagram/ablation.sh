@@ -22,7 +22,7 @@ if [[ -z "${AGGREGATE_ONLY:-}" ]]; then
   while IFS='|' read -r name override; do
     dir="$HERE/ablation/$name"
     mkdir -p "$dir"
-    printf '# geometry and logs stay local; the tables are committed\n*.h5\n*.npz\n*.png\n*.log\n.hydra/\n' > "$dir/.gitignore"
+    printf '# geometry and logs stay local; the tables are committed\n.lock\ncheckpoint*\n*.h5\n*.npz\n*.png\n*.log\n.hydra/\n' > "$dir/.gitignore"
     CI=true python -m torchvertex experiment=pinchoff experiment.points=null experiment.f=0.5 experiment.T=5.5 \
       "experiment.c=[0,0.1,0.2]" $override experiment.run_dir="$dir" > /dev/null
     echo "done $name"

@@ -57,7 +57,7 @@ from ..errors import ConfigError
 from ..outcomes import patch_measures
 from ..patterning import Pattern
 from ..results import write_text
-from ..runner import Ensemble, Finished, compile_choice, run_ensemble, write_job_files
+from ..runner import Ensemble, Finished, compile_choice, locked, run_ensemble, write_job_files
 from ..settings import SheetConfig, TopologyConfig, torch_dtype
 from ..tissue import Tissue
 
@@ -408,6 +408,12 @@ def run(config: Config = Config(), out_dir: Path | str | None = None, progress: 
     log.info("budding: compile %s (%s)", config.dynamics.compile, why)
     if config.refine.enabled and config.shards > 1:
         raise ConfigError("experiment.refine needs the whole grid in one job (experiment.shards = 1)")
+    with locked(out_dir):
+        return _run(config, why, out_dir, progress)
+
+
+def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -> dict[str, Any]:
+    """:func:`run` with the compile choice made and the run directory locked."""
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "job_summary.json").unlink(missing_ok=True)  # this job is running now
