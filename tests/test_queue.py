@@ -308,3 +308,24 @@ def test_a_second_job_in_a_running_jobs_directory_is_refused(tmp_path):
             pass
     with locked(tmp_path):  # released
         pass
+
+
+def test_a_job_split_over_worker_processes_gives_the_runs_of_one_process(tmp_path):
+    """``experiment.workers = 2``: two processes, a shard each in ``shard-<k>/``, the same
+    rows bit for bit as one process; ``torchvertex.sweep`` reads the job's directory as one
+    sweep of both shards; the automatic count is one per thread only for a compiled CPU job."""
+    config = _config(T=(7.0, 2.0), c=(0.0, 0.1))
+    one = budding.run(config)["results"]
+    split = budding.run(dataclasses.replace(config, workers=2), out_dir=tmp_path)
+    assert split["workers"] == 2 and sorted(p.name for p in tmp_path.glob("shard-*")) == ["shard-0", "shard-1"]
+    key = ["T", "c", "seed"]
+    cols = [c for c in SAME if c != "tissue"]
+    assert _sorted(split["results"][cols], key).equals(_sorted(one[cols], key))
+    from torchvertex.sweep import collect, job_status
+
+    rows = collect(tmp_path)
+    assert len(rows) == 4 and set(rows["job"]) == {"shard-0", "shard-1"}
+    assert (job_status(tmp_path, rows, ["c"])["status"] == "complete").all()
+    compiled = dataclasses.replace(config, dynamics=dataclasses.replace(DYN, compile=True))
+    assert budding.worker_count(compiled, 2) == 2 and budding.worker_count(config, 2) == 1
+    assert budding.worker_count(dataclasses.replace(compiled, device="cuda"), 8) == 1

@@ -257,7 +257,7 @@ def _job_dirs(root: Path) -> list[Path]:
             job = path.parent
             if job != root and not any(part.startswith(".") for part in job.relative_to(root).parts):
                 dirs.add(job)
-    if (root / RESULTS).is_file() or (root / SUMMARY).is_file():  # a single (batched) job's own directory
+    if (root / RESULTS).is_file():  # a single (batched) job's own directory (its shards, if any, are jobs below)
         dirs.add(root)
     return sorted(dirs, key=lambda d: (len(d.parts), int(d.name) if d.name.isdigit() else math.inf, str(d)))
 

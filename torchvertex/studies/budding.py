@@ -138,6 +138,10 @@ class Config:
         shard, shards: run only the runs ``i`` with ``i % shards == shard`` (split a grid
             over jobs or machines; each shard is a full batch of its own).
         batch_size: slots of the work queue (None: every run at once).
+        workers: processes the job's runs are split over (:mod:`torchvertex.workers`),
+            each a shard of its own in ``<out_dir>/shard-<k>`` with the job's threads divided
+            among them; None: one per torch thread for a compiled job on a CPU (where a
+            second process gains more than a second thread), else 1.
         checkpoint_every: steps between checkpoints of the running runs (0: none); a job
             re-run in the same directory continues from the last one (``resume``).
         resume: continue the job in its output directory when it holds one of this
@@ -169,6 +173,7 @@ class Config:
     shard: int = 0
     shards: int = 1
     batch_size: int | None = None
+    workers: int | None = None
     checkpoint_every: int = 0
     resume: bool = True
     run_dir: str | None = None
@@ -202,6 +207,8 @@ class Config:
             raise ConfigError(f"experiment.n_seeds must be >= 1, got {self.n_seeds}")
         if not 0 <= self.shard < self.shards:
             raise ConfigError(f"experiment.shard must lie in [0, experiment.shards = {self.shards}), got {self.shard}")
+        if self.workers is not None and self.workers < 1:
+            raise ConfigError(f"experiment.workers must be >= 1 or null (automatic), got {self.workers}")
         if self.batch_size is not None and self.batch_size < 1:
             raise ConfigError(f"experiment.batch_size must be >= 1 or null (every run at once), got {self.batch_size}")
         if self.checkpoint_every < 0:
@@ -408,8 +415,42 @@ def run(config: Config = Config(), out_dir: Path | str | None = None, progress: 
     log.info("budding: compile %s (%s)", config.dynamics.compile, why)
     if config.refine.enabled and config.shards > 1:
         raise ConfigError("experiment.refine needs the whole grid in one job (experiment.shards = 1)")
+    workers = worker_count(config, torch.get_num_threads()) if out_dir is not None else 1
     with locked(out_dir):
+        if workers > 1:
+            return _run_workers(config, why, Path(out_dir), workers)
         return _run(config, why, out_dir, progress)
+
+
+def worker_count(config: Config, threads: int) -> int:
+    """Processes for the job (``experiment.workers``; automatic: one per thread for a
+    compiled job on a CPU without refinement, never more than its runs; else 1)."""
+    if config.workers is not None:
+        return config.workers
+    if not config.dynamics.compile or not str(config.device).startswith("cpu") or config.refine.enabled:
+        return 1
+    return max(1, min(threads, len(ensemble(config))))
+
+
+def _run_workers(config: Config, why: str, out: Path, workers: int) -> dict[str, Any]:
+    """:func:`run` as ``workers`` processes, one shard each (:func:`torchvertex.workers.run_shards`)."""
+    from ..workers import run_shards
+
+    if config.refine.enabled:
+        raise ConfigError("experiment.refine needs the job in one process (experiment.workers = 1)")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "job_summary.json").unlink(missing_ok=True)
+    write_text(json.dumps(dataclasses.asdict(config), indent=2), out / "budding_config.json")
+    threads = max(1, torch.get_num_threads() // workers)
+    log.info("budding: %d worker processes of %d thread(s), shards in %s/shard-*", workers, threads, out)
+    summary = {**run_shards(__name__, "run", config, out, workers, threads), "compile_reason": why}
+    parts = {name: [] for name in ("results", "timeseries", "events")}
+    for shard in summary["shards"]:
+        for name in parts:
+            parts[name].append(pd.read_parquet(out / shard / f"{name}.parquet").assign(job=shard))
+    tables = {name: pd.concat(p, ignore_index=True) for name, p in parts.items()}
+    write_job_files(out, summary=summary)
+    return {**tables, "results": tables["results"][[*RESULT_COLUMNS, "job"]], "tissue": None, **summary}
 
 
 def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -> dict[str, Any]:
@@ -531,5 +572,5 @@ def plot_summary(results: pd.DataFrame, tissue: Tissue, source: Pattern, per_row
     return fig
 
 
-__all__ = ["Config", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "measures", "outcome_table",
-           "pattern", "plot_summary", "run", "summarize"]
+__all__ = ["Config", "RefineConfig", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "measures",
+           "outcome_table", "pattern", "plot_summary", "refinement", "resolved", "run", "summarize", "worker_count"]
