@@ -55,7 +55,7 @@ def collect(sweep: Path, only: tuple[str, ...] | None = None) -> tuple[pd.DataFr
     """Every finished simulation (one row each) and every finished job (one row each), of
     the jobs named in ``only`` if given."""
     runs, jobs = [], []
-    for job in sorted(p.parent for p in sweep.rglob("job_summary.json")):
+    for job in sorted(p.parent for p in sweep.rglob("job_summary.json") if (p.parent / "results.parquet").exists()):
         if only is not None and job.name not in only:
             continue
         res = pd.read_parquet(job / "results.parquet")
