@@ -1,6 +1,6 @@
 """Bytes per tissue of the budding state and of its step's peak, and the batch that fits a GPU (issue 30).
 
-The budding batch of the DESIGN §8 sheet (``tissue=budding``: 20 x 23 hexagons, 460 cells,
+The budding batch of the phase diagram's sheet (docs/physics.md §8) (``tissue=budding``: 20 x 23 hexagons, 460 cells,
 patch radius 3.1, ``max_sides = 16``; :func:`torchvertex.studies.budding._default_sheet`) at
 f = 0.5, T = 5.5, built as the runner builds it (:func:`~torchvertex.studies.budding.ensemble_of`,
 :meth:`~torchvertex.dynamics.RunState.start`), eager, the T1 pass on its GPU path
@@ -53,7 +53,7 @@ GPU_BYTES = 80e9
 
 
 def job(batch: int, dtype: str, device: str) -> budding.Config:
-    """The budding job of ``batch`` tissues on the DESIGN §8 sheet (3D only)."""
+    """The budding job of ``batch`` tissues on the phase diagram's sheet (docs/physics.md §8) (3D only)."""
     return budding.Config(T=(5.5,), n_seeds=batch, f=0.5, compare_2d=False, device=device, dtype=dtype,
                           save_geometry=False)
 
@@ -158,7 +158,7 @@ def main() -> None:
     b1, b2 = args.batches
     name = torch.cuda.get_device_name(0) if args.device.startswith("cuda") else "cpu"
     t0 = time.perf_counter()
-    print(f"budding state and step peak, DESIGN §8 sheet, device {name}, batches {b1} and {b2}, eager, "
+    print(f"budding state and step peak, phase-diagram sheet, device {name}, batches {b1} and {b2}, eager, "
           f"peak of {'one step' if args.steps == 1 else f'{args.steps} steps'} after {args.warm}")
     head = (f"{'dtype':8} {'cells':>5} {'tissue':>9} {'pattern':>9} {'control':>8} {'state':>9} {'peak':>10} "
             f"{'fixed':>9} {'fits 80 GB':>11}")

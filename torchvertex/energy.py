@@ -1,4 +1,4 @@
-"""The vertex-model energy (DESIGN.md §1) and its forces by autograd.
+"""The vertex-model energy (docs/physics.md §1) and its forces by autograd.
 
 ``E = Σ_α [a_α (A_α − A0_α)² + b_α L_α²] + Σ_⟨ij⟩ σ_ij l_ij + Σ_⟨αβ⟩ c_αβ (1 − n_α·n_β)``
 

@@ -473,6 +473,8 @@ def _run(ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, compact_ever
     full = RunState.start(ensemble.tissue, cfg) if state is None else state
     job = _Job(ensemble, cfg, out, save_geometry, resume=resume)
     plan = _Plan(batch_size or full.tissue.batch_size, period, checkpoint_every, compact_every)
+    if state is not None:  # a run continued from a whole-ensemble state: every run started at step 0
+        job.started = list(range(full.tissue.batch_size))
     if resume:
         full = _resume(full, ensemble, job, out)
     rec = _trajectory(out, ensemble, trajectory_every)
@@ -691,7 +693,8 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
     stopped = (full.tissue.status != RUNNING).cpu().numpy()
     job.finish(full, np.arange(n), ensemble.source, np.flatnonzero(stopped & ~job.done))
     started = np.asarray([i for i in job.started if not job.done[i]], dtype=np.int64)
-    pending = [i for i in range(n) if not job.done[i] and i not in set(started.tolist())]
+    taken = set(started.tolist())
+    pending = [i for i in range(n) if not job.done[i] and i not in taken]
     if rec is not None:
         rec.write(full.tissue, full.step, full.controller)
     if not len(started) and not pending:
