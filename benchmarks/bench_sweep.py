@@ -78,7 +78,9 @@ def _results(path: Path) -> pd.DataFrame:
 
 
 def _steps(path: Path) -> int:
-    return sum(json.loads(p.read_text())["tissue_steps"] for p in path.rglob("job_summary.json"))
+    """Tissue-steps of the jobs below ``path`` (a job split over workers counted once, by its shards)."""
+    return sum(json.loads(p.read_text())["tissue_steps"] for p in path.rglob("job_summary.json")
+               if (p.parent / "results.parquet").exists())
 
 
 def main() -> None:
