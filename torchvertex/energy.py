@@ -246,10 +246,12 @@ def energy_and_forces(
     Args:
         params: :class:`Params`, or a :class:`~torchvertex.Pattern` (resolved at the tissue's state).
         x: positions ``[B, V, 3]`` to evaluate at (default ``tissue.x``).
-        compile: allow a ``torch.compile``-d kernel (same result to rounding). It is used
-            only where a timing on this device, dtype and shape, made once after the first
-            compile (tens of seconds; a few more for each new loop width), found it faster
-            than eager (:func:`~torchvertex.engine.compile_decisions`).
+        compile: allow a ``torch.compile``-d kernel (same result to rounding). With
+            ``dynamic_widths`` it is always used (no timing, so the bits do not depend on
+            the machine's load); otherwise only where a timing on this device, dtype and
+            shape, made once after the first compile (tens of seconds; a few more for each
+            new loop width), found it faster than eager
+            (:func:`~torchvertex.engine.compile_decisions`).
         chunk_size: evaluate the batch in chunks of this many tissues (one autograd call
             per chunk); ``None`` picks a chunk whose loop arrays fit in cache (CPU) or in a
             memory budget (GPU), see :func:`~torchvertex.engine.auto_chunk_size`.
