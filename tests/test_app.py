@@ -63,7 +63,7 @@ def test_default_is_budding_and_groups_overlay_the_study_defaults():
     assert (config.tissue.nx, config.tissue.ny, config.tissue.patch_radius) == (12, 13, 2.1)
     assert config.tissue.z_noise == cfg.experiment.tissue.z_noise  # untouched keys keep the study default
     assert config.topology.policy == "merge" and config.dynamics.integrator == "heun"
-    assert config.dtype == "float32" and config.c == 0.1
+    assert config.dtype == "float32" and config.c == (0.1,)  # a scalar is a one-point list
     assert isinstance(config.T, tuple)
 
 
@@ -85,9 +85,10 @@ def test_appended_unknown_key_is_rejected_by_the_study_config():
 
 
 def test_wrong_type_is_an_error_naming_the_key():
-    with pytest.raises(ConfigCompositionException) as info:
-        _compose(["experiment.f=abc"])
-    assert "experiment.f" in str(info.value.__cause__)
+    # f takes a value or a list, which OmegaConf cannot type: the study's config refuses it,
+    # still before anything runs and naming the key
+    with pytest.raises(ConfigError, match=r"experiment\.f must hold finite numbers, got 'abc'"):
+        study_config(_compose(["experiment.f=abc"]))
     with pytest.raises(ConfigCompositionException) as info:
         _compose(["experiment.n_seeds=1.5"])
     assert "experiment.n_seeds" in str(info.value.__cause__)
