@@ -588,6 +588,14 @@ def _kept_rows(stopped: np.ndarray, compiled: bool) -> np.ndarray:
     return keep
 
 
+def _padded(status: torch.Tensor, compiled: bool) -> int:
+    """1 if the rows ``status [n]`` hold a stopped tissue kept only as the running one's
+    companion (:func:`_kept_rows`; not counted in the tissue-steps), else 0; read at each
+    compaction. Other stopped rows count until the next compaction takes them out: the
+    kernel steps them too."""
+    return int(compiled and status.numel() == 2 and int((status == RUNNING).sum()) == 1)
+
+
 @dataclass
 class _Plan:
     """The queue's settings: ``slots`` rows, refills every ``period`` steps, checkpoints."""
@@ -710,13 +718,14 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
     bar = _bar(progress, n, int(job.done.sum()))
     tissue_steps = 0
     running = batch.running()
+    padded = _padded(batch.state.tissue.status, compiled)  # set at each compaction, as the batch is
     while running.any() or pending:
         if not running.any():  # every row stopped: on to the next refill step at once
             batch.state = batch.state.replace(step=-(-batch.state.step // plan.period) * plan.period)
         else:
             until = _until(batch, job, cfg, running)
             records: list[torch.Tensor] = []
-            tissue_steps += (until - batch.state.step) * int(running.sum())
+            tissue_steps += (until - batch.state.step) * (len(batch.ids) - padded)
             batch.state = integrate(batch.state, batch.source, run_cfg, batch.ext, batch.topo, until, records)
             batch.state = _out_of_steps(batch, job, cfg)
             job.collect(batch.ids, records, batch.topo)
@@ -738,6 +747,7 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
         if refill or (plan.compact_every and step % plan.compact_every == 0):
             batch = _refill(batch, full, ensemble, job, pending if refill else [], plan, compiled, running)
             running = batch.running()
+            padded = _padded(batch.state.tissue.status, compiled)
         if plan.checkpoint_every and step % plan.checkpoint_every == 0:
             job.checkpoint(batch, running)
     if bar is not None:
