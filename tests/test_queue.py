@@ -293,21 +293,17 @@ def test_a_refined_job_runs_its_new_tensions_in_the_same_job_and_files(tmp_path)
 
 def test_a_second_job_in_a_running_jobs_directory_is_refused(tmp_path):
     """Two jobs in one directory would mix their rows: the second fails at once, naming the
-    directory, while the first holds its lock; the first's files are untouched."""
-    from torchvertex.errors import RunDirectoryBusyError
+    directory, while the first holds its lock, and may once it is released."""
     from torchvertex.runner import locked
 
+    other = [sys.executable, "-c", f"from torchvertex.runner import locked\nwith locked({str(tmp_path)!r}): pass"]
     with locked(tmp_path):
-        with pytest.raises(RunDirectoryBusyError, match="another job is running"):
-            proc = subprocess.run([sys.executable, "-c", "from torchvertex.runner import locked\n"
-                                   f"with locked({str(tmp_path)!r}): pass"], capture_output=True, text=True,
-                                  timeout=120)
-            if proc.returncode:
-                raise RunDirectoryBusyError(proc.stderr)
+        proc = subprocess.run(other, capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0 and "RunDirectoryBusyError" in proc.stderr, proc.stderr[-2000:]
+        assert str(tmp_path) in proc.stderr and "another job is running" in proc.stderr
         with locked(tmp_path):  # the holder may take it again
             pass
-    with locked(tmp_path):  # released
-        pass
+    assert subprocess.run(other, capture_output=True, timeout=120).returncode == 0  # released
 
 
 def test_a_job_split_over_worker_processes_gives_the_runs_of_one_process(tmp_path):

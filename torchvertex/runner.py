@@ -662,15 +662,17 @@ def _refill(batch: _Batch, full: RunState, ensemble: Ensemble, job: _Job, pendin
         keep = _kept_rows(~running, compiled)
         if len(keep) == len(batch.ids):
             return batch
-        if hasattr(batch.topo, "select") and _row_free(batch.topo):
-            batch.topo.select(keep)
         return _assemble(full, ensemble, batch.ids[keep], batch.state.select(keep), batch.topo)
     keep = np.flatnonzero(running)
-    fresh = full.select(new)
-    fresh = fresh.replace(stop_step=torch.full_like(fresh.stop_step, step))
-    job.offset[new] = step
-    state = _concat([batch.state.select(keep), fresh], step)
+    state = _concat([batch.state.select(keep), _started(full, job, new, step)], step)
     return _assemble(full, ensemble, np.concatenate([batch.ids[keep], new]), state, batch.topo)
+
+
+def _started(full: RunState, job: _Job, new: np.ndarray, step: int) -> RunState:
+    """The runs ``new`` as they start at the global ``step`` (their steps counted from it)."""
+    job.offset[new] = step
+    fresh = full.select(new)
+    return fresh.replace(stop_step=torch.full_like(fresh.stop_step, step))
 
 
 def _until(batch: _Batch, job: _Job, cfg: DynamicsConfig, running: np.ndarray) -> int:
@@ -709,11 +711,8 @@ def _loop(full: RunState, ensemble: Ensemble, cfg: DynamicsConfig, job: _Job, re
         return full, 0
     new = np.asarray(pending[:max(plan.slots - len(started), 0)], dtype=np.int64)
     del pending[:len(new)]
-    job.offset[new] = full.step  # runs started now count their steps from here
-    fresh = full.select(new)
-    fresh = fresh.replace(stop_step=torch.full_like(fresh.stop_step, full.step))
     first = np.concatenate([started, new])
-    state = _concat([full.select(started), fresh], full.step)
+    state = _concat([full.select(started), _started(full, job, new, full.step)], full.step)
     batch = _assemble(full, ensemble, first, state, ensemble.topology)
     bar = _bar(progress, n, int(job.done.sum()))
     tissue_steps = 0

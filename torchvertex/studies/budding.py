@@ -216,6 +216,11 @@ class Config:
         _check_point(dict(c=self.c, f=self.f, noise=self.noise), "experiment")
         torch_dtype(self.dtype)
 
+    @property
+    def seeds(self) -> tuple[int, ...]:
+        """The seeds of every point: ``seed, seed + 1, ...`` (``n_seeds`` of them), or the list ``seed``."""
+        return tuple(range(self.seed, self.seed + self.n_seeds)) if isinstance(self.seed, int) else self.seed
+
 
 def _floats(value: Any, where: str) -> tuple[float, ...]:
     """A value or a list of numbers as a non-empty tuple of floats."""
@@ -247,8 +252,7 @@ def _point_rows(config: Config) -> list[dict[str, Any]]:
     """The points of the job, one mapping ``{c, f, noise, T, seeds}`` each, in order."""
     base = {k: getattr(config, k) for k in POINT_KEYS}
     blocks = [base] if config.points is None else [{**base, **row} for row in _read_points(config.points)]
-    seeds = (tuple(range(config.seed, config.seed + config.n_seeds)) if isinstance(config.seed, int)
-             else config.seed)
+    seeds = config.seeds
     rows = []
     for k, block in enumerate(blocks):
         where = "experiment" if config.points is None else f"experiment.points[{k}]"
@@ -496,7 +500,7 @@ def refinement(config: Config, results: pd.DataFrame, used: int = 0) -> list[dic
     from ..sweep import logistic_posterior
 
     ref = config.refine
-    seeds = tuple(range(config.seed, config.seed + config.n_seeds)) if isinstance(config.seed, int) else config.seed
+    seeds = config.seeds
     done = results[results["dim"] == 3]
     points = []
     for (c, f, noise), group in done.groupby(["c", "f", "noise"], sort=True):
