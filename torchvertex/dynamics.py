@@ -43,6 +43,7 @@ import torch
 
 from .energy import energy_forces_min_area
 from .errors import ConfigError
+from .field_types import check_field_types
 from .geometry import max_height, tissue_geometry
 from .params import Params, resolve_params
 from .tissue import (
@@ -147,6 +148,7 @@ class DynamicsConfig:
     dynamic_widths: bool | None = None
 
     def __post_init__(self) -> None:
+        check_field_types(self, "dynamics")
         if self.integrator not in INTEGRATORS:
             raise ConfigError(f"unknown integrator {self.integrator!r}; choose one of {INTEGRATORS}")
         if self.area_outcome not in AREA_OUTCOMES:

@@ -219,7 +219,13 @@ class Pattern:
 
     @staticmethod
     def stack(patterns: Sequence[Pattern]) -> Pattern:
-        """Concatenate patterns of the same structure (types, ramps, profiles) along the batch."""
+        """Concatenate patterns of the same structure (types, ramps, profiles) along the batch.
+
+        Raises:
+            ConfigError: no pattern to stack, or patterns of different structures.
+        """
+        if len(patterns) == 0:
+            raise ConfigError("Pattern.stack needs at least one pattern, got an empty sequence")
         ref = patterns[0]
         for p in patterns:
             if (p.type_names, len(p.ramps), len(p.profiles)) != (ref.type_names, len(ref.ramps), len(ref.profiles)):

@@ -6,6 +6,11 @@ randomness is a pure function of ``(seed, counter, index)``: a 32-bit integer ha
 depend only on its own seed and counter, never on the other tissues in its batch, which
 makes batched runs equal single runs bit for bit. Each call that draws advances the
 tissue's counter by one.
+
+The hash reads the low 32 bits of a seed, so the seeds it tells apart are those of
+``[0, SEED_LIMIT)`` (``SEED_LIMIT = 2^32``): ``s`` and ``s + 2^32`` (or ``-1`` and
+``2^32 - 1``) would draw the same numbers. :func:`check_seed` refuses the others, at
+every public edge that takes a seed.
 """
 
 from __future__ import annotations
@@ -13,6 +18,25 @@ from __future__ import annotations
 import torch
 
 _MASK = 0xFFFFFFFF
+#: Seeds lie in ``[0, SEED_LIMIT)``: the 32 bits the hash reads.
+SEED_LIMIT = 2**32
+
+
+def check_seed(value: object, name: str = "seed") -> int:
+    """``value`` as a Python int if it is an integer in ``[0, SEED_LIMIT)``.
+
+    Raises:
+        ConfigError: a non-integer (a bool, a float, a string) or an integer outside the
+            range, naming ``name`` and the range.
+    """
+    import numpy as np
+
+    from .errors import ConfigError
+
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not 0 <= value < SEED_LIMIT:
+        raise ConfigError(f"{name} must be an integer in [0, 2^32), the generator's range (torchvertex.rng hashes "
+                          f"32 bits of a seed: outside it, seeds repeat each other's streams), got {value!r}")
+    return int(value)
 
 
 def _hash32(x: torch.Tensor) -> torch.Tensor:

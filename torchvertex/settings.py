@@ -38,8 +38,10 @@ class SheetConfig:
     def __post_init__(self) -> None:
         import math
 
+        from .field_types import check_field_types
         from .tissue import patch_cells
 
+        check_field_types(self, "tissue")
         if self.nx < 2 or self.ny < 2:
             raise ConfigError(f"tissue.nx and tissue.ny must be >= 2, got {self.nx} x {self.ny}")
         for name in ("patch_radius", "z_noise"):

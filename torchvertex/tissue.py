@@ -203,7 +203,15 @@ class Tissue:
                             loops=loops, loop_he=loop_he, status=status, reason=reason)
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Tissue:
-        """Move to a device and/or cast positions (and clocks) to a floating dtype."""
+        """Move to a device and/or cast positions (and clocks) to a floating dtype.
+
+        Raises:
+            ConfigError: ``dtype`` is not float64 or float32.
+            MeshError: the two ends of a live edge coincide once cast to ``dtype`` (the
+                message names the tissue, the edge and its vertices).
+        """
+        if dtype is not None:
+            _check_cast(self, check_dtype(dtype))
         fields = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -277,22 +285,30 @@ class Tissue:
             type_names: names of the cell types.
             max_sides: loop capacity ``K`` (default ``max(10, largest polygon)``).
             fix_boundary: fix the outer-boundary vertices in all three directions.
-            seed: one seed, or ``B`` seeds, for the per-tissue random streams.
-            dtype: float64 or float32.
+            seed: one seed, or ``B`` seeds, in ``[0, 2^32)`` (:data:`torchvertex.rng.SEED_LIMIT`),
+                for the per-tissue random streams.
+            dtype: float64 or float32; the mesh is checked in it (vertices that coincide
+                once rounded to float32 are refused for a float32 tissue).
+        Checks (each a :class:`MeshError` naming the item): polygons of at least 3 distinct,
+        valid vertex indices, no duplicate polygon, no coincident vertices, no zero-length
+        edge or zero-area polygon (relative tolerance ``max(1e-9, 64 eps)`` of the dtype),
+        every polygon simple (no two of its edges cross or touch, tested in the plane normal
+        to its vector area, which for a flat sheet is the sheet's plane), at most two cells
+        per edge, an orientable mesh whose boundary is simple at every vertex, and, for a
+        flat sheet, no cell folded over its neighbours (its area against the sheet's). A
+        curved (3D) sheet's cells are tested one by one in their own planes: contact between
+        different cells of a curved sheet is not checked.
         Raises:
             MeshError: the mesh is malformed; the message names the polygon, edge or vertex.
-            ConfigError: ``batch_size``, ``seed`` or ``dtype`` is invalid (the message names it).
+            ConfigError: ``batch_size``, ``seed`` or ``dtype`` is invalid, or the batch's state
+                would not fit in the memory of ``device`` (the message names it and the estimate).
         """
         seeds = _check_batch(batch_size, seed, dtype)
-        topo = _polygon_topology(vertices, polygons, max_sides)
+        topo = _polygon_topology(vertices, polygons, max_sides, dtype)
         n_cells = len(topo["polygons"])
-        if cell_types is None:
-            cell_types = np.zeros(n_cells, dtype=np.int64)
-        cell_types = np.asarray(cell_types, dtype=np.int64)
-        if cell_types.shape != (n_cells,):
-            raise MeshError(f"cell_types has shape {cell_types.shape}, expected ({n_cells},)")
-        if len(type_names) == 0 or cell_types.min() < 0 or cell_types.max() >= len(type_names):
-            raise MeshError(f"cell_types must index type_names {tuple(type_names)}")
+        check_batch_memory(batch_size, state_bytes(len(topo["vertices"]), len(topo["origin"]) // 2, n_cells,
+                                                   topo["max_sides"], dtype), device)
+        cell_types = _check_cell_types(cell_types, n_cells, type_names)
 
         def rep(a: np.ndarray, dt: torch.dtype) -> torch.Tensor:
             t = torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
@@ -437,6 +453,18 @@ def _equal(before: torch.Tensor, now: torch.Tensor) -> bool:
     return torch.equal(before.index_select(0, rows), now.index_select(0, rows))
 
 
+def _check_cast(tissue: Tissue, dtype: torch.dtype) -> None:
+    """Refuse a cast of ``tissue`` to ``dtype`` under which the ends of a live edge coincide."""
+    x = tissue.x.detach().to(dtype)
+    ends = x.gather(1, tissue.origin.long().unsqueeze(-1).expand(-1, -1, 3)).view(tissue.batch_size, -1, 2, 3)
+    same = (ends[:, :, 0] == ends[:, :, 1]).all(-1) & tissue.edge_alive
+    if bool(same.any()):
+        b, e = (int(i) for i in same.nonzero()[0])
+        u, v = (int(i) for i in tissue.origin[b, 2 * e:2 * e + 2])
+        raise MeshError(f"tissue {b}: vertices {u} and {v} (edge {e}) coincide in {str(dtype).removeprefix('torch.')}; "
+                        "the sheet is too fine (or too far from the origin) for that dtype")
+
+
 def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
     """``dtype`` if it is float64 or float32, else :class:`ConfigError` naming ``name``."""
     if dtype not in SUPPORTED_DTYPES:
@@ -446,17 +474,113 @@ def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
 
 
 def _check_batch(batch_size: object, seed: int | Sequence[int], dtype: object) -> np.ndarray:
-    """The ``[B]`` int64 seeds, after checking ``batch_size``, ``seed`` and ``dtype``."""
+    """The ``[B]`` int64 seeds, after checking ``batch_size``, ``seed`` (each in the
+    generator's range, :func:`torchvertex.rng.check_seed`) and ``dtype``."""
     check_dtype(dtype)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
-    values = np.asarray(list(seed) if isinstance(seed, (range, Sequence)) else seed)
-    if values.ndim > 1 or values.dtype.kind not in "iu":
-        raise ConfigError(f"seed must be an integer or a sequence of batch_size integers, got {seed!r}")
-    if values.ndim == 1 and len(values) != batch_size:
+    if isinstance(seed, (np.ndarray, torch.Tensor)):
+        seed = seed.tolist()
+    scalar = isinstance(seed, (str, bytes)) or not isinstance(seed, (range, Sequence))
+    values = [rng.check_seed(seed)] if scalar else [rng.check_seed(s, f"seed[{k}]") for k, s in enumerate(seed)]
+    if not scalar and len(values) != batch_size:
         raise ConfigError(f"seed has {len(values)} values, but batch_size = {batch_size}; give one seed or "
                           f"{batch_size}")
-    return np.broadcast_to(values.astype(np.int64), (batch_size,)).copy()
+    return np.broadcast_to(np.asarray(values, dtype=np.int64), (batch_size,)).copy()
+
+
+def check_size(value: object, name: str, minimum: int = 1) -> int:
+    """``value`` as an int if it is an integer ``>= minimum`` (a size: ``nx``, ``max_sides``);
+    a bool, a float (even ``4.0``), a string or a smaller integer is a :class:`MeshError`
+    naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise MeshError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    if value < minimum:
+        raise MeshError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _check_real(value: object, name: str) -> float:
+    """``value`` as a float if it is a real number (not a bool, a string or None), else a
+    :class:`MeshError` naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise MeshError(f"{name} must be a number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def state_bytes(n_vertices: int, n_edges: int, n_cells: int, max_sides: int, dtype: torch.dtype) -> int:
+    """Bytes of one tissue's state tensors (the fields of :class:`Tissue`) for ``V`` vertices,
+    ``E`` edges, ``C`` cells of capacity ``K`` in ``dtype``: per vertex ``x`` and ``free``
+    and ``vertex_alive``, per edge two half-edges of three int32 slots plus the edge's
+    flags, noise, T1 count and time, per cell ``face_start``, ``cell_type`` and the two
+    ``[K]`` int32 loops (about 130 kB for the 20 x 23 sheet in float64; a running step
+    needs several times its state, ``benchmarks/bench_memory.py``)."""
+    f = torch.empty((), dtype=dtype).element_size()
+    per_vertex = 3 * f + 3 + 1
+    per_edge = 2 * 3 * 4 + 1 + 2 * f + 4
+    per_cell = 4 + 8 + 2 * 4 * max_sides
+    return n_vertices * per_vertex + n_edges * per_edge + n_cells * per_cell + 10 * 8
+
+
+def hex_sheet_sizes(nx: int, ny: int) -> tuple[int, int, int]:
+    """``(V, E, C)`` of an ``nx`` x ``ny`` :func:`hex_sheet`, without building it: ``C = nx ny``,
+    ``V = 2 nx ny + 2 nx + 2 ny`` and ``E = V + C - 1`` (Euler's formula of a disc)."""
+    n_v, n_c = 2 * nx * ny + 2 * nx + 2 * ny, nx * ny
+    return n_v, n_v + n_c - 1, n_c
+
+
+def available_memory(device: torch.device | str | None = None) -> int:
+    """Bytes of memory free for new tensors on ``device``: the GPU's free memory
+    (``torch.cuda.mem_get_info``) for a CUDA device, else the host's ``MemAvailable``
+    (``/proc/meminfo``), or its physical memory where that cannot be read."""
+    device = torch.device(device if device is not None else "cpu")
+    if device.type == "cuda" and torch.cuda.is_available():
+        return int(torch.cuda.mem_get_info(device)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_batch_memory(batch_size: int, per_tissue: int, device: torch.device | str | None = None,
+                       name: str = "batch_size") -> None:
+    """Refuse, before anything is allocated, a batch whose state alone (``batch_size``
+    tissues of ``per_tissue`` bytes, :func:`state_bytes`) exceeds the memory free on
+    ``device`` (:func:`available_memory`).
+
+    Raises:
+        ConfigError: naming ``name``, its value, the estimate and the memory free.
+    """
+    need = batch_size * per_tissue
+    free = available_memory(device)
+    if need > free:
+        raise ConfigError(f"{name} = {batch_size}: the tissues need about {_gb(need)} for their state alone "
+                          f"({_gb(per_tissue)} each), more than the {_gb(free)} of memory free on "
+                          f"{device or 'cpu'}; run fewer tissues at once (a study's batch_size queues them)")
+
+
+def _gb(n: float) -> str:
+    """Bytes ``n`` as a short human string (``160 kB``, ``3.2 GB``)."""
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+def _check_cell_types(cell_types: Sequence[int] | None, n_cells: int, type_names: Sequence[str]) -> np.ndarray:
+    """The ``(C,)`` int64 cell types (default all 0), each an index into ``type_names``."""
+    cell_types = np.zeros(n_cells, dtype=np.int64) if cell_types is None else np.asarray(cell_types, dtype=np.int64)
+    if cell_types.shape != (n_cells,):
+        raise MeshError(f"cell_types has shape {cell_types.shape}, expected ({n_cells},)")
+    if len(type_names) == 0 or cell_types.min() < 0 or cell_types.max() >= len(type_names):
+        raise MeshError(f"cell_types must index type_names {tuple(type_names)}")
+    return cell_types
 
 
 def _vertex_index(i: object, c: int) -> int:
@@ -486,8 +610,22 @@ def _check_polygon(p: object, c: int, n_v: int) -> list[int]:
     return p
 
 
-def _check_geometry(verts: np.ndarray, polys: list[list[int]]) -> None:
-    """Refuse duplicate polygons, coincident vertices and zero-area (collinear) polygons."""
+def _padded(polys: list[list[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The polygons as padded arrays: sizes ``(C,)``, vertex ids ``(C, K)`` (padding 0), the
+    id of each slot's successor around its polygon ``(C, K)`` and the mask of real slots."""
+    sizes = np.array([len(p) for p in polys])
+    index = np.zeros((len(polys), sizes.max()), dtype=np.int64)
+    mask = np.arange(index.shape[1]) < sizes[:, None]
+    index[mask] = np.concatenate(polys)
+    after = np.take_along_axis(index, (np.arange(index.shape[1]) + 1) % sizes[:, None], axis=1)
+    return sizes, index, after, mask
+
+
+def _check_geometry(verts: np.ndarray, polys: list[list[int]], tol: float = 1e-9, dtype_name: str = "") -> None:
+    """Refuse duplicate polygons, coincident vertices, zero-length edges, zero-area
+    (collinear) polygons and polygons that are not simple, at the relative tolerance ``tol``
+    (``dtype_name``: the dtype the vertices were rounded to, named in the messages)."""
+    where = f" in {dtype_name}" if dtype_name else ""
     seen: dict[frozenset[int], int] = {}
     for c, p in enumerate(polys):
         key = frozenset(p)
@@ -498,26 +636,92 @@ def _check_geometry(verts: np.ndarray, polys: list[list[int]]) -> None:
     if (counts > 1).any():
         v = int(first[np.flatnonzero(counts > 1)[0]])
         twin = int(np.flatnonzero((verts == verts[v]).all(1))[1])
-        raise MeshError(f"vertices {v} and {twin} coincide at {verts[v].tolist()}")
-    sizes = np.array([len(p) for p in polys])
-    index = np.zeros((len(polys), sizes.max()), dtype=np.int64)
-    mask = np.arange(index.shape[1]) < sizes[:, None]
-    index[mask] = np.concatenate(polys)
-    after = np.take_along_axis(index, (np.arange(index.shape[1]) + 1) % sizes[:, None], axis=1)
+        raise MeshError(f"vertices {v} and {twin} coincide at {verts[v].tolist()}{where}")
+    sizes, index, after, mask = _padded(polys)
     lengths = np.where(mask, np.linalg.norm(verts[after] - verts[index], axis=-1), np.inf)
     scale = np.where(mask, lengths, 0.0).sum(1)
-    short = lengths.min(1) <= _DEGENERATE * scale
+    short = lengths.min(1) <= tol * scale
     if short.any():
         c = int(np.flatnonzero(short)[0])
         k = int(np.argmin(lengths[c]))
-        raise MeshError(f"vertices {polys[c][k]} and {polys[c][(k + 1) % sizes[c]]} of polygon {c} coincide "
+        raise MeshError(f"vertices {polys[c][k]} and {polys[c][(k + 1) % sizes[c]]} of polygon {c} coincide{where} "
                         f"(edge length {lengths[c, k]:.3g})")
     rel = verts[index] - verts[index[:, :1]]
     cross = np.cross(rel, verts[after] - verts[index[:, :1]]) * mask[..., None]
-    flat = 0.5 * np.linalg.norm(cross.sum(1), axis=-1) <= _DEGENERATE * scale**2
+    normal = cross.sum(1)
+    flat = 0.5 * np.linalg.norm(normal, axis=-1) <= tol * scale**2
     if flat.any():
         c = int(np.flatnonzero(flat)[0])
-        raise MeshError(f"polygon {c} has zero area (its vertices {polys[c]} are collinear)")
+        raise MeshError(f"polygon {c} has zero area (its vertices {polys[c]} are collinear, or its loop crosses "
+                        "itself so that its parts cancel)")
+    _check_simple(rel, normal, sizes, scale, tol, polys)
+
+
+#: Polygons tested for crossings at once (bounds the ``[chunk, K (K - 3) / 2]`` pair arrays).
+_SIMPLE_CHUNK = 1 << 15
+
+
+def _check_simple(rel: np.ndarray, normal: np.ndarray, sizes: np.ndarray, scale: np.ndarray, tol: float,
+                  polys: list[list[int]]) -> None:
+    """Refuse a polygon two of whose non-adjacent edges cross or touch.
+
+    Each polygon is projected onto the plane normal to its vector area (``normal (C, 3)``;
+    ``rel (C, K, 3)`` its vertices relative to its first), then every pair of its
+    non-adjacent edges is tested at once with the four orientation signs and, for collinear
+    pairs, their bounding boxes (touching within ``tol`` of the perimeter ``scale (C,)``
+    counts as crossing). Vectorised over polygons and pairs: ``C K²/2`` tests, in chunks.
+    """
+    K = rel.shape[1]
+    first, second = np.triu_indices(K, 2)
+    n = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+    axis = np.eye(3)[np.argmin(np.abs(n), axis=-1)]
+    u = np.cross(n, axis)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    v = np.cross(n, u)
+    for lo in range(0, len(polys), _SIMPLE_CHUNK):
+        sl = slice(lo, lo + _SIMPLE_CHUNK)
+        q = np.stack([(rel[sl] * u[sl, None]).sum(-1), (rel[sl] * v[sl, None]).sum(-1)], -1)  # (c, K, 2)
+        ends = np.take_along_axis(q, ((np.arange(K) + 1) % sizes[sl, None])[..., None], axis=1)
+        m = sizes[sl, None]
+        valid = (second < m) & ~((first == 0) & (second == m - 1))
+        a, b, c, d = q[:, first], ends[:, first], q[:, second], ends[:, second]  # edge i = ab, edge j = cd
+        eps = (tol * scale[sl] ** 2)[:, None]
+        margin = (tol * scale[sl])[:, None, None]
+        boxes = (np.maximum(np.minimum(a, b), np.minimum(c, d)) <= np.minimum(np.maximum(a, b), np.maximum(c, d))
+                 + margin).all(-1)
+        hit = (valid & boxes & (_orient2d(a, b, c, eps) * _orient2d(a, b, d, eps) <= 0)
+               & (_orient2d(c, d, a, eps) * _orient2d(c, d, b, eps) <= 0))
+        if hit.any():
+            row, pair = (int(x[0]) for x in np.nonzero(hit))
+            p, i, j = polys[lo + row], int(first[pair]), int(second[pair])
+            raise MeshError(f"polygon {lo + row} is not simple: its edges {p[i]}-{p[(i + 1) % len(p)]} and "
+                            f"{p[j]}-{p[(j + 1) % len(p)]} cross or touch (a cell must not intersect itself)")
+
+
+def _orient2d(p: np.ndarray, r: np.ndarray, s: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """Twice the signed area of the triangles ``p r s`` (``[..., 2]`` points), 0 within ``eps``."""
+    o = (r[..., 0] - p[..., 0]) * (s[..., 1] - p[..., 1]) - (r[..., 1] - p[..., 1]) * (s[..., 0] - p[..., 0])
+    return np.where(np.abs(o) <= eps, 0.0, o)
+
+
+def _check_folds(verts: np.ndarray, polys: list[list[int]], tol: float) -> None:
+    """For a flat sheet (every vertex within ``tol`` of the sheet's extent of one plane),
+    refuse a cell folded over its neighbours: once the mesh is consistently oriented, its
+    vector area points against the sheet's total (it overlaps the cells around it)."""
+    sizes, index, after, mask = _padded(polys)
+    rel, nxt = verts[index] - verts[index[:, :1]], verts[after] - verts[index[:, :1]]
+    area = (np.cross(rel, nxt) * mask[..., None]).sum(1) / 2  # (C, 3) vector areas
+    total = area.sum(0)
+    extent = np.ptp(verts, axis=0).max()
+    if not np.linalg.norm(total) > 0:
+        return
+    normal = total / np.linalg.norm(total)
+    if np.ptp(verts @ normal) > tol * extent:
+        return  # a curved sheet: cells may face any way
+    folded = np.flatnonzero(area @ normal < 0)
+    if folded.size:
+        raise MeshError(f"cell {int(folded[0])} is folded over its neighbours (its area faces against the flat "
+                        f"sheet's; the cells overlap)")
 
 
 def _orient(verts: np.ndarray, polys: list[list[int]], edges: dict[tuple[int, int], list[tuple[int, int]]]
@@ -558,8 +762,10 @@ def _orient(verts: np.ndarray, polys: list[list[int]], edges: dict[tuple[int, in
     return [p if flip[c] > 0 else p[::-1] for c, p in enumerate(polys)]
 
 
-def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
-    """Validate a polygon mesh and build its half-edge arrays (numpy, done once)."""
+def _read_vertices(vertices: object, dtype: torch.dtype) -> tuple[np.ndarray, float]:
+    """The ``(V, 3)`` float64 vertex array, rounded to ``dtype`` (float32 values held in
+    float64), and the relative tolerance of the degenerate-geometry checks in that dtype,
+    ``max(1e-9, 64 eps)``; non-numeric, misshapen or non-finite input is a MeshError."""
     if isinstance(vertices, torch.Tensor):
         vertices = vertices.detach().cpu().numpy()
     try:
@@ -573,11 +779,26 @@ def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
     bad = np.flatnonzero(~np.isfinite(verts).all(1))
     if bad.size:
         raise MeshError(f"vertex {bad[0]} has a non-finite coordinate {verts[bad[0]].tolist()}")
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    with np.errstate(over="ignore"):
+        rounded = verts.astype(np_dtype).astype(np.float64)
+    bad = np.flatnonzero(~np.isfinite(rounded).all(1))
+    if bad.size:
+        raise MeshError(f"vertex {bad[0]} has a coordinate {verts[bad[0]].tolist()} beyond the range of {dtype}")
+    return rounded, max(_DEGENERATE, 64 * float(np.finfo(np_dtype).eps))
+
+
+def _polygon_topology(vertices, polygons, max_sides: int | None, dtype: torch.dtype = torch.float64) -> dict:
+    """Validate a polygon mesh and build its half-edge arrays (numpy, done once); the
+    vertices are rounded to ``dtype`` first, so that the checks see what the tissue holds."""
+    verts, tol = _read_vertices(vertices, dtype)
     n_v = len(verts)
     polys = [_check_polygon(p, c, n_v) for c, p in enumerate(polygons)]
     if not polys:
         raise MeshError("the mesh has no polygons")
-    _check_geometry(verts, polys)
+    if max_sides is not None:
+        check_size(max_sides, "max_sides", 3)
+    _check_geometry(verts, polys, tol, "float32" if dtype == torch.float32 else "")
     used = np.zeros(n_v, dtype=bool)
     used[[i for p in polys for i in p]] = True
     if not used.all():
@@ -603,6 +824,7 @@ def _polygon_topology(vertices, polygons, max_sides: int | None) -> dict:
             raise MeshError(f"edge {key} appears twice in polygon {users[0][0]}")
 
     polys = _orient(verts, polys, edges)
+    _check_folds(verts, polys, tol)
 
     # half-edges: edge e has half-edges 2e and 2e + 1
     keys = sorted(edges)
@@ -643,9 +865,9 @@ def hexagon_polygons(nx: int, ny: int, side: float) -> tuple[np.ndarray, list[li
     Odd columns are shifted up by half a cell. Returns vertices ``(V, 3)``, polygons
     (counter-clockwise seen from +z) and cell centres ``(C, 2)``.
     """
-    if nx < 1 or ny < 1:
-        raise MeshError(f"a hexagonal sheet needs nx, ny >= 1, got {nx} x {ny}")
-    if not side > 0:
+    check_size(nx, "nx")
+    check_size(ny, "ny")
+    if not _check_real(side, "side") > 0:
         raise MeshError(f"hexagon side must be positive, got {side}")
     h = np.sqrt(3.0) * side
     angles = np.deg2rad(np.arange(6) * 60.0)
@@ -712,6 +934,11 @@ def hex_sheet(
         from .hexagon import equilibrium_side
 
         side = equilibrium_side(1.0, 0.1, 1.0, 1.5 * np.sqrt(3.0))
+    check_size(nx, "nx")
+    check_size(ny, "ny")
+    for name, value in (("side", side), ("patch_radius", patch_radius), ("stretch", stretch), ("z_noise", z_noise)):
+        if value is not None or name in ("stretch", "z_noise"):
+            _check_real(value, name)
     if not stretch > 0 or not math.isfinite(stretch):
         raise MeshError(f"stretch must be positive and finite, got {stretch}")
     if not 0 <= z_noise < math.inf:

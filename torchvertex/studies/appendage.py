@@ -40,13 +40,15 @@ from .. import stats
 from ..dynamics import DynamicsConfig, RunState
 from ..energy import energy
 from ..errors import ConfigError
+from ..field_types import check_field_types
 from ..geometry import max_height, tissue_geometry
 from ..params import Params
 from ..patterning import Pattern
 from ..results import write_parquet
+from ..rng import check_seed
 from ..runner import Ensemble, Finished, run_ensemble
 from ..settings import torch_dtype
-from ..tissue import COLLAPSED, RUNNING, Tissue, hex_sheet
+from ..tissue import COLLAPSED, RUNNING, Tissue, check_batch_memory, hex_sheet, hex_sheet_sizes, state_bytes
 from ..topology import StochasticResolution, T1Pass
 
 TYPES = ("surrounding", "floor", "appendage")
@@ -161,6 +163,7 @@ class Config:
     dtype: str = "float64"
 
     def __post_init__(self) -> None:
+        check_field_types(self, "experiment")
         if self.nx < 5 or self.ny < 4:
             raise ConfigError(f"appendage.nx, ny must be at least 5 x 4, got {self.nx} x {self.ny}")
         if (self.nx // 2) % 2:
@@ -178,6 +181,8 @@ class Config:
                               f"surrounding cells around both), got {self.appendage_row}")
         if self.replicas < 1:
             raise ConfigError(f"appendage.replicas must be >= 1, got {self.replicas}")
+        check_seed(self.seed, "experiment.seed")
+        check_seed(self.seed + self.replicas - 1, "experiment.seed + replicas - 1 (the last replica's seed)")
         amps = self.cable_amp if isinstance(self.cable_amp, (list, tuple)) else (self.cable_amp,)
         if not amps or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
                                for v in amps):
@@ -195,6 +200,10 @@ class Config:
                 raise ConfigError(f"appendage.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 <= self.crush_fraction < 1:
             raise ConfigError(f"appendage.crush_fraction must lie in [0, 1), got {self.crush_fraction}")
+        if torch.device(self.device).type == "cpu":  # a GPU batch is checked on the GPU, when it is built
+            check_batch_memory(self.replicas * len(self.amps), state_bytes(*hex_sheet_sizes(self.nx, self.ny), 10,
+                                                                           torch_dtype(self.dtype)),
+                               "cpu", "experiment.replicas x len(cable_amp)")
 
     @property
     def amps(self) -> tuple[float, ...]:

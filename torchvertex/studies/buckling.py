@@ -62,9 +62,11 @@ import torch
 from ..dynamics import FireConfig
 from ..energy import energy
 from ..errors import ConfigError
+from ..field_types import check_field_types
 from ..geometry import max_height
 from ..patterning import Pattern
 from ..results import write_csv, write_parquet
+from ..rng import check_seed
 from ..runner import write_job_files
 from ..settings import torch_dtype
 from ..stability import (
@@ -133,6 +135,7 @@ class _Common:
             raise ConfigError(f"lambda_rtol must lie in [0, 1), got {self.lambda_rtol}")
         if self.n_bisect < 0 or self.max_steps < 1 or self.relax_chunk < 1:
             raise ConfigError("n_bisect must be >= 0, max_steps and relax_chunk >= 1")
+        check_seed(self.seed, "experiment.seed")
         torch_dtype(self.dtype)
 
     @property
@@ -172,6 +175,7 @@ class CableConfig(_Common):
     T_values: tuple[float, ...] = field(default_factory=lambda: _grid(1.0, 3.5, 24))
 
     def __post_init__(self) -> None:
+        check_field_types(self, "experiment")
         self._coerce("T_values")
         self._check(self.T_values, "T_values")
 
@@ -190,6 +194,7 @@ class StiffnessConfig(_Common):
     cable_tension: float = 1.0
 
     def __post_init__(self) -> None:
+        check_field_types(self, "experiment")
         self._coerce("f_values")
         self._check(self.f_values, "f_values")
         if min(self.f_values) <= 0:

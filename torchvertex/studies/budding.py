@@ -54,12 +54,14 @@ import torch
 from ..boundary import confine_to_plane
 from ..dynamics import DynamicsConfig
 from ..errors import ConfigError
+from ..field_types import check_field_types
 from ..outcomes import patch_measures
 from ..patterning import Pattern
 from ..results import write_text
+from ..rng import check_seed
 from ..runner import Ensemble, Finished, compile_choice, locked, run_ensemble, write_job_files
 from ..settings import SheetConfig, TopologyConfig, torch_dtype
-from ..tissue import Tissue
+from ..tissue import Tissue, available_memory, hex_sheet_sizes, state_bytes
 
 log = logging.getLogger(__name__)
 
@@ -189,13 +191,15 @@ class Config:
     trajectory_every: int = 0
 
     def __post_init__(self) -> None:
+        check_field_types(self, "experiment")
         for name in ("T", "c", "f", "noise"):
             object.__setattr__(self, name, _floats(getattr(self, name), f"experiment.{name}"))
         seed = self.seed
         seeds = (seed,) if isinstance(seed, int) and not isinstance(seed, bool) else tuple(seed)
-        if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2 ** 63 for s in seeds):
-            raise ConfigError(f"experiment.seed must be an integer in [0, 2^63) or a non-empty list of them, "
-                              f"got {seed!r}")
+        if not seeds:
+            raise ConfigError("experiment.seed must be an integer or a non-empty list of integers, got []")
+        for k, s in enumerate(seeds):
+            check_seed(s, "experiment.seed" if isinstance(seed, int) else f"experiment.seed[{k}]")
         if not isinstance(seed, int):
             object.__setattr__(self, "seed", seeds)
         if self.compact_every < 0:
@@ -205,6 +209,8 @@ class Config:
                               f"experiment.dynamics.check_every = {self.dynamics.check_every}")
         if self.n_seeds < 1:
             raise ConfigError(f"experiment.n_seeds must be >= 1, got {self.n_seeds}")
+        if isinstance(self.seed, int):
+            check_seed(self.seed + self.n_seeds - 1, "experiment.seed + n_seeds - 1 (the last seed)")
         if not 0 <= self.shard < self.shards:
             raise ConfigError(f"experiment.shard must lie in [0, experiment.shards = {self.shards}), got {self.shard}")
         if self.workers is not None and self.workers < 1:
@@ -215,11 +221,39 @@ class Config:
             raise ConfigError(f"experiment.checkpoint_every must be >= 0, got {self.checkpoint_every}")
         _check_point(dict(c=self.c, f=self.f, noise=self.noise), "experiment")
         torch_dtype(self.dtype)
+        self._check_memory()
+
+    def _check_memory(self) -> None:
+        """Refuse a grid whose runs cannot be held, before any list of them is built: the
+        host keeps :data:`RUN_BYTES` per run (the ensemble table as it is built) and, on a
+        CPU, the batch's state (``batch_size`` tissues, or every run, of
+        :func:`~torchvertex.tissue.state_bytes` each); a GPU batch is checked on the GPU
+        when the tissues are built. An explicit ``points`` table is not estimated."""
+        if self.points is not None:
+            return
+        per_point = len(self.seed) if isinstance(self.seed, tuple) else self.n_seeds
+        runs = math.prod(len(getattr(self, k)) for k in POINT_KEYS) * per_point * (2 if self.compare_2d else 1)
+        runs = -(-runs // self.shards)
+        on_cpu = torch.device(self.device).type == "cpu"
+        resident = min(runs, self.batch_size or runs) if on_cpu else 0
+        per_tissue = state_bytes(*hex_sheet_sizes(self.tissue.nx, self.tissue.ny), self.tissue.max_sides,
+                                 torch_dtype(self.dtype))
+        need, free = runs * RUN_BYTES + resident * per_tissue, available_memory("cpu")
+        if need > free:
+            batch = f" and a batch of {resident} tissues of {per_tissue / 1e3:.3g} kB each" if resident else ""
+            raise ConfigError(f"experiment: {runs} runs (n_seeds = {per_point} per point) need about "
+                              f"{need / 1e9:.3g} GB of host memory ({RUN_BYTES} B per run for the ensemble "
+                              f"table{batch}), more than the {free / 1e9:.3g} GB free; lower n_seeds or the grid, "
+                              "set experiment.batch_size, or split the job over experiment.shards")
 
     @property
     def seeds(self) -> tuple[int, ...]:
         """The seeds of every point: ``seed, seed + 1, ...`` (``n_seeds`` of them), or the list ``seed``."""
         return tuple(range(self.seed, self.seed + self.n_seeds)) if isinstance(self.seed, int) else self.seed
+
+
+#: Host bytes per run of a job, whatever its batch: its rows of the ensemble table as they are built.
+RUN_BYTES = 256
 
 
 def _floats(value: Any, where: str) -> tuple[float, ...]:

@@ -38,8 +38,10 @@ import torch
 from ..dynamics import DynamicsConfig
 from ..energy import energy
 from ..errors import ConfigError
+from ..field_types import check_field_types
 from ..geometry import edge_midpoints
 from ..patterning import Pattern, uniform_pattern
+from ..rng import check_seed
 from ..runner import Ensemble, run_ensemble
 from ..tissue import STATUS_NAMES, Tissue, hex_sheet
 from ..topology import T1Pass
@@ -67,6 +69,8 @@ class Config:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        check_field_types(self, "experiment")
+        check_seed(self.seed, "experiment.seed")
         if self.nx < 4 or self.ny < 4:
             raise ConfigError(f"the sheet needs at least 4 x 4 cells, got {self.nx} x {self.ny}")
         for name in ("high", "ramp_c", "ramp_d", "dt", "t_max", "force_tol"):
