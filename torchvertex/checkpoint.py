@@ -10,8 +10,9 @@ of them that is not yet on disk (their time series and events so far), into ``ou
 * ``checkpoint/<step>/series.parquet`` and ``events.parquet``: their records so far;
 * ``checkpoint.json``: written last and atomically, it names the complete checkpoint
   (``dir``) and holds the rows' ensemble ids (``ids``), the global step each run started
-  at (``offsets``), the global step (``step``) and a fingerprint of the ensemble table
-  (``table``), so that a checkpoint of another job is refused, not resumed.
+  at (``offsets``), the global step (``step``), a fingerprint of the ensemble table
+  (``table``), so that a checkpoint of another job is refused, not resumed, and the job's
+  identity (:class:`~torchvertex.results.JobIdentity`: ``job_hash``, ``config_hash``, ...).
 
 A job killed at any moment leaves the previous complete checkpoint (the directory that
 ``checkpoint.json`` names is removed only after the next one is named).
@@ -19,7 +20,6 @@ A job killed at any moment leaves the previous complete checkpoint (the director
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from dataclasses import dataclass
@@ -31,7 +31,7 @@ import torch
 
 from .dynamics import RunState
 from .errors import FileFormatError
-from .results import write_parquet, write_text
+from .results import JobIdentity, table_fingerprint, write_parquet, write_text
 
 POINTER = "checkpoint.json"
 
@@ -53,14 +53,13 @@ class Checkpoint:
     events: pd.DataFrame
 
 
-def fingerprint(table: pd.DataFrame) -> str:
-    """A short hash of an ensemble table (its columns and values), naming the job's runs."""
-    text = table.to_csv(index=False, float_format="%.17g")
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+#: A short hash of an ensemble table (its columns and values), naming the job's runs.
+fingerprint = table_fingerprint
 
 
-def save(out: Path, ckpt: Checkpoint, table: pd.DataFrame) -> None:
-    """Write ``ckpt`` under ``out/checkpoint/<step>/``, then name it in ``out/checkpoint.json``."""
+def save(out: Path, ckpt: Checkpoint, table: pd.DataFrame, identity: JobIdentity | None = None) -> None:
+    """Write ``ckpt`` under ``out/checkpoint/<step>/``, then name it in ``out/checkpoint.json``
+    (with the job's ``identity`` when given)."""
     from .trajectory import TrajectoryWriter
 
     step = int(ckpt.state.step)
@@ -74,7 +73,8 @@ def save(out: Path, ckpt: Checkpoint, table: pd.DataFrame) -> None:
     write_parquet(ckpt.events.reset_index(drop=True), where / "events.parquet")
     previous = _pointer(out)
     meta = {"dir": str(where.relative_to(out)), "step": step, "ids": [int(i) for i in ckpt.ids],
-            "offsets": [int(o) for o in ckpt.offsets], "table": fingerprint(table)}
+            "offsets": [int(o) for o in ckpt.offsets], "table": fingerprint(table),
+            **(identity.metadata() if identity is not None else {})}
     write_text(json.dumps(meta), out / POINTER)
     if previous is not None and previous.get("dir") != meta["dir"]:
         shutil.rmtree(out / previous["dir"], ignore_errors=True)

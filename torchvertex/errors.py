@@ -29,3 +29,7 @@ class FileFormatError(TorchvertexError):
 
 class RunDirectoryBusyError(TorchvertexError):
     """Another job is running in the same run directory (its lock is held)."""
+
+
+class ForeignJobError(FileFormatError):
+    """A run directory or a file belongs to another job (its identity differs from this job's)."""

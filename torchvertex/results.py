@@ -150,7 +150,7 @@ IDENTITY_KEY = "torchvertex"
 RUN_CONTROL = ("run_dir", "resume", "overwrite", "batch_size", "workers", "checkpoint_every", "compact_every",
                "trajectory_every", "save_geometry", "progress")
 #: Columns each table must have (its schema, checked by :func:`read_table`).
-REQUIRED_COLUMNS = {"results": ("tissue", "outcome"), "timeseries": ("tissue", "step", "t"),
+REQUIRED_COLUMNS = {"results": ("outcome",), "timeseries": ("tissue", "step", "t"),
                     "events": ("tissue", "time")}
 
 
@@ -238,8 +238,9 @@ def read_table(path: Path | str, kind: str, identity: Mapping[str, Any] | None =
     Raises:
         FileFormatError: unreadable, or not a ``kind`` table (its own metadata names
             another kind, or it lacks a column of :data:`REQUIRED_COLUMNS`).
-        ForeignJobError: it carries an identity and ``identity`` (the job's, from its
-            ``job_summary.json``) has another ``job_hash``.
+        ForeignJobError: it carries an identity and ``identity`` (the job's: from its
+            ``job_summary.json``, its results table or the hash of its ``config.json``) has
+            another ``job_hash`` (where both have one) or ``config_hash``.
     """
     path = Path(path)
     own = table_identity(path)
@@ -253,9 +254,11 @@ def read_table(path: Path | str, kind: str, identity: Mapping[str, Any] | None =
     if missing:
         raise FileFormatError(f"{path}: not a {kind} table: it lacks column(s) {missing} (it has "
                               f"{list(df.columns)[:8]})")
-    if own is not None and identity is not None and identity.get("job_hash") not in (None, own.get("job_hash")):
-        raise ForeignJobError(f"{path}: of another job (job_hash {own.get('job_hash')}, this job's "
-                              f"job_summary.json says {identity.get('job_hash')})")
+    if own is not None and identity is not None:
+        key = "job_hash" if "job_hash" in own and "job_hash" in identity else "config_hash"
+        if identity.get(key) is not None and own.get(key) != identity.get(key):
+            raise ForeignJobError(f"{path}: a table of another job (its {key} is {own.get(key)}, this job's is "
+                                  f"{identity.get(key)})")
     return df, own
 
 

@@ -23,16 +23,25 @@ runner owns the rest:
 A job killed at any moment therefore leaves readable files holding every tissue that had
 finished by the last check, with its row, time series and events; the row is written
 last, so a row on disk always comes with all its events and its time series.
+
+A run directory belongs to one job (:func:`claim_run_dir`). Every table, ``job_summary.json``
+and ``checkpoint.json`` carry the job's identity (:class:`~torchvertex.results.JobIdentity`:
+its config hash, ensemble hash and run count); a job started where another job's files are
+(:data:`JOB_FILES`) refuses, naming the directory and the files, unless ``overwrite`` clears
+them first; the same job started again is a resume. ``job_summary.json`` is removed as
+the job starts, so a killed job never reads as finished.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import fnmatch
 import json
 import logging
 import math
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -55,10 +64,21 @@ from .dynamics import (
     record_row,
     timeseries_table,
 )
-from .errors import FileFormatError, RunDirectoryBusyError
+from .errors import FileFormatError, ForeignJobError, RunDirectoryBusyError
 from .geometry import max_height
 from .params import Params, resolve_params
-from .results import STANDARD_COLUMNS, TIMESERIES_COLUMNS, TableFile, write_npz, write_text
+from .results import (
+    STANDARD_COLUMNS,
+    TIMESERIES_COLUMNS,
+    JobIdentity,
+    TableFile,
+    config_hash,
+    job_identity,
+    read_table,
+    table_identity,
+    write_npz,
+    write_text,
+)
 from .tissue import MAX_STEPS, REASON_NAMES, RUNNING, STATUS_NAMES, Tissue
 
 
@@ -170,8 +190,9 @@ class _Job:
     """
 
     def __init__(self, ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, save_geometry: bool,
-                 resume: bool = False) -> None:
+                 resume: bool = False, identity: JobIdentity | None = None) -> None:
         self.ensemble, self.cfg, self.out, self.save_geometry = ensemble, cfg, out, save_geometry
+        self.identity = identity or job_identity(ensemble.table, dynamics=cfg)
         B = ensemble.tissue.batch_size
         self.done = np.zeros(B, dtype=bool)
         self.loaded = np.zeros(B, dtype=bool)
@@ -189,7 +210,8 @@ class _Job:
         if out is not None:
             columns = {"results": list(ensemble.table.columns) + STANDARD_COLUMNS, "timeseries": TIMESERIES_COLUMNS,
                        "events": list(_empty_events(ensemble.topology).columns)}
-            self.files = {name: TableFile(out / f"{name}.parquet", cols) for name, cols in columns.items()}
+            self.files = {name: TableFile(out / f"{name}.parquet", cols, self.identity.metadata(name))
+                          for name, cols in columns.items()}
             if resume:
                 self._load()
             for t in self.files.values():
@@ -201,7 +223,7 @@ class _Job:
         paths = {name: t.path for name, t in self.files.items()}
         if not paths["results"].exists():
             return
-        rows = pd.read_parquet(paths["results"])
+        rows, _ = read_table(paths["results"], "results")
         table = self.ensemble.table
         keys = [c for c in table.columns if c in rows.columns]
         if len(rows) and ("tissue" not in rows.columns or rows["tissue"].duplicated().any()
@@ -224,7 +246,7 @@ class _Job:
         self.files["results"].replace(rows)
         for name, into in (("timeseries", self.written), ("events", self.written_events)):
             if paths[name].exists():
-                part = pd.read_parquet(paths[name])
+                part, _ = read_table(paths[name], name)
                 part = part[part["tissue"].isin(ids)]
                 into.append(part)
                 self.files[name].replace(part)
@@ -247,7 +269,7 @@ class _Job:
         series = pd.concat(live, ignore_index=True) if live else pd.DataFrame(columns=TIMESERIES_COLUMNS)
         series = series.assign(step=series["step"] - self.offset[series["tissue"].to_numpy(np.int64)])
         ckpt = checkpoint.Checkpoint(ids, self.offset[ids], batch.state.select(rows), series, self.events_of(ids))
-        checkpoint.save(self.out, ckpt, self.ensemble.table)
+        checkpoint.save(self.out, ckpt, self.ensemble.table, self.identity)
 
     def report(self, step: int, running: int, pending: int, tissue_steps: int) -> None:
         """Log a progress line (runs finished, running, pending; tissue-steps/s) at most
@@ -383,7 +405,7 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
                  compact_every: int = 0, trajectory_every: int = 0, save_geometry: bool = True,
                  config: Any = None, state: RunState | None = None, progress: bool = False,
                  batch_size: int | None = None, checkpoint_every: int = 0, resume: bool = False,
-                 summary: dict | None = None, write_summary: bool = True) -> Solution:
+                 summary: dict | None = None, write_summary: bool = True, overwrite: bool = False) -> Solution:
     """Run an ensemble to the end and write the job's standard outputs (module docstring).
 
     Args:
@@ -409,6 +431,13 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
         summary: extra entries for ``job_summary.json`` (e.g. the compile decision).
         write_summary: write ``job_summary.json`` at the end (a study that runs several
             rounds in one job writes it itself after the last).
+        overwrite: where ``out_dir`` holds another job's files, clear them first
+            (:func:`claim_run_dir`) instead of refusing.
+
+    Raises:
+        ForeignJobError: ``out_dir`` holds another job's files (or files of no known job)
+            and ``overwrite`` is off.
+        RunDirectoryBusyError: another live job holds ``out_dir``.
     """
     for name, every in (("compact_every", compact_every), ("trajectory_every", trajectory_every)):
         if every < 0 or every % cfg.check_every:
@@ -424,8 +453,12 @@ def run_ensemble(ensemble: Ensemble, cfg: DynamicsConfig, out_dir: Path | str | 
     if (resume or checkpoint_every) and out is None:
         raise ValueError("resume and checkpoint_every need an out_dir")
     with locked(out):
+        identity = job_identity(ensemble.table, config, cfg)
+        if out is not None:
+            claim_run_dir(out, identity, resume=resume, overwrite=overwrite)
         return _run(ensemble, cfg, out, compact_every, trajectory_every, save_geometry, config, state, progress,
-                    batch_size, checkpoint_every, resume, summary, write_summary, period)
+                    batch_size, checkpoint_every, resume, {**(summary or {}), **identity.metadata()},
+                    write_summary, period, identity)
 
 
 #: Run directories whose lock this process holds (:func:`locked` is re-entrant).
@@ -463,17 +496,109 @@ def locked(out: Path | str | None) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+#: A job's own files in its run directory (names, then patterns of a study's own files):
+#: a job started where any of them is claims the directory (:func:`claim_run_dir`).
+JOB_FILES = ("results.parquet", "timeseries.parquet", "events.parquet", "final.h5", "final_geometry.npz",
+             "job_summary.json", "summary.png", "config.json", "checkpoint.json", "checkpoint", "trajectory.h5",
+             "*_config.json", "shard-*")
+#: What else ``overwrite`` clears of the old job (its figures, tables and reports).
+OLD_JOB_FILES = ("*.parquet", "*.png", "*.h5", "*.npz", "*.csv", "*.txt", "stats", ".*.tmp")
+
+
+def _matching(out: Path, patterns: tuple[str, ...]) -> list[str]:
+    """The entries of ``out`` whose names match ``patterns`` (never ``.lock``, ``.hydra`` or logs)."""
+    if not out.is_dir():
+        return []
+    names = sorted(p.name for p in out.iterdir() if p.name not in (".lock", ".hydra") and not p.name.endswith(".log"))
+    return [n for n in names if any(fnmatch.fnmatchcase(n, pat) for pat in patterns)]
+
+
+def run_dir_owners(out: Path) -> tuple[dict[str, dict], list[str]]:
+    """Who the files of ``out`` belong to: ``(identities, unknown)``. ``identities``: by file
+    name, the identity each names (a table's parquet metadata, the identity keys of
+    ``job_summary.json`` and ``checkpoint.json``, the config hash of ``config.json`` and
+    ``<study>_config.json``); ``unknown``: the files that are unreadable or, but for a
+    study's own tables (readable parquet files without identity), name no job."""
+    identities: dict[str, dict] = {}
+    unknown: list[str] = []
+    for name in _matching(out, ("*.parquet",)):
+        try:
+            found = table_identity(out / name)
+        except FileFormatError:
+            unknown.append(name)
+            continue
+        if found is not None:
+            identities[name] = found
+    for name in _matching(out, ("job_summary.json", "checkpoint.json", "*config.json")):
+        try:
+            data = json.loads((out / name).read_text())
+            if name.endswith("config.json"):
+                identities[name] = {"config_hash": config_hash(data), "scope": "study"}
+            elif "config_hash" in data:
+                identities[name] = data
+            else:
+                unknown.append(name)
+        except (OSError, ValueError, TypeError, AttributeError):
+            unknown.append(name)
+    return identities, unknown
+
+
+def claim_run_dir(out: Path | str, identity: JobIdentity, resume: bool = True, overwrite: bool = False) -> None:
+    """Make ``out`` this job's run directory before anything is written into it.
+
+    * No job file (:data:`JOB_FILES`) there: nothing to do.
+    * Every identity found there (:func:`run_dir_owners`; a study's own tables, which name
+      no job, do not count) is this job's (:meth:`~torchvertex.results.JobIdentity.same_job`)
+      and ``resume``: a resume, nothing is touched.
+    * This job's own files without ``resume``, or ``overwrite``: every file of the old job
+      (:data:`JOB_FILES`, :data:`OLD_JOB_FILES`) is removed first.
+
+    Raises:
+        ForeignJobError: another job's files are there (or files whose job cannot be told,
+            such as an unreadable table or a figure alone) and ``overwrite`` is off; the
+            message names the directory, the files and what differs.
+    """
+    out = Path(out)
+    found = _matching(out, JOB_FILES)
+    if not found:
+        return
+    known, unknown = run_dir_owners(out)
+    same = bool(known) and not unknown and all(identity.same_job(v) for v in known.values())
+    if same and resume:
+        return
+    if not same and not overwrite:
+        other = sorted({str(v.get("config_hash")) for v in known.values() if not identity.same_job(v)})
+        why = (f"; they name config_hash {', '.join(other)}, this job's is {identity.config_hash}" if other
+               else "; none of them names this job")
+        why += f"; unreadable or of no known job: {', '.join(sorted(unknown))}" if unknown else ""
+        raise ForeignJobError(f"{out}: holds the files of another job ({', '.join(found)}){why}; use another run "
+                              "directory, or set overwrite (experiment.overwrite=true) to clear them first")
+    for name in _matching(out, JOB_FILES + OLD_JOB_FILES):
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    log.info("%s: cleared the files of %s (%s)", out, "the earlier run of this job" if same else "another job",
+             ", ".join(found))
+
+
 def _run(ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, compact_every: int, trajectory_every: int,
          save_geometry: bool, config: Any, state: RunState | None, progress: bool, batch_size: int | None,
-         checkpoint_every: int, resume: bool, summary: dict | None, write_summary: bool, period: int) -> Solution:
-    """:func:`run_ensemble` once its settings are checked and its directory is locked."""
+         checkpoint_every: int, resume: bool, summary: dict | None, write_summary: bool, period: int,
+         identity: JobIdentity) -> Solution:
+    """:func:`run_ensemble` once its settings are checked and its directory is locked and claimed."""
     if out is not None:
+        (out / "job_summary.json").unlink(missing_ok=True)  # this job is running now: not finished
         write_job_files(out, config=config)
     t0 = time.perf_counter()
     full = RunState.start(ensemble.tissue, cfg) if state is None else state
-    job = _Job(ensemble, cfg, out, save_geometry, resume=resume)
+    job = _Job(ensemble, cfg, out, save_geometry, resume=resume, identity=identity)
     plan = _Plan(batch_size or full.tissue.batch_size, period, checkpoint_every, compact_every)
     if state is not None:  # a run continued from a whole-ensemble state: every run started at step 0
+        from .trajectory import check_resumes
+
+        check_resumes(state.tissue, ensemble.tissue)
         job.started = list(range(full.tissue.batch_size))
     if resume:
         full = _resume(full, ensemble, job, out)
@@ -485,7 +610,7 @@ def _run(ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, compact_ever
         rec.close()
     known = ~job.loaded
     if out is not None and save_geometry:
-        _write_final(out, full, ensemble, known)
+        _write_final(out, full, ensemble, known, job.identity.metadata())
     wall = time.perf_counter() - t0
     info = {"tissues": full.tissue.batch_size, "steps": full.step, "tissue_steps": tissue_steps,
             "wall_time": wall, "steps_per_second": full.step / max(wall, 1e-12),
@@ -500,7 +625,8 @@ def _run(ensemble: Ensemble, cfg: DynamicsConfig, out: Path | None, compact_ever
     return Solution(tables["results"], tables["timeseries"], tables["events"], full, info, known)
 
 
-def _write_final(out: Path, full: RunState, ensemble: Ensemble, known: np.ndarray) -> None:
+def _write_final(out: Path, full: RunState, ensemble: Ensemble, known: np.ndarray,
+                 identity: dict | None = None) -> None:
     """``final.h5``: the final ensemble; of a resumed job, only the tissues whose final
     state this process holds (their ensemble ids in the run's metadata ``ids``)."""
     from .trajectory import TrajectoryWriter
@@ -513,7 +639,7 @@ def _write_final(out: Path, full: RunState, ensemble: Ensemble, known: np.ndarra
     if not len(ids):
         return
     with TrajectoryWriter(out / "final.h5", every=None, final=False, source=source, run="final", mode="w",
-                          metadata={"ids": [int(i) for i in ids]}) as final:
+                          atomic=True, metadata={"ids": [int(i) for i in ids], **(identity or {})}) as final:
         final.write(state.tissue, state.step, state.controller)
 
 
@@ -546,7 +672,7 @@ def refill_period(cfg: DynamicsConfig, topology: Any = None) -> int:
     multiple of it sees every schedule as a run started at step 0 does, so its result does
     not depend on when it started."""
     periods = [cfg.check_every, cfg.record_every]
-    if cfg.min_progress is not None:
+    if cfg.stall_threshold is not None:
         periods.append(cfg.progress_window)
     for obj in (topology, getattr(topology, "t1", None)):
         pinch = getattr(obj, "pinch", None)
@@ -777,5 +903,6 @@ def _bar(progress: bool, total: int, done: int = 0) -> Any:
     return tqdm(total=total, initial=done, desc="tissues", unit="tissue", leave=False)
 
 
-__all__ = ["COMPILE_WORK", "Ensemble", "Finished", "STANDARD_COLUMNS", "Solution", "TIMESERIES_COLUMNS",
-           "compile_choice", "locked", "refill_period", "run_ensemble", "state_at", "write_job_files"]
+__all__ = ["COMPILE_WORK", "JOB_FILES", "OLD_JOB_FILES", "Ensemble", "Finished", "STANDARD_COLUMNS", "Solution",
+           "TIMESERIES_COLUMNS", "claim_run_dir", "compile_choice", "locked", "refill_period", "run_dir_owners",
+           "run_ensemble", "state_at", "write_job_files"]

@@ -45,8 +45,8 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from scipy import stats as sps
 
-from .errors import ConfigError
-from .results import STANDARD_COLUMNS, TABLE_FILES
+from .errors import ConfigError, FileFormatError
+from .results import STANDARD_COLUMNS, TABLE_FILES, read_table
 
 #: Columns that identify a tissue (or its job), never a parameter point.
 IDENTIFIERS = ("job", "tissue", "seed")
@@ -649,11 +649,14 @@ def ensemble_report(results: pd.DataFrame, events: pd.DataFrame | None = None,
     """
     key = _columns(key)
     cols = _by(results, by, key)
+    if x is not None and x not in cols:
+        raise ConfigError(f"x = {x!r} is not one of the grouping columns {cols} (the outcome figure's x axis "
+                          "must be one); add it to by or leave x out")
     gen = _generator(rng)
     out: dict[str, pd.DataFrame | Figure] = {}
     out["outcomes"] = outcome_fractions(results, cols, confidence=confidence, method=method)
     out["outcomes_wide"] = outcome_table(out["outcomes"])
-    out["fig_outcomes"] = plot_outcome_fractions(out["outcomes"], x=x if x in cols else None)
+    out["fig_outcomes"] = plot_outcome_fractions(out["outcomes"], x=x)
     if "n_t1" in results.columns:
         out["t1_counts"] = count_distribution(results, cols)
         out["t1_summary"] = count_summary(results, cols, confidence=confidence, n_resamples=n_resamples, rng=gen)
@@ -682,29 +685,58 @@ def load_tables(path: str | Path) -> tuple[dict[str, pd.DataFrame | None], list[
 
     ``path`` is a job directory (it holds ``results.parquet``): the tables are read as
     they are and the tissue key is ``["tissue"]``. Otherwise every job directory below
-    ``path`` is read (:func:`torchvertex.sweep.collect`: a ``job`` column, the directory
-    relative to ``path``, and the swept parameters), and the key is ``["job", "tissue"]``.
-    Missing or unreadable events and time-series files give None (a job killed early may
-    lack them).
+    ``path`` is read (:func:`torchvertex.sweep.collect`, strict: a ``job`` column, the
+    directory relative to ``path``, and the swept parameters), and the key is
+    ``["job", "tissue"]``. Every table is checked for its schema and its job's identity
+    (:func:`torchvertex.results.read_table`). An absent events or time-series file gives
+    None, but only where no job has one: a sweep whose jobs hold it only in part would
+    count the others' tissues as without events.
 
     Returns ``(tables, key)``.
     Raises:
         FileNotFoundError: no ``results.parquet`` at or below ``path``.
+        FileFormatError: a table is unreadable, not the table its name says, of another
+            job (:class:`~torchvertex.errors.ForeignJobError`), holds a run twice or runs
+            its job does not have, or some jobs of a sweep lack a table others have.
     """
     from .sweep import collect
 
     root = Path(path)
     if (root / TABLE_FILES["results"]).is_file():
-        return {name: _read(root / file) for name, file in TABLE_FILES.items()}, ["tissue"]
-    results = collect(root) if root.is_dir() else pd.DataFrame()
+        results, identity = read_table(root / TABLE_FILES["results"], "results")
+        dup = results["tissue"].duplicated() if "tissue" in results else pd.Series(False, index=results.index)
+        if dup.any():
+            raise FileFormatError(f"{root / TABLE_FILES['results']}: {int(dup.sum())} duplicate row(s) (runs "
+                                  f"{sorted(results.loc[dup, 'tissue'].unique().tolist())[:5]})")
+        tables: dict[str, pd.DataFrame | None] = {"results": results}
+        for name in ("events", "timeseries"):
+            tables[name] = _read(root / TABLE_FILES[name], name, identity)
+        return tables, ["tissue"]
+    results = collect(root, strict=True) if root.is_dir() else pd.DataFrame()
     if not len(results):
         raise FileNotFoundError(f"no {TABLE_FILES['results']} with rows at or below {root}")
-    tables: dict[str, pd.DataFrame | None] = {"results": results}
+    tables = {"results": results}
     for name in ("events", "timeseries"):
-        frames = [df.assign(job=job) for job in results["job"].unique()
-                  if (df := _read(root / job / TABLE_FILES[name])) is not None]
-        tables[name] = pd.concat(frames, ignore_index=True) if frames else None
+        tables[name] = _gather(root, results["job"].unique(), name)
     return tables, ["job", "tissue"]
+
+
+def _gather(root: Path, jobs: Sequence[str], name: str) -> pd.DataFrame | None:
+    """The ``name`` table of every job of a sweep, with its ``job`` column (None: no job has one)."""
+    frames, lacking = [], []
+    for job in jobs:
+        path = root / job / TABLE_FILES[name]
+        identity = read_table(root / job / TABLE_FILES["results"], "results")[1]
+        df = _read(path, name, identity)
+        if df is None:
+            lacking.append(job)
+        else:
+            frames.append(df.assign(job=job))
+    if frames and lacking:
+        raise FileFormatError(f"{root}: the jobs {lacking[:5]} have no {TABLE_FILES[name]} where the others have "
+                              f"one: their tissues would count as without {name}; restore the files or gather the "
+                              "jobs that have them")
+    return pd.concat(frames, ignore_index=True) if frames else None
 
 
 def settings_of(path: str | Path) -> list[str]:
@@ -722,11 +754,12 @@ def settings_of(path: str | Path) -> list[str]:
     return list(names)
 
 
-def _read(path: Path) -> pd.DataFrame | None:
-    try:
-        return pd.read_parquet(path) if path.is_file() else None
-    except (OSError, ValueError):
+def _read(path: Path, kind: str, identity: dict | None = None) -> pd.DataFrame | None:
+    """The ``kind`` table at ``path`` (None if there is none), checked against the job's
+    ``identity`` (its results table's); unreadable or foreign: an error naming the file."""
+    if not path.is_file():
         return None
+    return read_table(path, kind, identity)[0]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -752,7 +785,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out_dir = Path(args.out) if args.out else Path(args.path) / "stats"
         report = ensemble_report(results, tables["events"], tables["timeseries"], by=by, key=key, x=args.x,
                                  out_dir=out_dir, confidence=args.confidence, method=args.method, rng=args.seed)
-    except (FileNotFoundError, ConfigError) as exc:
+    except (FileNotFoundError, ConfigError, FileFormatError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for name in ("outcomes_wide", "t1_summary", "first_t1", "pinch_time"):

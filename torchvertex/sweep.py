@@ -36,14 +36,29 @@ Files: ``sweep_results.parquet``, ``job_status.csv``, ``jobs.csv`` (each job's
 ``by`` parameter, one line per value of the second), ``outcomes.png`` (per point, the
 fraction of each outcome against the first onset's parameter) and the pairs table.
 
-Completeness (:func:`job_status`, ``job_status.csv``): each job is ``complete`` (its
-``job_summary.json`` is written and ``results.parquet`` holds a row for each of its
-``tissues``), ``partial`` (summary written, rows missing), ``unfinished`` (no summary: the
-job failed, was killed or still runs; the rows it wrote count) or ``missing`` (no job
-directory: a gap in Hydra's job numbers, or fewer directories than the jobs the sweep
-overrides in ``multirun.yaml`` describe). The command prints every job that is not
-complete, and each onset table says per point whether all its jobs are complete
-(``complete``) and which are not (``incomplete_jobs``).
+Completeness (:func:`job_status`, ``job_status.csv``) is read from the jobs' identities
+(:class:`~torchvertex.results.JobIdentity`), not counted: each job's ``results.parquet``
+is checked for its schema and against the job's ``job_summary.json`` (its ``job_hash``,
+and its runs ``0 .. runs - 1``; without a summary, against the config hash of its
+``config.json``). A job is
+
+* ``complete``: summary written and exactly the expected runs, each once;
+* ``partial``: summary written, runs missing;
+* ``unfinished``: no summary (the job failed, was killed or still runs; its runs count);
+* ``missing``: no job directory (a gap in Hydra's job numbers, or fewer directories than
+  the jobs the sweep overrides in ``multirun.yaml`` describe);
+* ``unreadable``: its ``results.parquet`` (or summary) cannot be read or is not a results
+  table (e.g. a time series under that name); its rows are left out;
+* ``foreign``: its ``results.parquet`` is of another job (another ``job_hash`` or config
+  hash); its rows are left out;
+* ``duplicate``: a run's row more than once (the first is kept);
+* ``extra``: rows of runs the job does not have (they are left out).
+
+``problem`` says what was found. Every file left out is logged as a warning that names it.
+A directory whose summary names ``shards`` (:mod:`torchvertex.workers`) is read as its
+shards, each a job. The command prints every job that is not complete, and each onset
+table says per point whether all its jobs are complete (``complete``) and which are not
+(``incomplete_jobs``).
 """
 
 from __future__ import annotations
@@ -61,6 +76,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .errors import ConfigError, FileFormatError, ForeignJobError
+from .results import config_hash, read_table
+
 log = logging.getLogger(__name__)
 
 RESULTS = "results.parquet"
@@ -77,6 +95,8 @@ CONFIG = "config.json"
 OVERRIDES = Path(".hydra") / "overrides.yaml"
 #: Files whose presence makes a directory below the sweep a job directory.
 _JOB_MARKERS = (".hydra", RESULTS, SUMMARY, CONFIG)
+#: Job statuses (module docstring), in report order.
+STATUSES = ("complete", "partial", "unfinished", "missing", "unreadable", "foreign", "duplicate", "extra")
 
 
 @dataclass(frozen=True)
@@ -204,37 +224,139 @@ def swept_parameters(sweep_dir: Path | str) -> list[str]:
     return [k for k, v in seen.items() if len(v) > 1]
 
 
-def collect(sweep_dir: Path | str, swept: Sequence[str] | None = None) -> pd.DataFrame:
+def collect(sweep_dir: Path | str, swept: Sequence[str] | None = None, strict: bool = False) -> pd.DataFrame:
     """Every job's ``results.parquet`` below ``sweep_dir``, concatenated, with a ``job`` column
     and, after it, each swept parameter (default :func:`swept_parameters`) that a job's table
     lacks, from the job's settings (:func:`job_values`).
 
-    Files that cannot be read (a job killed before its first write completes leaves none;
-    a foreign file may be corrupt) are skipped with a warning.
+    Each table is checked (:func:`inspect_job`): an unreadable or foreign one, or one with
+    rows of runs the job does not have, is left out, a duplicate row is dropped (the first
+    kept), each with a warning that names the file and what is missing from the gathered table.
+
+    Raises:
+        FileFormatError, ForeignJobError: with ``strict``, for such a file instead of the warning.
     """
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"sweep directory {root} does not exist")
     swept = swept_parameters(root) if swept is None else list(swept)
     frames = []
-    for path in sorted(root.rglob(RESULTS)):
-        if any(part.startswith(".") for part in path.parent.relative_to(root).parts):
+    for job in _job_dirs(root):
+        found = inspect_job(job)
+        if found["status"] == "container" or (found["rows"] is None and found["error"] is None):
             continue
-        try:
-            df = pd.read_parquet(path)
-        except (OSError, ValueError) as exc:
-            log.warning("skipping unreadable %s: %s", path, exc)
+        if found["status"] == "extra":  # rows of runs the job does not have: none of the table can be trusted
+            found = {**found, "rows": None}
+        if found["error"] is not None or found["dropped"]:
+            if strict:
+                raise found["error"] or FileFormatError(f"{job / RESULTS}: {found['problem']}")
+            left = "all its rows are" if found["rows"] is None else f"{found['dropped']} row(s) are"
+            problem = found["problem"] if found["error"] is not None else f"{job / RESULTS}: {found['problem']}"
+            log.warning("%s; %s left out of the gathered results and the fits", problem, left)
+        df = found["rows"]
+        if df is None:
             continue
         missing = [k for k in swept if k not in df]
-        values = job_values(path.parent) if missing else {}
+        values = job_values(job) if missing else {}
         scalar = [k for k in missing if k in values and not isinstance(values[k], (list, dict))]
         for i, k in enumerate(scalar):
             df.insert(i, k, values[k])
-        df.insert(0, "job", str(path.parent.relative_to(root)))
+        df.insert(0, "job", str(job.relative_to(root)))
         frames.append(df)
     if not frames:
         return pd.DataFrame(columns=["job"])
     return pd.concat([f for f in frames if len(f)] or frames[:1], ignore_index=True)
+
+
+def _summary(job: Path) -> tuple[dict | None, str | None]:
+    """A job's ``job_summary.json`` (None if absent) and, if it is unreadable, why."""
+    path = job / SUMMARY
+    if not path.is_file():
+        return None, None
+    try:
+        data = json.loads(path.read_text())
+        return (data, None) if isinstance(data, dict) else (None, f"{path}: not a JSON object")
+    except (OSError, ValueError) as exc:
+        return None, f"{path}: unreadable ({exc})"
+
+
+def _reference(job: Path, summary: dict | None) -> dict | None:
+    """The identity a job's tables must carry: its summary's, else its ``config.json``'s hash."""
+    if summary is not None and "job_hash" in summary:
+        return summary
+    try:
+        return {"config_hash": config_hash(json.loads((job / CONFIG).read_text()))}
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+
+
+def inspect_job(job: Path | str) -> dict[str, Any]:
+    """What a job directory holds: ``status`` (module docstring, or ``container`` for a
+    directory of shards), ``expected`` (its runs, from its summary), ``found`` (its own runs
+    found), ``problem`` (text), ``rows`` (its readable rows: duplicates and extra runs
+    dropped; None when unreadable, foreign or absent), ``dropped`` (rows dropped) and
+    ``error`` (the :class:`~torchvertex.errors.FileFormatError` that left the table out)."""
+    job = Path(job)
+    summary, bad = _summary(job)
+    out: dict[str, Any] = {"expected": None, "found": 0, "problem": bad or "", "rows": None, "dropped": 0,
+                           "error": None}
+    if summary is not None and "shards" in summary and not (job / RESULTS).is_file():
+        return {**out, "status": "container"}
+    if summary is not None:
+        try:
+            out["expected"] = int(summary.get("runs", summary["tissues"]))
+        except (KeyError, TypeError, ValueError):
+            bad = out["problem"] = f"{job / SUMMARY}: no run count (runs or tissues)"
+    if (job / RESULTS).is_file():
+        ref = _reference(job, summary)
+        try:
+            rows = read_table(job / RESULTS, "results", ref)[0]
+        except FileFormatError as exc:
+            kind = "foreign" if isinstance(exc, ForeignJobError) else "unreadable"
+            return {**out, "status": kind, "problem": str(exc), "error": exc}
+        out["rows"] = _own_rows(rows, out)
+    if bad:
+        return {**out, "status": "unreadable", "problem": "; ".join(x for x in (bad, out["problem"]) if x)}
+    return {**out, "status": _status(out, summary is not None)}
+
+
+def _own_rows(rows: pd.DataFrame, out: dict[str, Any]) -> pd.DataFrame:
+    """The job's rows less duplicates and runs outside ``0 .. expected - 1``; notes them in ``out``
+    (a study's own table without run ids, ``tissue``, is counted by its rows)."""
+    if "tissue" not in rows:
+        expected = out["expected"]
+        out["found"] = len(rows) if expected is None else min(len(rows), expected)
+        out["extra"] = expected is not None and len(rows) > expected
+        out["problem"] = f"{len(rows)} rows where the job has {expected} runs" if out["extra"] else ""
+        return rows
+    ids = pd.to_numeric(rows["tissue"], errors="coerce")
+    expected = out["expected"]
+    inside = ids.notna() & (ids >= 0) & (ids < expected if expected is not None else True)
+    dup = rows["tissue"].duplicated(keep="first")
+    problems = []
+    if (~inside).any():
+        problems.append(f"{int((~inside).sum())} row(s) of runs this job does not have "
+                        f"(ids {sorted(rows.loc[~inside, 'tissue'].astype(str).unique())[:5]})")
+    if (dup & inside).any():
+        problems.append(f"{int((dup & inside).sum())} duplicate row(s) (runs "
+                        f"{sorted(rows.loc[dup & inside, 'tissue'].unique().tolist())[:5]})")
+    out["extra"], out["duplicate"] = bool((~inside).any()), bool((dup & inside).any())
+    out["problem"] = "; ".join(problems)
+    keep = inside & ~dup
+    out["dropped"] = int((~keep).sum())
+    out["found"] = int(keep.sum())
+    return rows[keep.to_numpy()].reset_index(drop=True)
+
+
+def _status(found: dict[str, Any], finished: bool) -> str:
+    """A readable job's status from what :func:`_own_rows` noted."""
+    if found.get("duplicate"):
+        return "duplicate"
+    if found.get("extra"):
+        return "extra"
+    if not finished:
+        return "unfinished"
+    return "complete" if found["found"] == found["expected"] else "partial"
 
 
 def job_summaries(sweep_dir: Path | str) -> pd.DataFrame:
@@ -290,26 +412,24 @@ def _job_point(job: Path, rows: pd.DataFrame, by: Sequence[str]) -> dict[str, An
 def job_status(sweep_dir: Path | str, results: pd.DataFrame | None = None,
                by: Sequence[str] | None = None) -> pd.DataFrame:
     """One row per job of the sweep: ``job``, the ``by`` values (default the swept
-    parameters; when known), ``expected``
-    (``tissues`` of its ``job_summary.json``), ``found`` (its rows in ``results``, default
-    :func:`collect`) and ``status`` (``complete``, ``partial``, ``unfinished``, ``missing``)."""
+    parameters; when known, from ``results`` (default :func:`collect`) or the job's
+    settings), ``expected`` (its runs, from ``job_summary.json``), ``found`` (its own runs
+    found, each once), ``status`` (module docstring: ``complete`` only for exactly the
+    expected runs, each once, of this job) and ``problem``; from each job's files
+    (:func:`inspect_job`)."""
     root = Path(sweep_dir)
     by = swept_parameters(root) if by is None else list(by)
     results = collect(root) if results is None else results
-    counts = results.groupby("job").size() if len(results) else pd.Series(dtype=int)
-    rows = []
+    rows, names = [], set()
     for job in _job_dirs(root):
         name = str(job.relative_to(root))
+        names.add(name)
+        found = inspect_job(job)
+        if found["status"] == "container":
+            continue
         mine = results[results["job"] == name] if len(results) else results
-        try:
-            expected = int(json.loads((job / SUMMARY).read_text())["tissues"])
-        except (OSError, ValueError, KeyError, TypeError):
-            expected = None
-        found = int(counts.get(name, 0))
-        status = "unfinished" if expected is None else "complete" if found >= expected else "partial"
-        rows.append({"job": name, **_job_point(job, mine, by), "expected": expected, "found": found,
-                     "status": status})
-    names = {r["job"] for r in rows}
+        rows.append({"job": name, **_job_point(job, mine, by), "expected": found["expected"],
+                     "found": found["found"], "status": found["status"], "problem": found["problem"]})
     numbered = sorted(int(n) for n in names if n.isdigit())
     total = expected_jobs(root)
     top = max([*numbered, -1]) + 1
@@ -317,9 +437,9 @@ def job_status(sweep_dir: Path | str, results: pd.DataFrame | None = None,
     n_missing = max(len(gaps), (total or 0) - len(rows))
     for i in range(n_missing):
         rows.append({"job": gaps[i] if i < len(gaps) else f"(unnamed {i + 1})", "expected": None, "found": 0,
-                     "status": "missing"})
+                     "status": "missing", "problem": ""})
     table = pd.DataFrame(rows, columns=["job", *[k for k in by if any(k in r for r in rows)], "expected", "found",
-                                        "status"])
+                                        "status", "problem"])
     return table.astype({"expected": "Int64"})
 
 
@@ -349,16 +469,18 @@ def _same(column: pd.Series, value: Any) -> np.ndarray:
 def completeness_report(status: pd.DataFrame) -> str:
     """Lines saying how many jobs are complete and which are not (and why)."""
     counts = status["status"].value_counts()
-    head = (f"jobs: {len(status)}; " + ", ".join(f"{counts.get(s, 0)} {s}" for s in
-                                                ("complete", "partial", "unfinished", "missing")))
+    shown = [s for s in STATUSES if s in STATUSES[:4] or counts.get(s, 0)]
+    head = f"jobs: {len(status)}; " + ", ".join(f"{counts.get(s, 0)} {s}" for s in shown)
     lines = [head]
-    point_keys = [c for c in status.columns if c not in ("job", "expected", "found", "status")]
+    point_keys = [c for c in status.columns if c not in ("job", "expected", "found", "status", "problem")]
     for _, r in status[status["status"] != "complete"].iterrows():
         point = ", ".join(f"{k}={_fmt(r[k])}" for k in point_keys if pd.notna(r[k]))
         where = f"job {r['job']}" + (f" ({point})" if point else "")
         why = {"partial": f"{r['found']} of {r['expected']} tissues in {RESULTS}",
                "unfinished": f"no {SUMMARY} (failed, killed or still running); {r['found']} tissues written",
-               "missing": "no job directory (or nothing in it)"}[r["status"]]
+               "missing": "no job directory (or nothing in it)"}.get(r["status"], "")
+        problem = r.get("problem", "")
+        why = "; ".join(x for x in (why, problem if isinstance(problem, str) else "") if x)
         lines.append(f"  {r['status']}: {where}: {why}")
     return "\n".join(lines)
 
@@ -559,17 +681,39 @@ def _write_csv(table: pd.DataFrame, path: Path, paths: list[Path]) -> None:
     paths.append(path)
 
 
-def aggregate(sweep_dir: Path | str, spec: Aggregation | None = None, plot: bool = True) -> dict[str, Any]:
+def _check_spec(spec: Aggregation, results: pd.DataFrame, strict: bool) -> dict[str, Onset]:
+    """The onsets of ``spec`` that ``results`` can fit; a parameter or ``where`` column the
+    rows lack is a :class:`ConfigError` (``strict``) or a warning naming what is not written."""
+    problems = [f"onset {name!r}: no column {o.parameter!r} (its {name}.csv is not written)"
+                for name, o in spec.onsets.items() if o.parameter not in results]
+    problems += [f"where: no column {k!r} (no row would be filtered by it)" for k in spec.where if k not in results]
+    problems += [f"by: no column {k!r}" for k in spec.by or () if k not in results]
+    if problems and len(results):
+        if strict:
+            raise ConfigError(f"the gathered results ({len(results)} rows, columns {list(results.columns)[:12]}"
+                              f") cannot be aggregated as asked: {'; '.join(problems)}")
+        for problem in problems:
+            log.warning("aggregation: %s", problem)
+    return {n: o for n, o in spec.onsets.items() if {o.parameter, "outcome"} <= set(results.columns)}
+
+
+def aggregate(sweep_dir: Path | str, spec: Aggregation | None = None, plot: bool = True,
+              strict: bool = False) -> dict[str, Any]:
     """Gather a sweep and write its tables and figures into ``sweep_dir``.
 
     ``spec`` defaults to the ``aggregate`` node that ``multirun.yaml`` holds
     (:func:`sweep_spec`). Returns ``{"results", "by", "onsets"`` (name -> table),
     ``"pairs", "jobs", "job_status", "paths"}``.
+
+    Raises:
+        ConfigError: with ``strict``, an onset parameter, ``where`` or ``by`` column that
+            the gathered rows lack (else a warning).
     """
     root = Path(sweep_dir)
     spec = sweep_spec(root) if spec is None else spec
     by = list(spec.by) if spec.by is not None else swept_parameters(root)
     results = collect(root, by)
+    fits = _check_spec(spec, results, strict)
     from .results import write_parquet
 
     paths = [write_parquet(results, root / SWEEP_RESULTS)]
@@ -577,7 +721,6 @@ def aggregate(sweep_dir: Path | str, spec: Aggregation | None = None, plot: bool
     if len(status):
         _write_csv(status, root / JOB_STATUS, paths)
     onsets: dict[str, pd.DataFrame] = {}
-    fits = {n: o for n, o in spec.onsets.items() if {o.parameter, "outcome"} <= set(results.columns)}
     for name, onset in fits.items():
         onsets[name] = mark_complete(tcrit_table(results, by, onset, spec.where), status, by)
         _write_csv(onsets[name], root / f"{name}.csv", paths)
@@ -687,7 +830,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--where", nargs="*", default=None, help="COLUMN=VALUE: the rows the fits count")
     parser.add_argument("--no-plot", action="store_true", help="skip the figures")
     args = parser.parse_args(argv)
-    out = aggregate(args.sweep_dir, _cli_spec(args), plot=not args.no_plot)
+    try:
+        out = aggregate(args.sweep_dir, _cli_spec(args), plot=not args.no_plot, strict=True)
+    except (FileNotFoundError, ConfigError) as exc:
+        raise SystemExit(f"error: {exc}") from exc
     print(f"{len(out['results'])} tissues from {out['results']['job'].nunique() if len(out['results']) else 0} jobs"
           f"; outer parameters: {', '.join(out['by']) or 'none'}")
     if len(out["job_status"]):
@@ -701,9 +847,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"wrote {p}")
 
 
-__all__ = ["Aggregation", "AggregateCallback", "Onset", "Pairs", "aggregate", "collect", "completeness_report",
-           "expected_jobs", "job_status", "job_summaries", "job_values", "logistic_posterior", "mark_complete",
-           "pair_table", "plot_outcomes", "plot_phase_diagram", "swept_parameters", "sweep_spec", "tcrit_table"]
+__all__ = ["STATUSES", "Aggregation", "AggregateCallback", "Onset", "Pairs", "aggregate", "collect",
+           "completeness_report", "expected_jobs", "inspect_job", "job_status", "job_summaries", "job_values",
+           "logistic_posterior", "mark_complete", "pair_table", "plot_outcomes", "plot_phase_diagram",
+           "swept_parameters", "sweep_spec", "tcrit_table"]
 
 
 if __name__ == "__main__":

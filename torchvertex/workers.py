@@ -10,7 +10,10 @@ with its queue, checkpoints, lock and tables, so a re-run of the same command re
 every shard, and ``python -m torchvertex.sweep out_dir`` reads the shards as one sweep.
 
 A worker dies with its parent (``PR_SET_PDEATHSIG``), so a killed job leaves no
-orphaned process writing into its directory.
+orphaned process writing into its directory. The job's own directory is claimed for the
+job first (:func:`torchvertex.runner.claim_run_dir`: another job's files there are refused,
+or cleared with the config's ``overwrite``), and its merged ``job_summary.json`` carries the
+job's config hash and its ``shards``, so that a sweep reads the shards as the jobs.
 """
 
 from __future__ import annotations
@@ -70,9 +73,18 @@ def run_shards(module: str, function: str, config: Any, out_dir: Path | str, n: 
     (the directories) and the first worker's compile choice.
 
     Raises:
+        ForeignJobError: ``out_dir`` holds another job's files (:func:`~torchvertex.runner.claim_run_dir`).
         RuntimeError: a worker failed (its exit code; its own log says why).
     """
+    from .results import JobIdentity, config_hash
+    from .runner import claim_run_dir
+
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_hash = config_hash(config)
+    identity = JobIdentity(cfg_hash, cfg_hash, "", 0)
+    claim_run_dir(out, identity, resume=getattr(config, "resume", True), overwrite=getattr(config, "overwrite", False))
+    (out / "job_summary.json").unlink(missing_ok=True)  # running now: not finished
     ctx = mp.get_context("spawn")
     start = time.perf_counter()
     dirs = [out / SHARD_DIR.format(k=k) for k in range(n)]
@@ -98,7 +110,8 @@ def run_shards(module: str, function: str, config: Any, out_dir: Path | str, n: 
             "workers": n, "threads_per_worker": threads, "shards": [d.name for d in dirs],
             "resumed_runs": sum(p.get("resumed_runs", 0) for p in parts),
             "compile": parts[0].get("compile"), "compile_reason": parts[0].get("compile_reason"),
-            "pid": os.getpid()}
+            "pid": os.getpid(), "config_hash": cfg_hash, "scope": "study", "job_hash": cfg_hash,
+            "runs": sum(p["tissues"] for p in parts)}
 
 
 __all__ = ["SHARD_DIR", "run_shards", "shard_config"]

@@ -150,6 +150,8 @@ class Config:
             ensemble (finished runs are skipped; the checkpoint's runs continue exactly).
         run_dir: the app's output directory (None: ``outputs/budding/<date>_<time>``);
             fixed, the same command resumes the job.
+        overwrite: a run directory holding another job's files is cleared first instead of
+            refused (:func:`torchvertex.runner.claim_run_dir`).
         refine: adaptive onset refinement after the grid (:class:`RefineConfig`).
         compare_2d: also run every tissue confined to the plane (``dim = 2`` rows).
         tissue: the sheet and its patch.
@@ -179,6 +181,7 @@ class Config:
     checkpoint_every: int = 0
     resume: bool = True
     run_dir: str | None = None
+    overwrite: bool = False
     refine: RefineConfig = field(default_factory=RefineConfig)
     compare_2d: bool = True
     tissue: SheetConfig = field(default_factory=_default_sheet)
@@ -476,12 +479,10 @@ def _run_workers(config: Config, why: str, out: Path, workers: int) -> dict[str,
 
     if config.refine.enabled:
         raise ConfigError("experiment.refine needs the job in one process (experiment.workers = 1)")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "job_summary.json").unlink(missing_ok=True)
-    write_text(json.dumps(dataclasses.asdict(config), indent=2), out / "budding_config.json")
     threads = max(1, torch.get_num_threads() // workers)
     log.info("budding: %d worker processes of %d thread(s), shards in %s/shard-*", workers, threads, out)
     summary = {**run_shards(__name__, "run", config, out, workers, threads), "compile_reason": why}
+    write_text(json.dumps(dataclasses.asdict(config), indent=2), out / "budding_config.json")
     parts = {name: [] for name in ("results", "timeseries", "events")}
     for shard in summary["shards"]:
         for name in parts:
@@ -493,10 +494,6 @@ def _run_workers(config: Config, why: str, out: Path, workers: int) -> dict[str,
 
 def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -> dict[str, Any]:
     """:func:`run` with the compile choice made and the run directory locked."""
-    if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        (Path(out_dir) / "job_summary.json").unlink(missing_ok=True)  # this job is running now
-        write_text(json.dumps(dataclasses.asdict(config), indent=2), Path(out_dir) / "budding_config.json")
     extra: list[list[dict[str, Any]]] = []
     rounds = 1 + (config.refine.rounds if config.refine.enabled else 0)
     totals = {"tissue_steps": 0, "wall_time": 0.0}
@@ -508,6 +505,7 @@ def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -
                            config=config, progress=progress, batch_size=config.batch_size,
                            checkpoint_every=config.checkpoint_every,
                            resume=out_dir is not None and (config.resume or k > 0),
+                           overwrite=config.overwrite and k == 0,
                            summary={"compile": config.dynamics.compile, "compile_reason": why}, write_summary=False)
         totals["tissue_steps"] += sol.summary["tissue_steps"]
         totals["wall_time"] += sol.summary["wall_time"]
@@ -520,6 +518,7 @@ def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -
                "tissue_steps_per_second": totals["tissue_steps"] / max(totals["wall_time"], 1e-12)}
     results = sol.results[RESULT_COLUMNS]
     if out_dir is not None:
+        write_text(json.dumps(dataclasses.asdict(config), indent=2), Path(out_dir) / "budding_config.json")
         plot_summary(results, sol.tissue, ens.source, known=sol.known).savefig(Path(out_dir) / "summary.png", dpi=100)
         write_job_files(out_dir, summary=summary)
     return {"results": results, "timeseries": sol.timeseries, "events": sol.events, "tissue": sol.tissue,
