@@ -207,11 +207,11 @@ class Tissue:
 
         Raises:
             ConfigError: ``dtype`` is not float64 or float32.
-            MeshError: the two ends of a live edge coincide once cast to ``dtype`` (the
+            MeshError: the two ends of a live edge coincide once cast down to ``dtype`` (the
                 message names the tissue, the edge and its vertices).
         """
-        if dtype is not None:
-            _check_cast(self, check_dtype(dtype))
+        if dtype is not None and check_dtype(dtype).itemsize < self.dtype.itemsize:
+            _check_cast(self, dtype)
         fields = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -929,6 +929,12 @@ def hex_sheet(
         stretch: in-plane scale of the whole sheet (and so of its fixed boundary).
         z_noise: amplitude of a uniform random z-perturbation in ``[-z_noise, z_noise]``
             of the free vertices, drawn from each tissue's own seed.
+        (``nx``, ``ny``: integers >= 1; the other arguments as :meth:`Tissue.from_polygons`.)
+    Raises:
+        MeshError: a size that is not an integer (``3.5``, ``"4"``), a length that is not
+            a number, or an out-of-range value, naming the argument.
+        ConfigError: ``batch_size``, ``seed``, ``dtype`` or the memory, as
+            :meth:`Tissue.from_polygons`.
     """
     if side is None:
         from .hexagon import equilibrium_side
