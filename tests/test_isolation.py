@@ -7,7 +7,7 @@ import torch
 
 import torchvertex as tv
 from torchvertex.errors import ParameterError
-from torchvertex.tissue import EQUILIBRATED, FAILED, MAX_TIME, REASON_NAMES, REASON_NAN, RUNNING, STALLED
+from torchvertex.tissue import EQUILIBRATED, FAILED, MAX_STEPS, MAX_TIME, REASON_NAMES, REASON_NAN, STALLED
 
 TYPES = ("outside", "patch")
 
@@ -41,11 +41,12 @@ def test_a_nan_tension_in_one_tissue_is_refused_when_the_pattern_is_built():
 
 def test_a_crawling_tissue_stalls_and_does_not_hold_the_batch():
     """T = -200 makes one tissue crawl with tiny steps: without a progress budget it holds the
-    batch to max_steps; with one it stops as ``stalled`` and the others are unchanged."""
+    batch to max_steps (and stops as ``max_steps``); with one it stops as ``stalled`` and the
+    others are unchanged."""
     tissue, pattern = _sheets(3), _pattern([1.0, -200.0, 1.5])
     base = dict(t_max=2.0, force_tol=1e-4, max_steps=1500, check_every=100)
-    held = tv.simulate(tissue, pattern, tv.DynamicsConfig(**base))
-    assert held.steps == 1500 and held.tissue.status.tolist() == [MAX_TIME, RUNNING, MAX_TIME]
+    held = tv.simulate(tissue, pattern, tv.DynamicsConfig(**base, stall_fraction=None))
+    assert held.steps == 1500 and held.tissue.status.tolist() == [MAX_TIME, MAX_STEPS, MAX_TIME]
     budget = tv.DynamicsConfig(**base, min_progress=1e-3, progress_window=100)
     run = tv.simulate(tissue, pattern, budget)
     assert run.tissue.status.tolist() == [MAX_TIME, STALLED, MAX_TIME]

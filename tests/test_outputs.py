@@ -101,7 +101,10 @@ def test_float32_and_merged_state_round_trip(tmp_path: Path) -> None:
     trajectory.write_tissue(path, tissue, source=tv.Params(sigma=torch.ones(2, tissue.n_edges)), run="final")
     trajectory.write_tissue(path, tissue, run="other")
     assert sorted(trajectory.list_runs(path)) == ["final", "other"]
-    _assert_same(trajectory.read_tissue(path, run="final"), tissue)
+    # a vertex marked dead alone (its half-edges live) is no valid mesh: the load check refuses it
+    with pytest.raises(FileFormatError, match="live half-edge starts at a dead vertex"):
+        trajectory.read_tissue(path, run="final")
+    _assert_same(trajectory.read_tissue(path, run="final", check=False), tissue)
     assert Trajectory(path, "final").n_frames == 1
 
 

@@ -8,14 +8,25 @@
 2. builds the study's frozen ``Config`` from ``cfg.experiment`` (:func:`study_config`);
 3. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``;
 4. prints the study's ``summarize(result)`` (when it has one) and where the files are.
+
+A job ends on SIGINT (Ctrl-C) or SIGTERM with one line on stderr saying what it kept in its
+run directory and how to resume, and exit status 130 / 143; a write that fails (disk full,
+a file-size limit: SIGXFSZ is ignored so that the write fails with ``EFBIG`` instead of
+killing the process) ends it with one line naming the file and exit status 1. Every file
+written before stays complete (:mod:`torchvertex.results`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import importlib
 import logging
 import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -109,8 +120,77 @@ def compile_cache(environ: dict | None = None) -> Path:
     return path
 
 
+class JobTerminated(KeyboardInterrupt):
+    """SIGTERM, raised in the job's main thread like SIGINT's ``KeyboardInterrupt``."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise JobTerminated
+
+
+def kept(out: Path) -> str:
+    """What a stopped job left in ``out``: its finished runs (rows of every
+    ``results.parquet`` under it, shards included) and whether a checkpoint holds the
+    running ones."""
+    import pyarrow.parquet as pq
+
+    rows = 0
+    for path in out.rglob("results.parquet"):
+        try:
+            rows += pq.read_metadata(path).num_rows
+        except (OSError, ValueError):
+            pass
+    ckpt = any(out.rglob("checkpoint.json"))
+    return f"{rows} finished run(s) in results.parquet" + (", a checkpoint of the running ones" if ckpt else "")
+
+
+#: errno values and messages of a failed write: file-size limit, disk or quota full,
+#: read-only file system, no permission, I/O error.
+_WRITE_ERRNOS = (errno.EFBIG, errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO)
+_WRITE_TEXTS = tuple(os.strerror(e) for e in _WRITE_ERRNOS)
+
+
+def write_failure(exc: OSError) -> bool:
+    """Whether ``exc`` is a failed write (by its errno, or its text where a library such as
+    pyarrow or h5py drops the errno)."""
+    return exc.errno in _WRITE_ERRNOS or any(text in str(exc) for text in _WRITE_TEXTS)
+
+
+@contextlib.contextmanager
+def job_guard(out: Path, resumable: bool) -> Iterator[None]:
+    """End the job with one line and a non-zero exit on SIGINT, SIGTERM or a failed write
+    (module docstring); ``resumable``: the study resumes in its run directory."""
+    main = threading.current_thread() is threading.main_thread()
+    saved = {}
+    if main:
+        saved = {sig: signal.signal(sig, handler) for sig, handler in
+                 ((signal.SIGTERM, _terminate), (signal.SIGXFSZ, signal.SIG_IGN))}
+    try:
+        yield
+    except KeyboardInterrupt as exc:
+        name, code = ("SIGTERM", 143) if isinstance(exc, JobTerminated) else ("SIGINT", 130)
+        how = (f"run the same command with hydra.run.dir={out} to resume" if resumable
+               else "run the command again to start it anew")
+        print(f"torchvertex: stopped by {name}; kept in {out}: {kept(out)}; {how}", file=sys.stderr, flush=True)
+        raise SystemExit(code) from None
+    except OSError as exc:
+        if not write_failure(exc):
+            raise
+        print(f"torchvertex: error: a write failed ({exc}); the files written before it in {out} are complete",
+              file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
 def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
-    """Run the study that ``cfg`` (the composed app config) names; returns what the study returns."""
+    """Run the study that ``cfg`` (the composed app config) names; returns what the study returns.
+
+    Raises:
+        SystemExit: 130 / 143 on SIGINT / SIGTERM, 1 on a failed write, after one line on
+            stderr (:func:`job_guard`).
+    """
     cache = compile_cache()
     threads = job_threads(int(cfg.threads))
     torch.set_num_threads(threads)
@@ -119,11 +199,13 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     out.mkdir(parents=True, exist_ok=True)
     log.info("experiment %s, %d torch thread(s), output %s, compile cache %s", cfg.experiment.name, threads, out,
              cache)
-    result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
+    with job_guard(out, bool(getattr(config, "resume", False))):
+        result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
     summarize = getattr(importlib.import_module(study.module), "summarize", None)
     if summarize is not None:
         print(f"{summarize(result)}\nfiles: {out}")
     return result
 
 
-__all__ = ["compile_cache", "job_threads", "output_dir", "run_job", "show_progress", "study_config"]
+__all__ = ["JobTerminated", "compile_cache", "job_guard", "job_threads", "kept", "output_dir", "run_job",
+           "show_progress", "study_config", "write_failure"]

@@ -50,6 +50,7 @@ from .tissue import (
     COLLAPSED,
     EQUILIBRATED,
     FAILED,
+    MAX_STEPS,
     MAX_TIME,
     REASON_AREA,
     REASON_DT,
@@ -87,11 +88,16 @@ class DynamicsConfig:
     ``area_outcome`` is the status of a tissue in which a cell's area fell below
     ``min_area``: ``"failed"``, or ``"collapsed"`` where a crushed cell is a result of the
     study (a patch crushed by its cable, docs/physics.md §8); the reason is "cell area collapsed"
-    either way. ``min_progress`` is a per-tissue progress budget: a running tissue whose
-    clock advanced by less than ``min_progress * progress_window`` over a window of
-    ``progress_window`` steps (counted from the start of each :func:`simulate` call) stops
-    as ``STALLED``, so one tissue crawling with tiny steps (a huge tension) cannot hold the
-    batch to ``max_steps``; ``None`` disables it.
+    either way. The crawl guard is a per-tissue progress budget, on by default: a running
+    tissue whose clock advanced by less than ``stall_threshold * progress_window`` over a
+    window of ``progress_window`` steps (windows end at the global steps that are multiples
+    of it) stops as ``STALLED``, so one tissue crawling with tiny steps (a collapsing step,
+    e.g. a negative tension) cannot hold the batch to ``max_steps``. The threshold is
+    ``min_progress`` (simulated time per step) when set, else ``stall_fraction · dt_max``;
+    both ``None`` switch the guard off. The default, a mean step below 1 % of ``dt_max``
+    over 100 steps, lies far below the steps of the committed studies' runs (their T1
+    storms and pinch-offs included) and far above a collapsing tissue's (about 0.3 % of
+    ``dt_max`` for a tension of −200).
 
     Attributes:
         integrator: ``"euler"`` (displacement-limited explicit Euler) or ``"heun"``
@@ -113,9 +119,13 @@ class DynamicsConfig:
             ``area_outcome``); 0 disables the check.
         area_outcome: ``"failed"`` or ``"collapsed"``, the status of that tissue.
         max_steps: steps of the batch after which the still running tissues stop as
-            ``max_steps``.
-        min_progress: simulated time per step below which a tissue stalls (``None``: off).
-        progress_window: steps over which ``min_progress`` is measured.
+            ``max_steps`` (:func:`simulate` and the runner alike).
+        min_progress: simulated time per step below which a tissue stalls (``None``: from
+            ``stall_fraction``).
+        stall_fraction: without ``min_progress``, a tissue stalls when its mean step over a
+            window is below this fraction of ``dt_max`` (``None`` with ``min_progress``
+            ``None``: no crawl guard).
+        progress_window: steps over which the mean step is measured.
         record_every: steps between rows of the time series.
         check_every: steps between host syncs: the stop test of the loop, the
             ``on_check`` hook (finished tissues written, trajectory frames), the progress bar.
@@ -140,7 +150,8 @@ class DynamicsConfig:
     area_outcome: str = "failed"
     max_steps: int = 1_000_000
     min_progress: float | None = None
-    progress_window: int = 200
+    stall_fraction: float | None = 0.01
+    progress_window: int = 100
     record_every: int = 20
     check_every: int = 100
     compile: bool | None = False
@@ -164,9 +175,20 @@ class DynamicsConfig:
             raise ConfigError(f"dynamics.min_area must be finite and >= 0 (a cell area), got {self.min_area}")
         if self.min_progress is not None and not 0 < self.min_progress < math.inf:
             raise ConfigError(f"dynamics.min_progress must be positive and finite or None, got {self.min_progress}")
+        if self.stall_fraction is not None and not 0 < self.stall_fraction < 1:
+            raise ConfigError(f"dynamics.stall_fraction must be in (0, 1) or None, got {self.stall_fraction}")
         for name in ("record_every", "check_every", "max_steps", "progress_window"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"dynamics.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def stall_threshold(self) -> float | None:
+        """Simulated time per step below which a tissue's mean step over a
+        ``progress_window`` makes it ``stalled``: ``min_progress``, else
+        ``stall_fraction · dt_max``; ``None``: the crawl guard is off."""
+        if self.min_progress is not None:
+            return self.min_progress
+        return None if self.stall_fraction is None else self.stall_fraction * self.dt_max
 
 
 def _external(ext: ExternalForce, tissue: Tissue) -> torch.Tensor | float:
@@ -447,6 +469,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
     _sync_pass(topology, state.step)
     fused = cfg.compile and cfg.integrator == "euler"
     limits = (cfg.min_area, cfg.force_tol, cfg.t_max, FAILED if cfg.area_outcome == "failed" else COLLAPSED)
+    stall = cfg.stall_threshold
     n = state.step
     for n in range(state.step + 1, min(cfg.max_steps if until is None else until, cfg.max_steps) + 1):
         before = tissue.status == RUNNING
@@ -474,7 +497,7 @@ def _advance(state: RunState, source: ParamSource, cfg: DynamicsConfig, ext: Ext
             lam = stiffness_estimate(x_old, v_old, tissue.x, v)
             stiffness = torch.where(smooth | torch.isnan(stiffness), lam, stiffness)
             tissue = check_status(tissue, e, f, cfg, amin, quiet)
-        if cfg.min_progress is not None and n % cfg.progress_window == 0:
+        if stall is not None and n % cfg.progress_window == 0:
             tissue, t_mark = _check_progress(tissue, t_mark, cfg)
         stop_step = torch.where(before, n, stop_step)
         if records is not None and n % cfg.record_every == 0:
@@ -492,7 +515,8 @@ def simulate(
     progress: bool = False,
     state: RunState | None = None,
 ) -> SimResult:
-    """Run the batch until every tissue stopped (or ``cfg.max_steps``).
+    """Run the batch until every tissue stopped (or ``cfg.max_steps``, after which the
+    tissues still running stop as ``max_steps``, as in :func:`torchvertex.runner.run_ensemble`).
 
     Args:
         tissue: the batch; its ``t`` is the start time and ``status`` must be running to move.
@@ -523,6 +547,9 @@ def simulate(
     while True:
         until = (run.step // cfg.check_every + 1) * cfg.check_every
         run, e, f = _advance(run, source, cfg, ext, topology, until, records)
+        if run.step >= cfg.max_steps:  # the runner's word for a run whose step budget ran out
+            spent = run.tissue.status == RUNNING
+            run = run.replace(tissue=run.tissue.replace(status=torch.where(spent, MAX_STEPS, run.tissue.status)))
         at_check = run.step % cfg.check_every == 0
         if at_check and on_check is not None:
             _call_hook(on_check, run)
@@ -555,9 +582,9 @@ def _call_hook(hook: Callable[..., None], run: RunState) -> None:
 
 def _check_progress(tissue: Tissue, t_mark: torch.Tensor, cfg: DynamicsConfig) -> tuple[Tissue, torch.Tensor]:
     """Mark ``STALLED`` the running tissues whose clock advanced less than
-    ``cfg.min_progress * cfg.progress_window`` since ``t_mark`` ``[B]`` (the clocks one window
+    ``cfg.stall_threshold * cfg.progress_window`` since ``t_mark`` ``[B]`` (the clocks one window
     ago); returns the tissue and the new marks (tensor ops only)."""
-    slow = (tissue.status == RUNNING) & (tissue.t - t_mark < cfg.min_progress * cfg.progress_window)
+    slow = (tissue.status == RUNNING) & (tissue.t - t_mark < cfg.stall_threshold * cfg.progress_window)
     return tissue.replace(status=torch.where(slow, STALLED, tissue.status)), tissue.t
 
 

@@ -46,6 +46,7 @@ from .energy import area_elasticity_energy, bending_energy, perimeter_elasticity
 from .errors import FileFormatError
 from .geometry import edge_lengths, tissue_geometry
 from .params import Params, loop_tension, resolve_params
+from .results import _atomic, write_text
 from .tissue import STATUS_NAMES, Tissue
 from .trajectory import Trajectory, edge_tension
 
@@ -145,7 +146,8 @@ def edge_mesh(tissue: Tissue, b: int = 0, source: Any = None, tension: torch.Ten
 
 def write_vtu(path: Path | str, tissue: Tissue, b: int = 0, source: Any = None, edges: bool = True,
               tension: torch.Tensor | None = None, step: int | None = None) -> list[Path]:
-    """Write tissue ``b`` to ``path`` (``.vtu``), ``<stem>_edges.vtu`` and ``<stem>.json``.
+    """Write tissue ``b`` to ``path`` (``.vtu``), ``<stem>_edges.vtu`` and ``<stem>.json``,
+    each atomically (a temporary file renamed over it: a failed write leaves the old file).
 
     Args:
         path: the cells file; its folder is created.
@@ -161,17 +163,19 @@ def write_vtu(path: Path | str, tissue: Tissue, b: int = 0, source: Any = None, 
     if path.suffix != ".vtu":
         raise ValueError(f"{path}: the cells file must end in .vtu")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tissue_mesh(tissue, b, source).write(path, file_format="vtu")
+    mesh = tissue_mesh(tissue, b, source)
+    _atomic(path, lambda tmp: mesh.write(tmp, file_format="vtu"))
     written = [path]
     if edges:
         epath = path.with_name(path.stem + "_edges.vtu")
-        edge_mesh(tissue, b, source, tension).write(epath, file_format="vtu")
+        lines = edge_mesh(tissue, b, source, tension)
+        _atomic(epath, lambda tmp: lines.write(tmp, file_format="vtu"))
         written.append(epath)
     meta = {"format": "torchvertex-vtu", "type_names": list(tissue.type_names), "tissue": b,
             "t": float(tissue.t[b]), "step": step, "status": STATUS_NAMES[int(tissue.status[b])],
             "seed": int(tissue.seed[b]), "n_t1": int(tissue.n_t1[b])}
     jpath = path.with_suffix(".json")
-    jpath.write_text(json.dumps(meta, indent=1))
+    write_text(json.dumps(meta, indent=1), jpath)
     written.append(jpath)
     return written
 
@@ -184,8 +188,8 @@ def write_pvd(path: Path | str, datasets: Sequence[tuple[float, str]]) -> Path:
     for t, name in datasets:
         ET.SubElement(coll, "DataSet", timestep=repr(float(t)), group="", part="0", file=str(name))
     ET.indent(root)
-    Path(path).write_bytes(ET.tostring(root, xml_declaration=True, encoding="utf-8"))
-    return Path(path)
+    data = ET.tostring(root, xml_declaration=True, encoding="utf-8")
+    return _atomic(path, lambda tmp: tmp.write_bytes(data))
 
 
 def export_trajectory(trajectory: Trajectory | Path | str, out_dir: Path | str, tissue: int = 0,

@@ -36,8 +36,9 @@ import torch
 
 from .export import cell_quantities
 from .geometry import geometry
+from .results import _atomic
 from .tissue import STATUS_NAMES
-from .trajectory import Trajectory, list_runs
+from .trajectory import Trajectory, drawable_runs
 
 #: The colour of each cell type (index modulo its length), shared with the matplotlib figures.
 TYPE_COLOURS = ("#c9d6df", "#e4572e", "#29335c", "#f3a712", "#669bbc", "#a8c686", "#8e5572", "#3d5a80")
@@ -125,7 +126,7 @@ def _geometry_quantities(x: np.ndarray, loops: np.ndarray, mask: np.ndarray) -> 
 def _tissue_frames(path: Path, run: str | None, max_frames: int) -> tuple[list[dict], list[str], list[str]]:
     """Each kept frame of the trajectory at ``path`` as plain arrays ``{x, loops, mask,
     types, q, step, t, status}`` (batch first), its type names and quantity names."""
-    runs = list_runs(path)
+    runs = drawable_runs(path, run)
     if run is None and len(runs) != 1:
         raise ValueError(f"{path} holds runs {runs}: choose one with --run")
     tr = Trajectory(path, run or runs[0])
@@ -217,8 +218,7 @@ def write_html(path: Path | str, out: Path | str | None = None, run: str | None 
     title = title or f"torchvertex — {src.parent.name}"
     payload = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     html = _PAGE.replace("__TITLE__", _escape(title)).replace("__DATA__", payload).replace("__SCRIPT__", _SCRIPT)
-    out.write_text(html, encoding="utf-8")
-    return out
+    return _atomic(out, lambda tmp: tmp.write_text(html, encoding="utf-8"))
 
 
 def _escape(text: str) -> str:

@@ -47,7 +47,7 @@ from .errors import TorchvertexError  # noqa: E402
 from .export import cell_quantities, edge_quantities  # noqa: E402
 from .html_view import TYPE_COLOURS, write_html  # noqa: E402
 from .tissue import STATUS_NAMES, Tissue  # noqa: E402
-from .trajectory import Trajectory, list_runs  # noqa: E402
+from .trajectory import Trajectory, drawable_runs  # noqa: E402
 
 TENSION_CMAP = "plasma"
 QUANTITY_CMAP = "viridis"
@@ -411,11 +411,14 @@ def plot_batch(
 
 
 def save_figure(fig: Figure, path: Path | str, dpi: int = 100) -> Path:
-    """Save ``fig`` (PNG, or the format of the suffix) to ``path``, creating its folder."""
+    """Save ``fig`` (PNG, or the format of the suffix) to ``path``, creating its folder;
+    atomically (a temporary file renamed over it)."""
+    from .results import _atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    return _atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt))
 
 
 # -------------------------------------------------------------------- movies
@@ -607,7 +610,7 @@ def _write_html(args: argparse.Namespace) -> list[Path]:
 
 def _render_run(args: argparse.Namespace) -> list[Path]:
     h5 = find_trajectory(args.path)
-    runs = list_runs(h5) if args.run is None else [args.run]
+    runs = drawable_runs(h5, args.run)
     out = Path(args.out) if args.out else h5.parent / "render"
     written: list[Path] = []
     for run in runs:

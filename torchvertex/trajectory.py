@@ -53,9 +53,12 @@ Recording and resuming::
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
+import re
 import time
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -67,7 +70,7 @@ import torch
 from .errors import FileFormatError
 from .params import Params, resolve_params
 from .patterning import MidlineProfile, Pattern, Ramp
-from .tissue import RUNNING, Tissue
+from .tissue import RUNNING, STATUS_NAMES, Tissue
 
 FORMAT = "torchvertex-trajectory"
 VERSION = 2
@@ -102,26 +105,112 @@ def _fail(path: Path | str, what: str) -> FileFormatError:
 _CORRUPT = (OSError, KeyError, RuntimeError, TypeError, UnicodeDecodeError, json.JSONDecodeError)
 
 
+class _DiskFile(io.FileIO):
+    """The writer's file, handed to h5py as a Python file object. A write the disk refuses
+    (``EFBIG`` under a file-size limit, ``ENOSPC``) is dropped and remembered in
+    :attr:`failed`, never reported to HDF5: a failed write leaves the HDF5 library in a
+    state in which it crashes the process when it flushes the file again at exit. The
+    writer checks :attr:`failed` after each frame and raises."""
+
+    failed: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        try:
+            return super().write(data)
+        except OSError as exc:
+            if self.failed is None:
+                self.failed = exc
+            return len(memoryview(data))
+
+    def truncate(self, size: int | None = None) -> int:
+        try:
+            return super().truncate(size)
+        except OSError as exc:  # HDF5 extends the file to its end of allocation at a flush
+            if self.failed is None:
+                self.failed = exc
+            return self.tell() if size is None else size
+
+
+def _close_files(file: h5py.File, disk: io.FileIO | None) -> None:
+    """Close a writer's HDF5 file, then the file object under it (if any)."""
+    try:
+        file.close()
+    finally:
+        if disk is not None:
+            disk.close()
+
+
+def _open_for_writing(path: Path, mode: str) -> tuple[h5py.File, _DiskFile]:
+    """``path`` opened for a writer (``"w"`` or ``"a"``) through a :class:`_DiskFile`."""
+    existing = mode == "a" and path.exists()
+    fh = _DiskFile(path, "r+b" if existing else "w+b")
+    try:
+        return h5py.File(fh, "r+" if existing else "w", libver=_LIBVER), fh
+    except OSError as exc:
+        fh.close()
+        raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+
+
 def _open(path: Path | str, mode: str = "r") -> h5py.File:
-    """Open an HDF5 file, turning h5py's low-level errors into :class:`FileFormatError`."""
+    """Open an HDF5 file for reading, turning h5py's low-level errors into
+    :class:`FileFormatError`.
+
+    A file cut short by a failed write (a full disk, a file-size limit: HDF5 says
+    "truncated file") is read from memory, padded to the size its superblock records: its
+    complete frames read as before, the frame being written fails its checksum.
+    """
     path = Path(path)
-    if mode == "r" and not path.exists():
+    if not path.exists():
         raise FileNotFoundError(f"{path}: no such trajectory file")
     try:
-        if mode == "r":
-            # readers do not take the HDF5 file lock, so a run can be inspected while a job
-            # still writes it (the writer flushes after every frame); a file this process
-            # already holds open must be reopened with the lock setting it has
-            try:
-                return h5py.File(path, mode, locking=False)
-            except OSError as exc:
-                if "locking flag" not in str(exc):
-                    raise
-        return h5py.File(path, mode, libver=_LIBVER)
+        # readers do not take the HDF5 file lock, so a run can be inspected while a job
+        # still writes it (the writer flushes after every frame); a file this process
+        # already holds open must be reopened with the lock setting it has
+        try:
+            return h5py.File(path, mode, locking=False)
+        except OSError as exc:
+            cut = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", str(exc))
+            if cut is not None:
+                data = path.read_bytes()
+                padded = h5py.File(io.BytesIO(data + bytes(max(0, int(cut.group(2)) - len(data)))), "r")
+                padded.truncated = (len(data), int(cut.group(2)))
+                return padded
+            if "locking flag" not in str(exc):
+                raise
+        return h5py.File(path, mode)
     except OSError as exc:
-        if mode == "r" or path.exists():
+        raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
+
+
+#: What h5py raises when the disk refuses a write (a failed flush is a RuntimeError).
+_WRITE_FAILED = (OSError, RuntimeError)
+
+
+def _write_error(exc: BaseException, message: str) -> OSError:
+    """An ``OSError`` with ``exc``'s errno (parsed from HDF5's message when h5py drops it)
+    and a message naming the file."""
+    err = OSError(message)
+    code = getattr(exc, "errno", None)
+    if code is None:
+        found = re.search(r"errno = (\d+)", str(exc))
+        code = int(found.group(1)) if found else None
+    err.errno = code
+    return err
+
+
+def _in_memory(path: Path, mode: str) -> tuple[h5py.File, io.BytesIO]:
+    """An HDF5 file held in memory for an atomic write: empty for ``mode="w"``, a copy of
+    ``path`` (when it exists) for ``mode="a"``. A failed write then never reaches the disk
+    through HDF5 (whose library state a failed disk write can leave broken)."""
+    buffer = io.BytesIO()
+    if mode == "a" and path.exists():
+        buffer.write(path.read_bytes())
+        buffer.seek(0)
+        try:
+            return h5py.File(buffer, "r+", libver=_LIBVER), buffer
+        except OSError as exc:
             raise _fail(path, f"not a readable HDF5 file (truncated or corrupt?): {exc}") from None
-        raise
+    return h5py.File(buffer, "w", libver=_LIBVER), buffer
 
 
 def edge_tension(tissue: Tissue, source: Any) -> torch.Tensor:
@@ -222,6 +311,15 @@ class TrajectoryWriter:
             restarted at step 0 from a frame's tissue passes that frame's step.
         metadata: JSON-serialisable mapping stored with the run (e.g. the config).
         compression: h5py compression filter for the frame data (None, "lzf", "gzip").
+        atomic: write into a temporary file beside ``path`` (a copy of it with ``mode="a"``)
+            and rename it over ``path`` at :meth:`close`, so ``path`` is only ever the old
+            file or the complete new one (``final.h5``); a failed write or an exception in
+            the ``with`` block removes the temporary file. Off for a growing trajectory,
+            whose complete frames a reader (or a killed job) must see as they come.
+    Raises:
+        OSError: a frame cannot be written (disk full, file-size limit): the message names
+            the file; the frames written before stay readable (a non-atomic file) or the
+            old file is kept (atomic).
     """
 
     def __init__(
@@ -236,6 +334,7 @@ class TrajectoryWriter:
         step_offset: int | None = None,
         metadata: Mapping[str, Any] | None = None,
         compression: str | None = None,
+        atomic: bool = False,
     ) -> None:
         if every is not None and every < 1:
             raise ValueError(f"every must be a positive number of steps or None, got {every}")
@@ -249,7 +348,15 @@ class TrajectoryWriter:
         self.times = sorted(float(t) for t in times)
         self.compression = compression
         self.metadata = dict(metadata or {})
-        self._file: h5py.File | None = _open(self.path, mode)
+        self._buffer: io.BytesIO | None = None
+        self._disk: _DiskFile | None = None
+        if atomic:
+            self._file, self._buffer = _in_memory(self.path, mode)
+        else:
+            self._file, self._disk = _open_for_writing(self.path, mode)
+        # an HDF5 file on a Python file object must be closed before the interpreter tears
+        # the object down (else HDF5 crashes at exit): a writer left open is closed at exit
+        self._closer = weakref.finalize(self, _close_files, self._file, self._disk)
         self._t0 = time.perf_counter()
         self._group = self._file.get(run)
         self._datasets: dict[str, h5py.Dataset] | None = None
@@ -343,6 +450,8 @@ class TrajectoryWriter:
         """
         if self._file is None:
             raise ValueError(f"{self.path}: the trajectory writer is closed")
+        if self._disk is not None and self._disk.failed is not None:
+            raise _write_error(self._disk.failed, f"{self.path}: an earlier write failed ({self._disk.failed})")
         step = self.step_offset + int(step)
         if self._last_step == step:
             return
@@ -361,13 +470,22 @@ class TrajectoryWriter:
         self._match_controller(data, n)
         data["step"] = np.int64(step)
         data["wall_time"] = np.float64(time.perf_counter() - self._t0)
-        for name, v in data.items():
-            ds = self._datasets[name]
-            ds.resize(n + 1, axis=0)
-            ds[n] = v
-        self._group.attrs["n_frames"] = n + 1
+        try:
+            for name, v in data.items():
+                ds = self._datasets[name]
+                ds.resize(n + 1, axis=0)
+                ds[n] = v
+            self._group.attrs["n_frames"] = n + 1
+            self._file.flush()
+        except _WRITE_FAILED as exc:
+            raise _write_error(exc, f"{self.path}: cannot write frame {n} (step {step}): {exc}") from None
+        if self._disk is not None and self._disk.failed is not None:
+            self._group.attrs["n_frames"] = n  # the frame is not counted: part of it is lost
+            self._closer()
+            self._file = None
+            raise _write_error(self._disk.failed, f"{self.path}: cannot write frame {n} (step {step}): "
+                                                  f"{self._disk.failed}; the {n} frame(s) before it are kept")
         self._n_frames = n + 1
-        self._file.flush()
         self._last_step = step
 
     def _match_controller(self, data: dict[str, np.ndarray], n: int) -> None:
@@ -385,16 +503,49 @@ class TrajectoryWriter:
                 data[name] = np.full(ds.shape[1:], -1 if np.issubdtype(ds.dtype, np.integer) else np.nan, ds.dtype)
 
     def close(self) -> None:
-        """Flush and close the file (idempotent)."""
+        """Flush and close the file (idempotent); an atomic writer then writes its
+        in-memory file to :attr:`path` atomically (:func:`torchvertex.results._atomic`)."""
+        if self._file is None:
+            return
+        self._file = None
+        try:
+            self._closer()
+        except _WRITE_FAILED as exc:
+            raise _write_error(exc, f"{self.path}: cannot write the file: {exc}") from None
+        if self._disk is not None and self._disk.failed is not None:
+            raise _write_error(self._disk.failed, f"{self.path}: cannot write the file: {self._disk.failed}")
+        if self._buffer is not None:
+            from .results import _atomic
+
+            data, self._buffer = self._buffer.getvalue(), None
+            try:
+                _atomic(self.path, lambda tmp: tmp.write_bytes(data))
+            except OSError as exc:
+                raise _write_error(exc, f"{self.path}: cannot write the file: {exc}") from None
+
+    def _drop_run(self) -> None:
+        """Delete this writer's run from its file (before writing it anew)."""
+        if self._group is not None:
+            del self._file[self.run]
+        self._group, self._datasets, self._n_frames, self._last_step = None, None, None, None
+
+    def _discard(self) -> None:
+        """Close an atomic writer without writing anything (its file is in memory)."""
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            try:
+                self._closer()
+            except _WRITE_FAILED:
+                pass
+            self._file, self._buffer = None, None
 
     def __enter__(self) -> TrajectoryWriter:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, kind: type | None, exc: BaseException | None, tb: object) -> None:
+        if exc is not None and self._buffer is not None:
+            self._discard()
+        else:
+            self.close()
 
 
 # ---------------------------------------------------------------------- reader
@@ -402,6 +553,24 @@ def list_runs(path: Path | str) -> list[str]:
     """Names of the torchvertex runs (top-level groups) in an HDF5 file."""
     with _open(path) as f:
         return [k for k, v in f.items() if isinstance(v, h5py.Group) and v.attrs.get("format") == FORMAT]
+
+
+def drawable_runs(path: Path | str, run: str | None = None) -> list[str]:
+    """The runs of ``path`` a renderer can draw: ``[run]``, or every run of the file.
+
+    Raises:
+        FileFormatError: the file holds no torchvertex run (e.g. an HDF5 file of something
+            else, or of a job killed before it wrote its run), or a run holds no complete
+            frame; the message names the file (and run).
+    """
+    runs = list_runs(path) if run is None else [run]
+    if not runs:
+        raise _fail(path, f"holds no torchvertex run (no group with attribute format={FORMAT!r}): nothing to draw")
+    for name in runs:
+        if not len(Trajectory(path, name)):
+            raise _fail(path, f"run {name!r} holds no complete frame (a job stopped before its first frame?): "
+                              "nothing to draw")
+    return runs
 
 
 class Trajectory:
@@ -417,7 +586,19 @@ class Trajectory:
 
     def __init__(self, path: Path | str, run: str | None = None) -> None:
         self.path = Path(path)
-        with _open(self.path) as f, self._guard("the run's structure"):
+        with _open(self.path) as f:
+            try:
+                self._structure(f, run)
+            except FileFormatError as exc:
+                cut = getattr(f, "truncated", None)
+                if cut is None:
+                    raise
+                raise FileFormatError(f"{exc} (the file is truncated, {cut[0]} of {cut[1]} bytes: a write was cut "
+                                      "short)") from None
+
+    def _structure(self, f: h5py.File, run: str | None) -> None:
+        """Find the run (``None``: the file's only one) and check its structure."""
+        with self._guard("the run's structure"):
             runs = [k for k, v in f.items() if isinstance(v, h5py.Group) and v.attrs.get("format") == FORMAT]
             if run is None:
                 if not runs:
@@ -505,8 +686,17 @@ class Trajectory:
         """``[F, B]`` simulated time of each tissue at each frame."""
         return self._read("t", slice(0, self.n_frames))
 
-    def tissue(self, frame: int = -1, device: torch.device | str | None = None) -> Tissue:
-        """The batch at ``frame`` (negative counts from the end) as a :class:`Tissue`."""
+    def tissue(self, frame: int = -1, device: torch.device | str | None = None, check: bool = True) -> Tissue:
+        """The batch at ``frame`` (negative counts from the end) as a :class:`Tissue`.
+
+        Raises:
+            FileFormatError: (``check``) the frame's state is not finite (a field other than
+                ``x`` of a tissue that failed on a non-finite state; ``edge_t1_time`` may be
+                -inf) or its half-edge mesh breaks an invariant
+                (:func:`torchvertex.topology.invariants.topology_problems`), as in a file
+                rewritten with valid checksums; the message names the field or tissue and
+                the frame.
+        """
         i = self._frame_index(frame)
         fields = {}
         with _open(self.path) as f:
@@ -519,7 +709,16 @@ class Trajectory:
                     with self._guard(f"frame {i}, dataset frames/{name} of run {self.run!r}"):
                         value = frames[name][i]
                 fields[name] = torch.as_tensor(value, device=device)
-        return Tissue(**fields, type_names=self.type_names)
+        try:
+            tissue = Tissue(**fields, type_names=self.type_names)
+        except (ValueError, IndexError, RuntimeError) as exc:
+            raise _fail(self.path, f"frame {i} of run {self.run!r} is not a valid tissue: {exc}") from None
+        if check:
+            problems = state_problems(tissue)
+            if problems:
+                raise _fail(self.path, f"frame {i} (step {int(self.steps[i])}) of run {self.run!r}: "
+                                       + "; ".join(problems[:5]))
+        return tissue
 
     def __iter__(self) -> Iterator[Tissue]:
         for i in range(self.n_frames):
@@ -554,6 +753,74 @@ class Trajectory:
             return _read_source(self.path, f[self.run]["source"], device)
 
 
+#: Float fields of :class:`Tissue` that may hold an infinity, and the one they may hold.
+_INFINITE_OK = {"edge_t1_time": -math.inf}
+
+
+def state_problems(tissue: Tissue) -> list[str]:
+    """What makes a loaded batch unfit to draw or resume, as messages (empty: none).
+
+    Non-finite values are named by field and tissue (a tissue that failed on a non-finite
+    state, status ``failed`` with reason "non-finite state", may hold them: its run ended
+    there); then the topology invariants of :func:`~torchvertex.topology.invariants.topology_problems`.
+    """
+    from .tissue import FAILED, REASON_NAN
+    from .topology.invariants import topology_problems
+
+    ended = (tissue.status == FAILED) & (tissue.reason == REASON_NAN)
+    problems = []
+    for name in TISSUE_FIELDS:
+        value = getattr(tissue, name)
+        if not value.is_floating_point():
+            continue
+        bad = ~torch.isfinite(value)
+        if name in _INFINITE_OK:
+            bad &= value != _INFINITE_OK[name]
+        bad = bad.reshape(bad.shape[0], -1).any(1) & ~ended
+        for b in torch.nonzero(bad).flatten()[:5].tolist():
+            problems.append(f"field {name} holds non-finite values in tissue {b} "
+                            f"(status {STATUS_NAMES[int(tissue.status[b])]})")
+    if problems:
+        return problems
+    mesh = topology_problems(tissue)
+    return [f"broken half-edge mesh: {p}" for p in mesh]
+
+
+def check_resumes(state: Tissue, ensemble: Tissue, what: str = "the state to resume") -> None:
+    """Check that ``state`` (e.g. a trajectory frame) continues the runs of ``ensemble``.
+
+    The sizes (B, V, E, C, K), type names and dtype, and the sheet: each tissue's seed,
+    cell types, free-vertex mask and fixed (boundary) vertex positions, must be those of
+    ``ensemble``'s tissues; ``state`` itself must be finite and a valid mesh (:func:`state_problems`).
+
+    Raises:
+        FileFormatError: naming the first difference (a trajectory of another sheet would
+            otherwise run on silently under this job's labels).
+    """
+    have = tuple(int(getattr(state, n)) for n in _SIZE_ATTRS)
+    want = tuple(int(getattr(ensemble, n)) for n in _SIZE_ATTRS)
+    if have != want:
+        raise FileFormatError(f"{what} has sizes (B, V, E, C, K) = {have}; the ensemble it resumes has {want}")
+    if tuple(state.type_names) != tuple(ensemble.type_names) or state.dtype != ensemble.dtype:
+        raise FileFormatError(f"{what} has cell types {list(state.type_names)} in {state.dtype}; the ensemble "
+                              f"has {list(ensemble.type_names)} in {ensemble.dtype}")
+    ref = ensemble.to(state.device)
+    fixed = state.free == 0
+    checks = (("seed", state.seed != ref.seed), ("cell types", state.cell_type != ref.cell_type),
+              ("free-vertex mask", (state.free != ref.free).flatten(1)),
+              ("fixed vertex positions", (fixed & (state.x != ref.x)).flatten(1)))
+    for name, differs in checks:
+        rows = differs.reshape(differs.shape[0], -1).any(1)
+        if bool(rows.any()):
+            b = int(torch.nonzero(rows)[0])
+            raise FileFormatError(f"{what} is of another sheet: its {name} differ from the ensemble's in "
+                                  f"tissue {b} (of {int(rows.sum())} tissue(s)); resume only from a "
+                                  "trajectory of this job")
+    problems = state_problems(state)
+    if problems:
+        raise FileFormatError(f"{what}: " + "; ".join(problems[:5]))
+
+
 class _CorruptGuard:
     """Context manager: h5py errors on corrupt data become :class:`FileFormatError`."""
 
@@ -570,9 +837,10 @@ class _CorruptGuard:
 
 
 def read_tissue(path: Path | str, frame: int = -1, run: str | None = None,
-                device: torch.device | str | None = None) -> Tissue:
-    """The batch at ``frame`` of a recorded run (see :class:`Trajectory`)."""
-    return Trajectory(path, run).tissue(frame, device)
+                device: torch.device | str | None = None, check: bool = True) -> Tissue:
+    """The batch at ``frame`` of a recorded run (see :class:`Trajectory` and its
+    :meth:`~Trajectory.tissue` for ``check``)."""
+    return Trajectory(path, run).tissue(frame, device, check)
 
 
 def write_tissue(path: Path | str, tissue: Tissue, source: Any = None, run: str = "run", step: int = 0,
@@ -580,17 +848,17 @@ def write_tissue(path: Path | str, tissue: Tissue, source: Any = None, run: str 
     """Write one batch as a single-frame run ``run`` (e.g. a final state) to ``path``.
 
     Other runs in the file are kept; an existing run of the same name is replaced
-    (``overwrite``) or, if not, appended to (its sizes must agree).
+    (``overwrite``) or, if not, appended to (its sizes must agree). The file is written
+    atomically (a copy of it, renamed over it once complete).
     """
     path = Path(path)
-    if overwrite and path.exists():
-        with _open(path, "a") as f:
-            if run in f:
-                del f[run]
     with TrajectoryWriter(path, every=None, final=False, source=source, run=run, mode="a",
-                          step_offset=0, metadata=metadata) as rec:
+                          step_offset=0, metadata=metadata, atomic=True) as rec:
+        if overwrite:
+            rec._drop_run()
         rec.write(tissue, step)
 
 
-__all__ = ["TISSUE_FIELDS", "Trajectory", "TrajectoryWriter", "edge_tension", "list_runs", "read_tissue",
-           "write_tissue"]
+__all__ = ["TISSUE_FIELDS", "Trajectory", "TrajectoryWriter", "check_resumes", "drawable_runs", "edge_tension",
+           "list_runs",
+           "read_tissue", "state_problems", "write_tissue"]
