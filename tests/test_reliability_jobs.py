@@ -158,6 +158,23 @@ def test_a_directory_holding_any_file_of_another_job_is_refused_by_name(jobs, tm
     assert not (tmp_path / named).exists()
 
 
+def test_a_killed_worker_jobs_directory_is_resumed_not_refused(tmp_path):
+    """A job over worker processes names itself in ``workers.json`` before its shards start:
+    killed, its directory holds shards and that file, and the same job resumes there."""
+    from torchvertex.results import JobIdentity, config_hash
+
+    h = config_hash(_config(workers=2))
+    (tmp_path / "shard-0").mkdir()
+    with pytest.raises(ForeignJobError, match="none of them names this job"):
+        runner.claim_run_dir(tmp_path, JobIdentity(h, h, "", 0))
+    (tmp_path / "workers.json").write_text(json.dumps({"config_hash": h, "scope": "study", "shards": 2}))
+    runner.claim_run_dir(tmp_path, JobIdentity(h, h, "", 0))
+    assert (tmp_path / "shard-0").is_dir()
+    other = config_hash(_config(workers=2, T=(2.5,)))
+    with pytest.raises(ForeignJobError, match="workers.json"):
+        runner.claim_run_dir(tmp_path, JobIdentity(other, other, "", 0))
+
+
 def test_unrelated_files_are_no_clash_and_are_kept(tmp_path):
     (tmp_path / "notes.md").write_text("mine")
     (tmp_path / "run.log").write_text("hydra's log")

@@ -500,9 +500,9 @@ def locked(out: Path | str | None) -> Iterator[None]:
 #: a job started where any of them is claims the directory (:func:`claim_run_dir`).
 JOB_FILES = ("results.parquet", "timeseries.parquet", "events.parquet", "final.h5", "final_geometry.npz",
              "job_summary.json", "summary.png", "config.json", "checkpoint.json", "checkpoint", "trajectory.h5",
-             "*_config.json", "shard-*")
+             "*_config.json", "shard-*", "workers.json")
 #: What else ``overwrite`` clears of the old job (its figures, tables and reports).
-OLD_JOB_FILES = ("*.parquet", "*.png", "*.h5", "*.npz", "*.csv", "*.txt", "stats", ".*.tmp")
+OLD_JOB_FILES = ("*.parquet", "*.png", "*.h5", "*.npz", "*.csv", "stats", ".*.tmp")
 
 
 def _matching(out: Path, patterns: tuple[str, ...]) -> list[str]:
@@ -516,7 +516,7 @@ def _matching(out: Path, patterns: tuple[str, ...]) -> list[str]:
 def run_dir_owners(out: Path) -> tuple[dict[str, dict], list[str]]:
     """Who the files of ``out`` belong to: ``(identities, unknown)``. ``identities``: by file
     name, the identity each names (a table's parquet metadata, the identity keys of
-    ``job_summary.json`` and ``checkpoint.json``, the config hash of ``config.json`` and
+    ``job_summary.json``, ``checkpoint.json`` and ``workers.json``, the config hash of ``config.json`` and
     ``<study>_config.json``); ``unknown``: the files that are unreadable or, but for a
     study's own tables (readable parquet files without identity), name no job."""
     identities: dict[str, dict] = {}
@@ -529,7 +529,7 @@ def run_dir_owners(out: Path) -> tuple[dict[str, dict], list[str]]:
             continue
         if found is not None:
             identities[name] = found
-    for name in _matching(out, ("job_summary.json", "checkpoint.json", "*config.json")):
+    for name in _matching(out, ("job_summary.json", "checkpoint.json", "workers.json", "*config.json")):
         try:
             data = json.loads((out / name).read_text())
             if name.endswith("config.json"):

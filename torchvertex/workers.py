@@ -12,7 +12,8 @@ every shard, and ``python -m torchvertex.sweep out_dir`` reads the shards as one
 A worker dies with its parent (``PR_SET_PDEATHSIG``), so a killed job leaves no
 orphaned process writing into its directory. The job's own directory is claimed for the
 job first (:func:`torchvertex.runner.claim_run_dir`: another job's files there are refused,
-or cleared with the config's ``overwrite``), and its merged ``job_summary.json`` carries the
+or cleared with the config's ``overwrite``; ``workers.json`` names the job there, so a killed
+job's shards are resumed), and its merged ``job_summary.json`` carries the
 job's config hash and its ``shards``, so that a sweep reads the shards as the jobs.
 """
 
@@ -34,6 +35,8 @@ log = logging.getLogger(__name__)
 
 #: Name of worker ``k``'s directory inside the job's.
 SHARD_DIR = "shard-{k}"
+#: The job's identity in its own directory while its workers run (``config_hash``, ``shards``).
+WORKERS_FILE = "workers.json"
 
 
 def _die_with_parent() -> None:
@@ -85,6 +88,9 @@ def run_shards(module: str, function: str, config: Any, out_dir: Path | str, n: 
     identity = JobIdentity(cfg_hash, cfg_hash, "", 0)
     claim_run_dir(out, identity, resume=getattr(config, "resume", True), overwrite=getattr(config, "overwrite", False))
     (out / "job_summary.json").unlink(missing_ok=True)  # running now: not finished
+    from .results import write_text
+
+    write_text(json.dumps({"config_hash": cfg_hash, "scope": "study", "shards": n}), out / WORKERS_FILE)
     ctx = mp.get_context("spawn")
     start = time.perf_counter()
     dirs = [out / SHARD_DIR.format(k=k) for k in range(n)]
@@ -114,4 +120,4 @@ def run_shards(module: str, function: str, config: Any, out_dir: Path | str, n: 
             "runs": sum(p["tissues"] for p in parts)}
 
 
-__all__ = ["SHARD_DIR", "run_shards", "shard_config"]
+__all__ = ["SHARD_DIR", "WORKERS_FILE", "run_shards", "shard_config"]
