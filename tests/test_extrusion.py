@@ -15,6 +15,7 @@ from torchvertex.extrusion import crushed_triangles, extrude
 from torchvertex.geometry import tissue_geometry
 from torchvertex.outcomes import PinchCriterion, patch_measures
 from torchvertex.tissue import CLOSED_FLAT, COLLAPSED, FAILED, PINCHED, REASON_NAMES, RUNNING
+from torchvertex.topology.junctions import split_manyfold
 
 torch.set_num_threads(1)
 CENTRE = 24  # the central cell of a 7 x 7 sheet
@@ -120,7 +121,7 @@ def test_batch_equals_single_runs_with_t2s():
 
 
 def test_random_t1_merge_t2_sequences_keep_every_invariant():
-    """≥ 10⁴ random T1s, merges and T2s on small sheets, invariants checked after each round."""
+    """≥ 10⁴ random T1s, merges, splits and T2s on small sheets, invariants checked after each round."""
     gen = torch.Generator().manual_seed(0)
     B = 64
     t = tv.hex_sheet(6, 6, batch_size=B, seed=list(range(B)))
@@ -133,6 +134,9 @@ def test_random_t1_merge_t2_sequences_keep_every_invariant():
         policy = "merge" if r % 10 == 9 else "intercalate"
         t, log = topo.transition(t, edges, policy=policy)
         counts[policy if policy == "merge" else "t1"] += int((log["kind"] != "kept").sum())
+        # many-fold vertices split again (by force, else a T1 could never reach their edges)
+        t, _, _ = split_manyfold(t, tv.Params(), None, torch.ones(B, dtype=torch.bool), threshold=0.05, factor=2.0,
+                                 min_threshold=0.0, new_length_factor=1.0, force=t.vertex_alive)
         tri = (t.sides == 3) & (torch.rand(t.sides.shape, generator=gen) < 0.5)
         t, rows, _ = extrude(t, tri, max_events=4)
         counts["t2"] += int(rows[:, -1].sum())

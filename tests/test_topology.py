@@ -299,7 +299,8 @@ def test_event_log_is_buffered_on_device_and_flushed():
     res = tv.simulate(sheet, pattern, tv.DynamicsConfig(t_max=1.2, **EULER), topology=tp)
     ev = tp.events()
     assert list(ev.columns) == ["tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy",
-                                "kind", "attempt", "cell", "cell_type", "nb_a", "nb_b", "nb_c"]
+                                "kind", "attempt", "cell", "cell_type", "nb_a", "nb_b", "nb_c", "vertex",
+                                "valence_before", "valence_after"]
     assert len(ev) == int(res.tissue.n_t1.sum()) == 2 and tp.dropped_events == 0
     assert ev["time"].between(0.5, 1.2).all()
 

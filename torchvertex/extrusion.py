@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 
 from .geometry import gather_loops
-from .halfedge import compact, gather_at, scatter_at, select_disjoint, sides_of
+from .halfedge import compact, gather_at, prev_half_edges, scatter_at, select_disjoint, sides_of, walk_vertex
 from .params import Value
 from .tissue import RUNNING, Tissue, build_loops
 
@@ -58,13 +58,14 @@ def crushed_triangles(tissue: Tissue, short: torch.Tensor, A0: Value, t2_area: f
     return crushed & roomy, crushed & ~roomy
 
 
-def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: int = 3
+def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: int = 3, max_valence: int = 8
             ) -> tuple[Tissue, torch.Tensor, torch.Tensor]:
     """Extrude the crushed triangles ``crushed`` ``[B, C]`` that can be (module docstring).
 
-    Returns the new batch, the event rows ``[B * M, 8]`` (tissue, time, cell, cell type,
-    the three neighbours, valid flag) and ``[B]`` the number of candidates refused (their
-    vertices are not interior, 3-fold and alike).
+    Returns the new batch, the event rows ``[B * M, 11]`` (tissue, time, cell, cell type,
+    the three neighbours, the surviving vertex ``v_0``, its valence before and after, valid
+    flag) and ``[B]`` the number of candidates refused (their vertices are not interior,
+    alike, or their merged valence would exceed ``max_valence``).
     """
     B, C = tissue.batch_size, tissue.n_cells
     dev = tissue.device
@@ -77,13 +78,19 @@ def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: 
     h = torch.stack([h0, h1, gather_at(nxt, h1)], -1)  # [B, M, 3]
     t = h ^ 1
     v, N, s = gather_at(org, h), gather_at(face, t), gather_at(nxt, t)
-    t_prev = t.roll(1, -1)
-    three_fold = (gather_at(nxt, s ^ 1) == t_prev).all(-1)
+    out, around, closed, inner = (w.view(B, M, 3, *w.shape[2:]) for w in
+                                  walk_vertex(nxt, face, h.view(B, 3 * M), max_valence))
+    valence = (out >= 0).sum(-1)  # [B, M, 3]
+    pairs = [(0, 1), (1, 2), (2, 0)]  # the cells round two corners: T and the neighbour between them only
+    only = torch.stack([((around[:, :, a].unsqueeze(-1) == around[:, :, b].unsqueeze(-2))
+                         & (around[:, :, a] >= 0).unsqueeze(-1)).sum((-1, -2)) == 2 for a, b in pairs], -1).all(-1)
+    fits = (valence - 2).sum(-1) <= max_valence
     free = tissue.free.gather(1, v.flatten(1).unsqueeze(-1).expand(B, 3 * M, 3)).view(B, M, 3, 3)
     alike = (free == free[:, :, :1]).all(-1).all(-1) & free[:, :, 0].any(-1)
     distinct = (N[..., 0] != N[..., 1]) & (N[..., 1] != N[..., 2]) & (N[..., 0] != N[..., 2])
-    ok = cand & (N >= 0).all(-1) & distinct & three_fold & alike & (sides_of(tissue, N) >= 4).all(-1)
-    cells = torch.cat([T.unsqueeze(-1), N], -1)
+    ok = (cand & (N >= 0).all(-1) & distinct & closed.all(-1) & inner.all(-1) & only & fits & alike
+          & (sides_of(tissue, N) >= 4).all(-1))
+    cells = torch.cat([T.unsqueeze(-1), around.flatten(2)], -1)  # T and every cell round its corners
     xl = tissue.x.gather(1, v.flatten(1).unsqueeze(-1).expand(B, 3 * M, 3)).view(B, M, 3, 3)
     d1, d2 = xl[:, :, 1] - xl[:, :, 0], xl[:, :, 2] - xl[:, :, 0]
     area = torch.linalg.vector_norm(torch.cross(d1, d2, dim=-1), dim=-1)
@@ -93,18 +100,20 @@ def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: 
 
     w3 = win.unsqueeze(-1).expand(B, M, 3)
     v0 = v[..., 0]
-    nxt_new = scatter_at(nxt, torch.cat([s.roll(-1, -1) ^ 1, h, t], -1), torch.cat([s, h, t], -1),
-                         torch.cat([w3, w3, w3], -1))
-    org_new = scatter_at(org, torch.cat([s[..., 1:], h, t], -1), v0.unsqueeze(-1).expand(B, M, 8),
-                         torch.cat([w3[..., 1:], w3, w3], -1))
+    p = gather_at(prev_half_edges(nxt), t)  # arrives at v_{k+1} in N_k (s_{k+1} ^ 1 at a 3-fold corner)
+    nxt_new = scatter_at(nxt, torch.cat([p, h, t], -1), torch.cat([s, h, t], -1), torch.cat([w3, w3, w3], -1))
+    leaving = torch.cat([out[:, :, 1:].flatten(2), h, t], -1)  # every half-edge leaving v_1, v_2, and T's
+    org_new = scatter_at(org, leaving, v0.unsqueeze(-1).expand_as(leaving), win.unsqueeze(-1) & (leaving >= 0))
     fs_n = gather_at(fs, N)
-    fs_new = scatter_at(fs, cells, torch.cat([torch.full_like(T, -1).unsqueeze(-1), torch.where(fs_n == t, s, fs_n)],
-                                             -1), win.unsqueeze(-1).expand(B, M, 4))
+    tnp = torch.cat([T.unsqueeze(-1), N], -1)
+    fs_new = scatter_at(fs, tnp, torch.cat([torch.full_like(T, -1).unsqueeze(-1), torch.where(fs_n == t, s, fs_n)],
+                                           -1), win.unsqueeze(-1).expand(B, M, 4))
     centre = torch.where(free[:, :, 0], xl.mean(2), xl[:, :, 0])
     x_new = scatter_at(tissue.x, v0, centre, win)
-    touched = torch.where(win.unsqueeze(-1), cells, 0).view(B, -1)
+    changed = win.unsqueeze(-1) & (cells >= 0)
+    touched = torch.where(changed, cells, 0).view(B, -1)
     loops, loop_he, _ = build_loops(org_new, nxt_new, gather_at(fs_new, touched), tissue.max_sides)
-    changed = win.unsqueeze(-1).expand(B, M, 4).reshape(B, -1)
+    changed = changed.view(B, -1)
     new = tissue.replace(
         x=x_new, origin=org_new.to(torch.int32), next=nxt_new.to(torch.int32), face_start=fs_new.to(torch.int32),
         loops=scatter_at(tissue.loops, touched, loops, changed),
@@ -114,7 +123,8 @@ def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: 
         n_t2=tissue.n_t2 + win.sum(1),
     )
     cols = [torch.arange(B, device=dev).unsqueeze(1).expand(B, M), tissue.t.unsqueeze(1).expand(B, M), cell,
-            gather_at(tissue.cell_type, T), N[..., 0], N[..., 1], N[..., 2], win]
+            gather_at(tissue.cell_type, T), N[..., 0], N[..., 1], N[..., 2], v0, valence[..., 0],
+            (valence - 2).sum(-1), win]
     rows = torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))
     return new, rows, (cand & ~ok).sum(1)
 

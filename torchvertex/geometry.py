@@ -66,13 +66,20 @@ def geometry(x: torch.Tensor, loops: torch.Tensor, mask: torch.Tensor) -> Geomet
         loops: ``[B, C, K]`` padded vertex loops.
         mask: ``[B, C, K]`` true on real loop slots.
     """
-    xl = gather_loops(x, loops)
+    return loop_geometry(gather_loops(x, loops), mask)
+
+
+def loop_geometry(xl: torch.Tensor, mask: torch.Tensor) -> Geometry:
+    """:func:`geometry` from the loop positions ``xl`` ``[B, C, K, 3]`` themselves (padding
+    repeats the first vertex; ``mask`` ``[B, C, K]`` true on the slots whose edge to the next
+    slot is real). Positions given per loop slot let a vertex shared by several cells be
+    differentiated cell by cell (:func:`torchvertex.topology.junctions.corner_forces`)."""
     first = xl[:, :, 0]
     xr = xl - first.unsqueeze(2)
     xn = torch.roll(xr, -1, dims=2)
     vec_area = 0.5 * cross(xr, xn).sum(2)
     area = safe_norm(vec_area)
-    normal = vec_area / area.clamp_min(torch.finfo(x.dtype).tiny).unsqueeze(-1)
+    normal = vec_area / area.clamp_min(torch.finfo(xl.dtype).tiny).unsqueeze(-1)
     edge_vec = xn - xr
     length = safe_norm(edge_vec, mask)
     return Geometry(loop_x=xr, first=first, edge_vec=edge_vec, edge_length=length,

@@ -748,9 +748,10 @@ class _Batch:
 
 
 def _row_free(topo: Any) -> bool:
-    """Whether a topology pass holds nothing per row (one policy, no energy rule's pattern)."""
+    """Whether a topology pass holds nothing per row (one policy, no energy rule's or split's pattern)."""
     for obj in (topo, getattr(topo, "t1", None)):
-        if obj is not None and (len(getattr(obj, "policies", ())) > 1 or getattr(obj, "energy_rule", None) is not None):
+        if obj is not None and (len(getattr(obj, "policies", ())) > 1 or getattr(obj, "energy_rule", None) is not None
+                                or getattr(obj, "split_pattern", None) is not None):
             return False
     return True
 

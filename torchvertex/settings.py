@@ -94,11 +94,21 @@ class PinchConfig:
     every: int = 10
 
 
+#: The junction policies of :attr:`TopologyConfig.junctions`.
+JUNCTION_POLICIES = ("paper", "resolve", "energy")
+
+
 @dataclass(frozen=True)
 class TopologyConfig:
     """T1 policy and threshold (the ``topology`` config group; :class:`torchvertex.topology.T1Pass`).
 
     Attributes:
+        junctions: how short junctions are resolved: ``paper`` (default: ``policy`` below,
+            the paper's rule: intercalate at threshold, with the stochastic resolution of
+            stubborn junctions), ``resolve`` (every short edge merges into a many-fold
+            vertex, which splits by force, :mod:`torchvertex.topology.junctions`; ``policy``,
+            the stochastic settings and ``energy_rule`` are then not used) or ``energy``
+            (``policy`` with the energy rule: a T1 kept only if it does not raise the energy).
         policy: ``intercalate``, ``merge`` or ``stochastic`` (noisy resolution of stubborn
             junctions, which breaks T1 storms on the cable).
         threshold: a fixed T1 length, or ``None`` for ``threshold_factor · |σ| · η · Δt``.
@@ -125,6 +135,7 @@ class TopologyConfig:
             ``dynamics.compile`` (the ``compile`` argument of :meth:`build`).
     """
 
+    junctions: str = "paper"
     policy: str = "stochastic"
     threshold: float | None = None
     threshold_factor: float = 2.0
@@ -141,6 +152,10 @@ class TopologyConfig:
     pinch: PinchConfig = field(default_factory=PinchConfig)
     compile: bool | None = None
 
+    def __post_init__(self) -> None:
+        if self.junctions not in JUNCTION_POLICIES:
+            raise ConfigError(f"topology.junctions = {self.junctions!r}; choose one of {JUNCTION_POLICIES}")
+
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch", compile: bool = False) -> Any:
         """The :class:`torchvertex.topology.T1Pass` these settings describe (``compile``: its
         ``compile`` where :attr:`compile` is ``None``)."""
@@ -151,11 +166,13 @@ class TopologyConfig:
         stochastic = StochasticResolution(window_steps=self.window_steps, flip_probability=self.flip_probability,
                                           max_angle=self.max_angle, length_spread=self.length_spread,
                                           merge_after=self.merge_after)
-        return T1Pass(self.policy, threshold=self.threshold, mobility=mobility,
+        policy = "resolve" if self.junctions == "resolve" else self.policy
+        energy_rule = self.junctions == "energy" or (self.energy_rule and self.junctions == "paper")
+        return T1Pass(policy, threshold=self.threshold, mobility=mobility,
                       threshold_factor=self.threshold_factor, min_threshold=self.min_threshold,
                       new_length_factor=self.new_length_factor,
                       stochastic=stochastic, pattern=pattern, pinch=pinch, t2_area=self.t2_area,
-                      energy_rule=self.energy_rule, max_events=self.max_events,
+                      energy_rule=energy_rule, max_events=self.max_events,
                       compile=compile if self.compile is None else self.compile)
 
 

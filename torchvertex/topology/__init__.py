@@ -45,13 +45,18 @@ test skips steps with no short edge, see ``skip_idle``):
    the tension itself follows from the :class:`~torchvertex.Pattern` at the next resolve,
    since it depends on the pair of cell types of the edge.
 
-Policies (per run, or one per tissue) are ``"intercalate"``, ``"merge"`` and
-``"stochastic"`` (see :class:`StochasticResolution` for what the noise does).
+Policies (per run, or one per tissue) are ``"intercalate"``, ``"merge"``, ``"stochastic"``
+(see :class:`StochasticResolution` for what the noise does) and ``"resolve"``: every short
+edge merges, and after the kernel every many-fold vertex of those tissues is tested and
+split along the split that separates fastest, if any does (:mod:`.junctions`). Under
+``"stochastic"``, ``"merge"`` and ``"resolve"`` a short edge at a many-fold vertex merges
+into it (a T1 needs two 3-fold ends); ``"intercalate"`` makes T1s only.
 
 The package is split by concern: :mod:`.kernel` (eligibility and the batched resolution),
 :mod:`.t1pass` (the pass, its event log and :func:`transition`), :mod:`.compiled` (the
 detection and the kernel ``torch.compile``-d, ``T1Pass(compile=True)``), :mod:`.invariants`
-(mesh checks); pinch-off and collapse detection live in :mod:`torchvertex.outcomes`.
+(mesh checks), :mod:`.junctions` (many-fold vertices split by force); pinch-off and collapse
+detection live in :mod:`torchvertex.outcomes`.
 """
 
 from ..outcomes import NoPatchError, PinchCriterion
@@ -60,11 +65,14 @@ from .kernel import (
     INTERCALATE,
     KIND_KEPT,
     KIND_MERGE,
+    KIND_SPLIT,
     KIND_T1,
     KIND_T2,
     KINDS,
+    LOG_COLUMNS,
     MERGE,
     POLICIES,
+    RESOLVE,
     STOCHASTIC,
     StochasticResolution,
     eligible_edges,
@@ -72,7 +80,8 @@ from .kernel import (
 from .t1pass import T1Pass, ThresholdError, UnknownPolicyError, transition
 
 __all__ = [
-    "INTERCALATE", "KIND_KEPT", "KIND_MERGE", "KIND_T1", "KIND_T2", "MERGE", "STOCHASTIC", "eligible_edges",
+    "INTERCALATE", "KIND_KEPT", "KIND_MERGE", "KIND_SPLIT", "KIND_T1", "KIND_T2", "LOG_COLUMNS", "MERGE", "RESOLVE",
+    "STOCHASTIC", "eligible_edges",
     "KINDS", "POLICIES", "NoPatchError", "PinchCriterion", "StochasticResolution", "T1Pass", "ThresholdError",
     "TopologyError", "UnknownPolicyError", "check_topology", "euler_characteristic", "topology_problems",
     "transition",

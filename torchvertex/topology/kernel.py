@@ -33,12 +33,15 @@ from ..params import Value
 from ..patterning import Pattern
 from ..tissue import FAILED, REASON_OVERFLOW, RUNNING, Tissue, build_loops
 
-POLICIES = ("intercalate", "merge", "stochastic")
-INTERCALATE, MERGE, STOCHASTIC = 0, 1, 2
+POLICIES = ("intercalate", "merge", "stochastic", "resolve")
+INTERCALATE, MERGE, STOCHASTIC, RESOLVE = 0, 1, 2, 3
 #: Event kinds of the log: a T1, a stochastic attempt that kept the neighbours, a merge,
-#: a T2 extrusion.
-KINDS = ("t1", "kept", "merge", "t2")
-KIND_T1, KIND_KEPT, KIND_MERGE, KIND_T2 = 0, 1, 2, 3
+#: a T2 extrusion, the split of a many-fold vertex (:mod:`.junctions`).
+KINDS = ("t1", "kept", "merge", "t2", "split")
+KIND_T1, KIND_KEPT, KIND_MERGE, KIND_T2, KIND_SPLIT = 0, 1, 2, 3, 4
+#: Columns of an event-log row, in order (the kernel's rows carry a last "valid" flag).
+LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
+               "cell", "cell_type", "nb_a", "nb_b", "nb_c", "vertex", "valence_before", "valence_after")
 
 # ---------------------------------------------------------------------- options
 @dataclass(frozen=True)
@@ -150,7 +153,7 @@ def resolve(
     """Resolve the short edges ``short`` ``[B, E]`` (lengths ``[B, E]``) of every tissue.
 
     ``policy`` ``[B]`` holds each tissue's policy code. Returns the new tissue, the
-    event-log rows ``[B * M, 16]`` (the last column flags the real events) and ``[B]`` the
+    event-log rows ``[B * M, 19]`` (the last column flags the real events) and ``[B]`` the
     T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
     reason "loop overflow"), and ``[B]`` the T1s the energy rule turned into kept events.
     With ``energy_rule`` (the run's pattern) a T1 that would raise the energy is kept
@@ -185,8 +188,8 @@ def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch:
     out, faces, closed, inner = walk_vertex(nxt, face, ht, max_valence)
     (out_i, out_j), (faces_i, faces_j) = out.split(M, 1), faces.split(M, 1)
     (closed_i, closed_j), (inner_i, inner_j) = closed.split(M, 1), inner.split(M, 1)
-    three_i = closed_i & (out_i[..., 3:] < 0).all(-1) & (out_i[..., 2] >= 0)
-    three_j = closed_j & (out_j[..., 3:] < 0).all(-1) & (out_j[..., 2] >= 0)
+    val_i, val_j = (out_i >= 0).sum(-1), (out_j >= 0).sum(-1)
+    three_i, three_j = closed_i & (val_i == 3), closed_j & (val_j == 3)
     free = tissue.free.any(-1)
     movable = gather_at(free, i) & gather_at(free, j) & closed_i & closed_j & inner_i & inner_j
     four = torch.stack([A, Bc, Cc, D], -1)
@@ -196,16 +199,22 @@ def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch:
     now = tissue.t.unsqueeze(1)
     window = torch.clamp_min(stoch.window_steps * tissue.dt, stoch.window_time).unsqueeze(1)
     recent = (pol == STOCHASTIC) & (now - gather_at(tissue.edge_t1_time, e) <= window)
-    is_merge = pol == MERGE
+    # an edge at a many-fold vertex merges into it (a T1 needs two 3-fold ends); "intercalate"
+    # makes T1s only (it never makes a many-fold vertex; transition() keeps its word)
+    is_merge = (pol == MERGE) | (pol == RESOLVE) | ((pol == STOCHASTIC) & ((val_i > 3) | (val_j > 3)))
     if stoch.merge_after is not None:
         is_merge = is_merge | (recent & (gather_at(tissue.edge_t1_count, e) >= stoch.merge_after))
     roomy = (sides[..., 2] < K) & (sides[..., 3] < K)
     basic = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc)
-    ok = basic & (is_merge | (three_i & three_j & distinct & roomy))
+    # a merge joins the cells of both vertices at one: they may share only A and B (else a
+    # cell would visit the new vertex twice), and the new valence must fit the walks
+    shared = ((faces_i.unsqueeze(-1) == faces_j.unsqueeze(-2)) & (faces_i >= 0).unsqueeze(-1)).sum((-1, -2))
+    mergeable = (shared == 2) & (val_i + val_j - 2 <= max_valence)
+    ok = basic & torch.where(is_merge, mergeable, three_i & three_j & distinct & roomy)
     no_room = basic & ~is_merge & three_i & three_j & distinct & ~roomy
     return dict(e=e, h=h, t=t, hn=hn, tn=tn, hp=hp, tp=tp, i=i, j=j, A=A, Bc=Bc, Cc=Cc, D=D, out_j=out_j,
                 cells=torch.cat([faces_i, faces_j], -1), four=four, pol=pol, now=now, recent=recent,
-                is_merge=is_merge, ok=ok, no_room=no_room, nxt=nxt, org=org, face=face)
+                is_merge=is_merge, ok=ok, no_room=no_room, nxt=nxt, org=org, face=face, val_i=val_i, val_j=val_j)
 
 
 def _choose(tissue: Tissue, j: dict[str, torch.Tensor], lengths: torch.Tensor, stoch: StochasticResolution,
@@ -324,15 +333,18 @@ def _rewire(tissue: Tissue, j: dict[str, torch.Tensor], x_new: torch.Tensor) -> 
 
 
 def _event_rows(tissue: Tissue, j: dict[str, torch.Tensor]) -> torch.Tensor:
-    """``[B * M, 16]`` event-log rows of the pass (the last column flags real events)."""
+    """``[B * M, 19]`` event-log rows of the pass (:data:`LOG_COLUMNS`; the last column flags
+    real events). ``vertex`` is the surviving vertex ``i``; its valence before the event and
+    after (3 and 3 for a T1 or a kept re-extension, ``k_i`` and ``k_i + k_j − 2`` for a merge)."""
     t1, kept, merge, A, Bc = j["t1"], j["kept"], j["merge"], j["A"], j["Bc"]
     B, M = t1.shape
     kind = torch.where(t1, KIND_T1, torch.where(kept, KIND_KEPT, KIND_MERGE))
     none = torch.full_like(A, -1)
+    after = torch.where(merge, j["val_i"] + j["val_j"] - 2, j["val_i"])
     cols = [
         torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), j["now"].expand(B, M), j["e"],
         torch.where(t1 | merge, A, none), torch.where(t1 | merge, Bc, none),
         torch.where(t1, j["Cc"], none), torch.where(t1, j["D"], none), j["pol"], kind, j["count"], none, none, none,
-        none, none, j["ev"],
+        none, none, j["i"], j["val_i"], after, j["ev"],
     ]
     return torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))

@@ -21,10 +21,13 @@ from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
 from .invariants import check_topology, euler_characteristic
+from .junctions import manyfold, split_manyfold
 from .kernel import (
     KIND_T2,
     KINDS,
+    LOG_COLUMNS,
     POLICIES,
+    RESOLVE,
     StochasticResolution,
     eligible_edges,
     resolve,
@@ -32,8 +35,7 @@ from .kernel import (
     t2_candidates,
 )
 
-_LOG_COLUMNS = ("tissue", "time", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "policy", "kind", "attempt",
-                "cell", "cell_type", "nb_a", "nb_b", "nb_c")
+_LOG_COLUMNS = LOG_COLUMNS
 
 
 class ThresholdError(ConfigError):
@@ -72,7 +74,9 @@ class T1Pass:
     :meth:`events` gives the event log.
 
     Args:
-        policy: ``"intercalate"``, ``"merge"`` or ``"stochastic"``, or one name per tissue.
+        policy: ``"intercalate"``, ``"merge"``, ``"stochastic"`` or ``"resolve"`` (every short
+            edge merges; many-fold vertices split by force, :mod:`.junctions`), or one name
+            per tissue.
         threshold: a fixed T1 length; ``None`` (default) uses
             ``threshold_factor · |σ_ij| · mobility · Δt`` per edge and tissue.
         mobility: ``η`` of the dynamics (for the default threshold).
@@ -85,7 +89,9 @@ class T1Pass:
         stochastic: settings of the ``"stochastic"`` policy (default
             :class:`StochasticResolution()`).
         pattern: the run's pattern: used to check, at construction, that the pinch
-            criterion's patch type exists, and by the energy rule.
+            criterion's patch type exists, by the energy rule and for the tension of the
+            edge a split of a many-fold vertex makes (``"resolve"``; without it, see
+            :func:`.junctions.pair_tension`).
         energy_rule: keep a T1 only if it does not raise the energy against the unflipped
             edge rescaled to the same length (VertAX's rule, :mod:`torchvertex.flipcheck`);
             a rejected T1 is logged as ``"kept"`` and counted in
@@ -162,6 +168,8 @@ class T1Pass:
         if energy_rule and pattern is None:
             raise ConfigError("energy_rule needs the run's pattern: T1Pass(..., pattern=pattern)")
         self.energy_rule = pattern if energy_rule else None
+        #: the pattern the splits of ``"resolve"`` read the new edge's tension from (per row)
+        self.split_pattern = pattern if "resolve" in self.policies else None
         self.threshold = threshold
         self.mobility = float(mobility)
         self.threshold_factor = float(threshold_factor)
@@ -213,6 +221,8 @@ class T1Pass:
             self.policies = tuple(self.policies[int(i)] for i in index)
         if self.energy_rule is not None:
             self.energy_rule = self.energy_rule.select(index)
+        if self.split_pattern is not None:
+            self.split_pattern = self.split_pattern.select(index)
         self._codes = None
 
     # ---------------------------------------------------------------- public
@@ -263,6 +273,8 @@ class T1Pass:
             if self.energy_rule is not None:
                 self._count_refusals("t1_energy", rejected)
             length = None  # the T1s moved vertices
+        if "resolve" in self.policies:
+            tissue = self._split(tissue, params, skip)
         if self.t2_area is not None:
             tissue = self._extrude(tissue, params, threshold, length, skip)
         self._calls += 1
@@ -304,6 +316,21 @@ class T1Pass:
         return (tissue.put(rows, sub, new), log, whole.index_copy(0, rows, capacity.to(whole.dtype)),
                 whole.index_copy(0, rows, rejected.to(whole.dtype)))
 
+    def _split(self, tissue: Tissue, params: Params, skip: bool) -> Tissue:
+        """The many-fold vertices of the ``"resolve"`` tissues that separate, split
+        (:func:`.junctions.split_manyfold`; with ``skip``, only when there is one)."""
+        active = self.policy_codes(tissue) == RESOLVE
+        if skip and not bool(any_true(manyfold(tissue) & active.unsqueeze(1))):
+            return tissue
+        tissue, rows, refused = split_manyfold(
+            tissue, params, self.split_pattern, active, threshold=self.threshold,
+            factor=self.threshold_factor * self.mobility, min_threshold=self.min_threshold,
+            new_length_factor=self.new_length_factor, max_vertices=self.max_events, rounds=self.rounds,
+            max_valence=self.max_valence)
+        self._log(rows)
+        self._count_refusals("split_refused", refused)
+        return tissue
+
     def _extrude(self, tissue: Tissue, params: Params, threshold: torch.Tensor, length: torch.Tensor | None,
                  skip: bool) -> Tissue:
         """The T2 part of the pass: extrude the crushed triangles of every tissue (``length``:
@@ -318,13 +345,14 @@ class T1Pass:
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(any_true(crushed)):
             return tissue
-        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds)
+        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds, self.max_valence)
         self._count_refusals("t2_refused", refused)
         n = rows.shape[0]
         minus = torch.full((n,), -1.0, dtype=rows.dtype, device=rows.device)
         kind = torch.full_like(minus, KIND_T2)
         cols = [rows[:, 0], rows[:, 1], minus, minus, minus, minus, minus, minus, kind, torch.zeros_like(minus),
-                rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 7]]
+                rows[:, 2], rows[:, 3], rows[:, 4], rows[:, 5], rows[:, 6], rows[:, 7], rows[:, 8], rows[:, 9],
+                rows[:, 10]]
         self._log(torch.stack(cols, -1))
         return tissue
 
@@ -338,13 +366,16 @@ class T1Pass:
         ``t1_capacity`` (a T1 that would give a cell more than ``max_sides`` sides; the
         tissue stops with reason "loop overflow"), ``t2_blocked`` (a crushed triangle next to
         a cell of fewer than 4 sides or the outside) and ``t2_refused`` (a crushed triangle
-        whose vertices are not interior, 3-fold or alike) and, with the energy rule,
-        ``t1_energy`` (a T1 that would have raised the energy, kept instead)."""
+        whose vertices are not interior or alike, or whose merged vertex would exceed
+        ``max_valence``), with the energy rule ``t1_energy`` (a T1 that would have raised
+        the energy, kept instead) and with ``"resolve"`` ``split_refused`` (a many-fold
+        vertex that separates but has no dead edge or vertex slot, or whose new edge would
+        give a cell more than ``max_sides`` sides)."""
         return {k: int(v) for k, v in self._refused.items()}
 
     # ------------------------------------------------------------ event log
     def _log(self, rows: torch.Tensor) -> None:
-        """Append event rows ``[B * M, 16]`` (last column: valid) to the device buffer."""
+        """Append event rows ``[B * M, 19]`` (:data:`LOG_COLUMNS`, then a valid flag) to the device buffer."""
         if self._buffer is None or self._buffer.device != rows.device:
             self._buffer = torch.zeros(self.log_capacity + 1, len(_LOG_COLUMNS), dtype=torch.float64,
                                        device=rows.device)
@@ -379,17 +410,24 @@ class T1Pass:
 
         Columns: ``tissue, time, edge`` (permanent edge id), ``lost_a, lost_b`` (cells that
         lost their shared edge, ``-1`` when none), ``gained_a, gained_b`` (cells that gained
-        one), ``policy`` (name), ``kind`` (``"t1"``, ``"kept"``, ``"merge"`` or ``"t2"``),
+        one), ``policy`` (name), ``kind`` (``"t1"``, ``"kept"``, ``"merge"``, ``"t2"`` or
+        ``"split"``),
         ``attempt`` (the junction's attempt number, its ``edge_t1_count`` after the event),
         and for a T2 (``-1`` otherwise) ``cell`` (the extruded cell), ``cell_type`` (its
         type index into ``tissue.type_names``) and ``nb_a, nb_b, nb_c`` (its three
-        neighbours, which lost a side each).
+        neighbours, which lost a side each); ``vertex`` (the surviving vertex: ``i`` of the
+        edge, the T2's ``v_0``, the split vertex), ``valence_before`` and ``valence_after``
+        (its live edges before and after; a split's new vertex has
+        ``valence_before − valence_after + 2``). For a split, ``gained_a, gained_b`` are the
+        cells that now share the new edge and ``lost_a, lost_b`` the pair that lost contact
+        at the junction's last merge, when the split exchanges neighbours (a T1, counted in
+        ``n_t1``), ``-1`` when it restores them.
         """
         self.flush()
         data = np.concatenate(self._chunks) if self._chunks else np.zeros((0, len(_LOG_COLUMNS)))
         df = pd.DataFrame(data, columns=list(_LOG_COLUMNS))
         for c in ("tissue", "edge", "lost_a", "lost_b", "gained_a", "gained_b", "attempt", "cell", "cell_type", "nb_a",
-                  "nb_b", "nb_c"):
+                  "nb_b", "nb_c", "vertex", "valence_before", "valence_after"):
             df[c] = df[c].astype(np.int64)
         df["policy"] = pd.Categorical.from_codes(df["policy"].astype(np.int64), categories=list(POLICIES))
         df["kind"] = pd.Categorical.from_codes(df["kind"].astype(np.int64), categories=list(KINDS))

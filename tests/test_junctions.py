@@ -1,0 +1,239 @@
+"""Many-fold vertices and their resolution by force (issue 33)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+import torchvertex as tv
+from torchvertex import export, trajectory
+from torchvertex import topology as topo
+from torchvertex.extrusion import extrude
+from torchvertex.runner import state_at
+from torchvertex.settings import SheetConfig, TopologyConfig
+from torchvertex.studies import budding
+from torchvertex.studies.intercalation import central_edge
+from torchvertex.tissue import FAILED, RUNNING
+from torchvertex.topology import junctions
+
+torch.set_num_threads(1)
+
+TYPES = ("cell", "ab", "cd")
+TINY = SheetConfig(nx=8, ny=9, patch_radius=1.6, z_noise=0.3, max_sides=16)
+EULER = dict(integrator="euler", dt0=1e-2, dt_max=1e-2, force_tol=1e-9)
+
+
+def four_cells(t: tv.Tissue, e: int, b: int = 0) -> tuple[int, int, int, int]:
+    """Cells A, B sharing edge ``e`` and C, D at its ends."""
+    nxt, face = t.next[b].long(), t.face[b].long()
+    return int(face[2 * e]), int(face[2 * e + 1]), int(face[nxt[2 * e + 1] ^ 1]), int(face[nxt[2 * e] ^ 1])
+
+
+def four_fold(s_ab: float, s_cd: float, batch: int = 1, z_noise: float = 0.0, noise: float = 0.0
+              ) -> tuple[tv.Tissue, tv.Pattern, tuple[int, int, int, int]]:
+    """A sheet whose central edge merged into a four-fold vertex; the cells A, B that lost
+    contact are typed ``ab``, the cells C, D at its ends ``cd``: ``s_ab`` is the tension of a
+    new A|B edge (the split that restores them), ``s_cd`` of a new C|D edge (the T1)."""
+    t = tv.hex_sheet(6, 6, type_names=TYPES, batch_size=batch, z_noise=z_noise, seed=list(range(batch)))
+    e = central_edge(t)
+    A, B, C, D = four_cells(t, e)
+    ty = t.cell_type.clone()
+    ty[:, [A, B]], ty[:, [C, D]] = 1, 2
+    pat = tv.Pattern.build(TYPES, tension={("ab", "ab"): s_ab, ("cd", "cd"): s_cd},
+                           noise={("ab", "ab"): noise, ("cd", "cd"): noise})
+    merged, _ = topo.transition(t.replace(cell_type=ty), [e] * batch, policy="merge")
+    return merged, pat, (A, B, C, D)
+
+
+def valence_counts(t: tv.Tissue, b: int = 0) -> list[int]:
+    return junctions.valences(t)[b][t.vertex_alive[b]].bincount(minlength=6).tolist()
+
+
+# ------------------------------------------------------------------ forces
+def test_corner_forces_add_up_to_the_vertex_forces():
+    t, pat, _ = four_fold(1.0, 1.0, z_noise=0.2)
+    t, _ = topo.transition(t, [central_edge(t) + 1], policy="merge")  # and a rosette where it fits
+    pat = dataclasses.replace(pat, c=pat.c + 0.3, has_bending=True)
+    params = pat.resolve(t)
+    cells = torch.arange(t.n_cells).unsqueeze(0)
+    f_out, f_in, _ = junctions.corner_forces(t, params, cells)
+    mask = t.loop_mask[0]
+    total = torch.zeros(t.n_vertices, 3, dtype=t.dtype).index_add_(0, t.loops[0][mask].long(),
+                                                                     (f_out + f_in)[0][mask])
+    exact = tv.forces(t, params)[0]
+    alive = t.vertex_alive[0]
+    assert max(valence_counts(t)[4:]) > 0
+    torch.testing.assert_close(total[alive], exact[alive], rtol=0, atol=1e-12)
+
+
+def test_separation_rate_is_the_relative_speed_of_a_vanishing_split():
+    """The rate of the chosen split is ``(f_w − f_v)·d`` of the split made with a new edge of
+    length 1e-7 (forces by autograd on the split sheet, new edge's tension from the pattern's
+    rule, noise included)."""
+    t, pat, _ = four_fold(3.0, 0.5, z_noise=0.1, noise=0.3)
+    params = pat.resolve(t)
+    stars = junctions._stars(t, junctions.manyfold(t), 8, 8)
+    junctions.split_rates(t, params, pat, stars)
+    best, opt = stars["w"].max(-1)
+    m = int(best[0].argmax())
+    d = stars["d"][0, m, int(opt[0, m])]
+    new, rows, _ = junctions.split_manyfold(t, params, pat, torch.ones(1, dtype=torch.bool), threshold=1e-7,
+                                            factor=2.0, min_threshold=0.0, new_length_factor=1.0)
+    row = rows[rows[:, -1] > 0]
+    assert len(row) == 1
+    e, v = int(row[0, 2]), int(row[0, 15])
+    w = int(torch.nonzero(new.vertex_alive[0] & ~t.vertex_alive[0])[0])
+    resolved = pat.resolve(new)
+    assert float(resolved.sigma[0, e]) == pytest.approx(float(stars["sigma"][0, m, int(opt[0, m])]), rel=1e-12)
+    f = tv.forces(new, resolved)[0]
+    assert float((f[w] - f[v]) @ d) == pytest.approx(float(best[0, m]), rel=1e-4)
+    topo.check_topology(new, euler=topo.euler_characteristic(t))
+
+
+# --------------------------------------------------------- the two cases
+@pytest.mark.parametrize(("s_ab", "s_cd", "gained"), [(4.0, 0.2, "CD"), (0.2, 4.0, "AB")])
+def test_four_fold_vertex_splits_the_way_its_tensions_favour(s_ab, s_cd, gained):
+    t, pat, (A, B, C, D) = four_fold(s_ab, s_cd)
+    tp = topo.T1Pass("resolve", pattern=pat, debug=True)
+    res = tv.simulate(t, pat, tv.DynamicsConfig(t_max=0.5, **EULER), topology=tp)
+    ev = tp.events()
+    assert list(ev["kind"]) == ["split"] and ev.loc[0, "valence_before"] == 4 and ev.loc[0, "valence_after"] == 3
+    pair = {int(ev.loc[0, "gained_a"]), int(ev.loc[0, "gained_b"])}
+    assert pair == ({C, D} if gained == "CD" else {A, B})
+    assert int(res.tissue.n_t1[0]) == (1 if gained == "CD" else 0)  # a T1 exchanges neighbours
+    assert valence_counts(res.tissue)[4:] == [0, 0]
+
+
+def test_four_fold_vertex_under_symmetric_tension_stays_four_fold():
+    t, pat, _ = four_fold(4.0, 4.0)
+    tp = topo.T1Pass("resolve", pattern=pat, debug=True)
+    res = tv.simulate(t, pat, tv.DynamicsConfig(t_max=1.0, **EULER), topology=tp)
+    assert len(tp.events()) == 0 and valence_counts(res.tissue)[4] == 1
+    assert int(res.tissue.status[0]) != FAILED
+
+
+def test_short_edges_at_a_four_fold_vertex_merge_into_it():
+    """``merge_after`` keeps a stubborn junction as a four-fold vertex; an edge at it that
+    gets short merges into it (a T1 needs two 3-fold ends) instead of shrinking to nothing."""
+    t, pat, _ = four_fold(1.0, 1.0)
+    v = int(torch.nonzero(junctions.valences(t)[0] == 4)[0])
+    ev = t.edge_vertices[0].long()
+    e = int(torch.nonzero(t.edge_alive[0] & (ev[:, 0] == v))[0])
+    x = t.x.clone()
+    x[0, ev[e, 1]] = 0.9 * x[0, v] + 0.1 * x[0, ev[e, 1]]
+    tp = topo.T1Pass("stochastic", threshold=0.2)
+    new = tp(t.replace(x=x), pat.resolve(t))
+    log = tp.events()
+    assert list(log["kind"]) == ["merge"] and log.loc[0, "valence_before"] + log.loc[0, "valence_after"] in (8, 9)
+    assert valence_counts(new)[5] == 1
+    topo.check_topology(new)
+
+
+# ----------------------------------------------------------- invariants
+def random_events(batch: int, rounds: int, seed: int = 0) -> dict[str, int]:
+    """Random T1s, merges, forced splits and T2s on ``batch`` sheets, every invariant checked
+    after each round. Returns the counts of each kind."""
+    gen = torch.Generator().manual_seed(seed)
+    t = tv.hex_sheet(6, 6, batch_size=batch, seed=list(range(batch)), z_noise=0.1)
+    chi = topo.euler_characteristic(t)
+    params = tv.Params()
+    counts = {"t1": 0, "merge": 0, "split": 0, "t2": 0}
+    for r in range(rounds):
+        eligible = topo.eligible_edges(t) & (t.status == RUNNING).unsqueeze(1)
+        score = torch.rand(eligible.shape, generator=gen, dtype=torch.float64).masked_fill(~eligible, -1)
+        top = score.topk(6, dim=1)
+        policy = "merge" if r % 3 == 2 else "intercalate"
+        t, log = topo.transition(t, torch.where(top.values > 0, top.indices, -1), policy=policy)
+        counts["t1" if policy == "intercalate" else "merge"] += len(log)
+        force = torch.rand(t.vertex_alive.shape, generator=gen) < 0.5
+        t, rows, _ = junctions.split_manyfold(t, params, None, torch.ones(batch, dtype=torch.bool), threshold=0.05,
+                                              factor=2.0, min_threshold=0.0, new_length_factor=1.0, force=force)
+        counts["split"] += int(rows[:, -1].sum())
+        tri = (t.sides == 3) & (torch.rand(t.sides.shape, generator=gen) < 0.5)
+        t, rows, _ = extrude(t, tri, max_events=4)
+        counts["t2"] += int(rows[:, -1].sum())
+        topo.check_topology(t, euler=chi)
+        t = t.replace(status=torch.where(t.status == FAILED, RUNNING, t.status))
+    return counts
+
+
+def test_random_t1s_merges_splits_and_t2s_keep_every_invariant():
+    counts = random_events(batch=8, rounds=40)
+    assert min(counts.values()) > 20, counts
+
+
+@pytest.mark.slow
+def test_ten_thousand_random_events_on_64_sheets_keep_every_invariant():
+    counts = random_events(batch=64, rounds=60)
+    assert sum(counts.values()) >= 10_000 and min(counts.values()) > 300, counts
+
+
+# ---------------------------------------------------- state and outputs
+def test_resolve_run_resumed_from_its_trajectory_equals_uninterrupted(tmp_path: Path):
+    """One sheet keeps its four-fold vertex, the other splits its own at once; the run
+    resumed from a frame of its trajectory (with the controller state) ends as the whole."""
+    (a, pa, _), (b, pb, _) = four_fold(4.0, 4.0, z_noise=0.05), four_fold(4.0, 0.2, z_noise=0.05)
+    tissue, pat = tv.Tissue.stack([a, b]), tv.Pattern.stack([pa, pb])
+    cfg = tv.DynamicsConfig(t_max=1e9, force_tol=1e-14, max_steps=80, check_every=20)
+    path = tmp_path / "t.h5"
+    with trajectory.TrajectoryWriter(path, every=20, source=pat) as rec:
+        whole = tv.simulate(tissue, pat, cfg, topology=topo.T1Pass("resolve", pattern=pat), on_check=rec)
+    tr = trajectory.Trajectory(path)
+    state = state_at(tr, 2)
+    assert valence_counts(state.tissue, 0)[4] == 1 and valence_counts(state.tissue, 1)[4] == 0
+    rest = tv.simulate(state.tissue, tr.source(), cfg, topology=topo.T1Pass("resolve", pattern=pat), state=state)
+    for f in dataclasses.fields(tv.Tissue):
+        x, y = getattr(rest.tissue, f.name), getattr(whole.tissue, f.name)
+        assert torch.equal(x, y) if isinstance(x, torch.Tensor) else x == y, f.name
+
+
+def test_compaction_of_a_resolve_budding_run_equals_the_uncompacted_run():
+    dyn = dataclasses.replace(budding.Config().dynamics, t_max=2.5, check_every=20, record_every=10)
+    config = budding.Config(T=(1.0, 8.0), n_seeds=1, tissue=TINY, dynamics=dyn, save_geometry=False,
+                            compact_every=0, topology=TopologyConfig(min_threshold=0.05, t2_area=0.05,
+                                                                     junctions="resolve"))
+    plain = budding.run(config)
+    compacted = budding.run(dataclasses.replace(config, compact_every=40))
+    cols = ["tissue", "outcome", "t_end", "step_end", "energy", "n_t1"]
+    pd.testing.assert_frame_equal(plain["results"][cols], compacted["results"][cols], check_exact=True)
+    ev = plain["events"]
+    assert (ev["kind"] == "merge").any()
+    pd.testing.assert_frame_equal(ev.reset_index(drop=True), compacted["events"].reset_index(drop=True))
+
+
+def test_many_fold_vertices_survive_compaction_and_the_file_round_trips(tmp_path: Path):
+    t, pat, _ = four_fold(4.0, 4.0, batch=3, z_noise=0.1)
+    t, _ = topo.transition(t, [central_edge(t) + 1] * 3, policy="merge")
+    assert valence_counts(t, 2)[4:] != [0, 0]
+    sub = t.select([2, 0])
+    assert valence_counts(sub, 0) == valence_counts(t, 2)
+    tp = topo.T1Pass("resolve", pattern=pat.expand(3))
+    tp.select([2, 0])
+    assert tp.split_pattern.batch_size == 2
+    path = tmp_path / "m.h5"
+    trajectory.write_tissue(path, t, source=pat, run="final")
+    back = trajectory.read_tissue(path, run="final")
+    for f in dataclasses.fields(tv.Tissue):
+        a, b = getattr(back, f.name), getattr(t, f.name)
+        assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, f.name
+    export.write_vtu(tmp_path / "m.vtu", t, b=2)
+    mesh = export.read_mesh(tmp_path / "m.vtu")
+    # the file keeps live vertices only (renumbered): the same polygons, corners and valences
+    for p, q in zip(mesh.polygons(0), t.polygons(2), strict=True):
+        torch.testing.assert_close(mesh.x[0, p], t.x[2, q].to(mesh.x.dtype), rtol=0, atol=1e-6)
+    assert valence_counts(mesh) == valence_counts(t, 2)
+
+
+# ----------------------------------------------------------- the setting
+def test_the_junction_setting_picks_the_policy():
+    assert TopologyConfig().junctions == "paper"
+    assert TopologyConfig().build().policies == ("stochastic",)
+    assert TopologyConfig(junctions="resolve").build().policies == ("resolve",)
+    assert TopologyConfig(junctions="energy").build(pattern=tv.uniform_pattern(("outside", "patch"))).energy_rule \
+        is not None
+    with pytest.raises(tv.errors.ConfigError, match="junctions"):
+        TopologyConfig(junctions="magic")
