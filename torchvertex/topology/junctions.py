@@ -23,8 +23,9 @@ threshold long, centred on the old vertex; otherwise it stays.
 
 The new vertex and edge take dead slots: the edge is one the vertex absorbed (a dead edge
 whose half-edges start at it, as a merge or a T2 leaves them), so a junction that merges and
-splits again keeps its edge id and its attempt count; the vertex is the next free dead slot
-of the tissue. A vertex without such slots (none was ever merged into it) is not split.
+splits again keeps its edge id and its attempt count (a merge is an attempt of the junction,
+the split that follows resolves it and is no attempt of its own); the vertex is the next
+free dead slot of the tissue. A vertex without such slots (none was ever merged into it) is not split.
 """
 
 from __future__ import annotations
@@ -310,8 +311,7 @@ def _split_rewire(tissue: Tissue, s: dict[str, torch.Tensor]) -> Tissue:
     again = ((stale[..., 0] == s["beta"]) & (stale[..., 1] == s["alpha"])) | (
         (stale[..., 0] == s["alpha"]) & (stale[..., 1] == s["beta"]))
     s["exchange"] = win & ~again
-    count = gather_at(tissue.edge_t1_count.long(), e) + 1
-    s["count"] = count
+    s["count"] = gather_at(tissue.edge_t1_count.long(), e)  # the attempt was the merge; the split resolves it
     return tissue.replace(
         x=x, origin=org.to(torch.int32), next=nxt.to(torch.int32), face=face.to(torch.int32),
         loops=scatter_at(tissue.loops, touched, loops, changed.view(B, -1)),
@@ -320,8 +320,6 @@ def _split_rewire(tissue: Tissue, s: dict[str, torch.Tensor]) -> Tissue:
         vertex_alive=scatter_at(tissue.vertex_alive, w, torch.ones_like(win), win),
         edge_alive=scatter_at(tissue.edge_alive, e, torch.ones_like(win), win),
         edge_noise=scatter_at(tissue.edge_noise, e, (2 * s["draw"] - 1).to(tissue.edge_noise.dtype), win),
-        edge_t1_count=scatter_at(tissue.edge_t1_count, e, count, win),
-        edge_t1_time=scatter_at(tissue.edge_t1_time, e, tissue.t.unsqueeze(1).expand(B, M), win),
         n_t1=tissue.n_t1 + s["exchange"].sum(1), rng_counter=tissue.rng_counter + win.any(1),
     )
 
