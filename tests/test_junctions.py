@@ -237,3 +237,34 @@ def test_the_junction_setting_picks_the_policy():
         is not None
     with pytest.raises(tv.errors.ConfigError, match="junctions"):
         TopologyConfig(junctions="magic")
+
+
+def test_a_short_edge_is_judged_by_the_vertex_its_merge_would_make():
+    """The splits of the vertex a short edge would merge into, rated before the merge
+    (:func:`junctions.merged_stars`), are those of the merged vertex: the same rates to the
+    edge's length; an edge whose merge would split straight back is left alone."""
+    t = tv.hex_sheet(6, 6, type_names=TYPES, z_noise=0.1)
+    e = central_edge(t)
+    A, B, C, D = four_cells(t, e)
+    ty = t.cell_type.clone()
+    ty[:, [A, B]], ty[:, [C, D]] = 1, 2
+    t = t.replace(cell_type=ty)
+    i, j = t.edge_vertices[0, e].long().tolist()
+    x = t.x.clone()
+    mid = 0.5 * (x[0, i] + x[0, j])
+    x[0, i], x[0, j] = mid + 1e-7 * (x[0, i] - mid), mid + 1e-7 * (x[0, j] - mid)
+    t = t.replace(x=x)
+    short = torch.zeros(1, t.n_edges, dtype=torch.bool)
+    short[0, e] = True
+    for s_ab, s_cd, back in ((0.2, 4.0, True), (4.0, 0.2, False)):
+        pat = tv.Pattern.build(TYPES, tension={("ab", "ab"): s_ab, ("cd", "cd"): s_cd})
+        params = pat.resolve(t)
+        before = junctions.merged_stars(t, short)
+        junctions.split_rates(t, params, pat, before)
+        merged, _ = topo.transition(t, [e], policy="merge")
+        after = junctions._stars(merged, junctions.manyfold(merged), 8, 8)
+        junctions.split_rates(merged, pat.resolve(merged), pat, after)
+        w0, w1 = before["w"][0, 0], after["w"][0, 0]
+        torch.testing.assert_close(w0[torch.isfinite(w0)].sort().values, w1[torch.isfinite(w1)].sort().values,
+                                   rtol=1e-5, atol=1e-5)
+        assert bool(junctions.restoring(t, params, pat, short)[0, e]) == back

@@ -120,7 +120,8 @@ def _stars(tissue: Tissue, candidates: torch.Tensor, max_vertices: int, max_vale
     o0 = gather_at(first, v).clamp_max(H - 1)
     out, faces, closed, inner = walk_vertex(tissue.next.long(), tissue.face.long(), o0, max_valence)
     k = (out >= 0).sum(-1)
-    return dict(v=v, ok=ok & closed & inner & (k >= 4), out=out, faces=faces, k=k)
+    xv = gather_at(tissue.x.flatten(1), 3 * v.unsqueeze(-1) + torch.arange(3, device=v.device)).view(*v.shape, 3)
+    return dict(v=v, ok=ok & closed & inner & (k >= 4), out=out, faces=faces, k=k, xv=xv)
 
 
 def _options(W: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -163,6 +164,29 @@ def pair_tension(pattern: Pattern | None, params: Params, tissue: Tissue, alpha:
     return sig * (1 + amp * noise.unsqueeze(-1))
 
 
+def _edge_forces(tissue: Tissue, params: Params, out: torch.Tensor, faces: torch.Tensor, real: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[B, M, W, 3]`` force on a star's vertex through each of its edges ``out`` (the
+    outgoing part at the corner of ``face[o]`` plus the incoming part of ``o ^ 1`` at the
+    corner of ``face[o ^ 1]``, :func:`corner_forces`) and ``[B, M, W]`` the perimeters of
+    the cells ``faces``. For a short edge's would-be merged star the two parts of the edges
+    next to the short edge come from the corners at its two ends, as the merge joins them."""
+    B, M, W = out.shape
+    K = tissue.max_sides
+    o = out.clamp_min(0)
+    twin_cells = gather_at(tissue.face.long(), o ^ 1)
+    cells = torch.cat([faces, twin_cells], -1).flatten(1)
+    fo, fi, perim = corner_forces(tissue, params, cells)
+    he = tissue.loop_he.long().gather(1, cells.clamp_min(0).unsqueeze(-1).expand(B, 2 * M * W, K)).view(B, M, 2 * W, K)
+    slot_o = (he[:, :, :W] == o.unsqueeze(-1)).long().argmax(-1)
+    sides = (he[:, :, W:] >= 0).sum(-1).clamp_min(1)
+    slot_t = torch.remainder((he[:, :, W:] == (o ^ 1).unsqueeze(-1)).long().argmax(-1) + 1, sides)
+    fo, fi = fo.view(B, M, 2 * W, K, 3), fi.view(B, M, 2 * W, K, 3)
+    f_o = fo[:, :, :W].gather(3, slot_o.view(B, M, W, 1, 1).expand(B, M, W, 1, 3)).squeeze(3)
+    f_i = fi[:, :, W:].gather(3, slot_t.view(B, M, W, 1, 1).expand(B, M, W, 1, 3)).squeeze(3)
+    return (f_o + f_i) * real.unsqueeze(-1), perim.view(B, M, 2 * W)[:, :, :W]
+
+
 def split_rates(tissue: Tissue, params: Params, pattern: Pattern | None, s: dict[str, torch.Tensor]) -> None:
     """Add to the stars ``s`` the separation rate of every split (``w`` ``[B, M, S]``, force
     units: the relative speed over the mobility; ``-inf`` for no split), its direction
@@ -170,16 +194,11 @@ def split_rates(tissue: Tissue, params: Params, pattern: Pattern | None, s: dict
     out, faces, k = s["out"], s["faces"], s["k"]
     B, M, W = out.shape
     x = tissue.x
-    fo, fi, perim = corner_forces(tissue, params, faces.flatten(1))
-    slot = (tissue.loop_he.long().gather(1, faces.clamp_min(0).flatten(1).unsqueeze(-1).expand(B, M * W,
-            tissue.max_sides)) == out.flatten(1).unsqueeze(-1)).long().argmax(-1, keepdim=True)
-    at = slot.unsqueeze(-1).expand(B, M * W, 1, 3)
-    fo, fi = fo.gather(2, at).view(B, M, W, 3), fi.gather(2, at).view(B, M, W, 3)
     m = torch.arange(W, device=x.device)
     real = m < k.unsqueeze(-1)
     nxt_slot = torch.remainder(m + 1, k.unsqueeze(-1).clamp_min(1))
-    f_edge = (fo + fi.gather(2, nxt_slot.unsqueeze(-1).expand(B, M, W, 3))) * real.unsqueeze(-1)
-    xv = gather_at(tissue.x.flatten(1), 3 * s["v"].unsqueeze(-1) + torch.arange(3, device=x.device)).view(B, M, 3)
+    f_edge, perim = _edge_forces(tissue, params, out, faces, real)
+    xv = s["xv"]
     head = gather_at(tissue.origin.long(), out.clamp_min(0) ^ 1)
     xh = x.gather(1, head.flatten(1).unsqueeze(-1).expand(B, M * W, 3)).view(B, M, W, 3)
     u = normalize(xh - xv.unsqueeze(2)) * real.unsqueeze(-1)
@@ -214,7 +233,55 @@ def split_rates(tissue: Tissue, params: Params, pattern: Pattern | None, s: dict
     pull = sigma + 2 * b_a * pick(per, a3) + 2 * b_b * pick(per, a3 + p.view(1, 1, S))
     rate = torch.linalg.vector_norm(dF, dim=-1) - 2 * pull
     s.update(w=torch.where(valid & inside, rate, -math.inf), d=d, alpha=alpha, beta=beta, sigma=sigma, a=a3,
-             p=p.view(1, 1, S).expand(B, M, S), draw=draw, xv=xv)
+             p=p.view(1, 1, S).expand(B, M, S), draw=draw)
+
+
+def merged_stars(tissue: Tissue, short: torch.Tensor, max_events: int = 8, max_valence: int = 8
+                 ) -> dict[str, torch.Tensor]:
+    """The stars of the vertices the first ``max_events`` short edges ``short`` ``[B, E]`` of
+    each tissue would merge into, as :func:`_stars` gives them after the merge: the edges of
+    both ends but the short one, in the merged order (those after ``2e`` round its origin,
+    then those after ``2e + 1`` round its head), the vertex at the edge's midpoint. Also
+    ``e`` ``[B, M]`` the edges and ``ki, kj`` the valences of their two ends."""
+    B, E = short.shape
+    W = max_valence
+    e, cand = compact(short, min(max_events, E))
+    M = e.shape[1]
+    nxt, face = tissue.next.long(), tissue.face.long()
+    h = 2 * e.clamp_min(0)
+    out_h, _, closed_h, inner_h = walk_vertex(nxt, face, h, W)
+    out_t, _, closed_t, inner_t = walk_vertex(nxt, face, h + 1, W)
+    ki, kj = (out_h >= 0).sum(-1, keepdim=True), (out_t >= 0).sum(-1, keepdim=True)
+    m = torch.arange(1, W, device=e.device)
+    to_j = ki - 2 + m
+    dest = torch.cat([torch.where(m < ki, m - 1, W), torch.where((m < kj) & (to_j < W), to_j, W)], -1)
+    star = torch.full((B, M, W + 1), -1, dtype=torch.long, device=e.device)
+    star.scatter_(2, dest, torch.cat([out_h[..., 1:], out_t[..., 1:]], -1))
+    out = star[..., :W]
+    k = (ki + kj - 2).squeeze(-1)
+    ends = gather_at(tissue.origin.long(), torch.stack([h, h + 1], -1))
+    xv = tissue.x.gather(1, ends.flatten(1).unsqueeze(-1).expand(B, 2 * M, 3)).view(B, M, 2, 3).mean(2)
+    return dict(v=ends[..., 0], ok=cand & closed_h & closed_t & inner_h & inner_t & (k >= 4) & (k <= W), out=out,
+                faces=torch.where(out >= 0, gather_at(face, out.clamp_min(0)), -1), k=k, xv=xv, e=e,
+                ki=ki.squeeze(-1), kj=kj.squeeze(-1))
+
+
+def restoring(tissue: Tissue, params: Params, pattern: Pattern | None, short: torch.Tensor, max_events: int = 8,
+              max_valence: int = 8) -> torch.Tensor:
+    """``[B, E]`` bool, the short edges ``short`` ``[B, E]`` whose merge would split straight
+    back: the fastest split of the vertex the merge would make (:func:`merged_stars`; forces
+    at the current positions, the short edge's own left out) restores the edge, and it
+    separates. Such an edge is not shrinking to a point; under ``"resolve"`` it is left as it
+    is (else it would merge and split again at every pass). Only the first ``max_events``
+    short edges of each tissue are tested, the ones the kernel takes."""
+    s = merged_stars(tissue, short, max_events, max_valence)
+    split_rates(tissue, params, pattern, s)
+    best, opt = s["w"].max(-1)
+    a, p = s["a"].gather(2, opt.unsqueeze(-1)).squeeze(-1), s["p"].gather(2, opt.unsqueeze(-1)).squeeze(-1)
+    ki, kj = s["ki"], s["kj"]
+    back = ((a == 0) & (p == ki - 1)) | ((a == ki - 1) & (p == kj - 1))
+    hit = s["ok"] & (best > 0) & back
+    return scatter_at(torch.zeros_like(short), s["e"], hit, hit)
 
 
 def split_manyfold(tissue: Tissue, params: Params, pattern: Pattern | None, active: torch.Tensor, *,

@@ -21,7 +21,7 @@ from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
 from .invariants import check_topology, euler_characteristic
-from .junctions import manyfold, split_manyfold
+from .junctions import manyfold, restoring, split_manyfold
 from .kernel import (
     KIND_T2,
     KINDS,
@@ -267,6 +267,8 @@ class T1Pass:
             if not (skip and not bool(any_true(short))):  # (no short edge at all: eligibility need not be known)
                 short = short & eligible_edges(tissue)
         if not (skip and not bool(any_true(short))):
+            if "resolve" in self.policies:
+                short = self._leave_restoring(tissue, params, short)
             tissue, log, capacity, rejected = self._resolve(tissue, short, length, skip)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
@@ -315,6 +317,14 @@ class T1Pass:
         whole = torch.zeros_like(tissue.n_t1)
         return (tissue.put(rows, sub, new), log, whole.index_copy(0, rows, capacity.to(whole.dtype)),
                 whole.index_copy(0, rows, rejected.to(whole.dtype)))
+
+    def _leave_restoring(self, tissue: Tissue, params: Params, short: torch.Tensor) -> torch.Tensor:
+        """``short`` without the edges of ``"resolve"`` tissues whose merge would split straight
+        back (:func:`.junctions.restoring`; counted in ``refusals["merge_restoring"]``)."""
+        active = (self.policy_codes(tissue) == RESOLVE).unsqueeze(1)
+        back = restoring(tissue, params, self.split_pattern, short & active, self.max_events, self.max_valence)
+        self._count_refusals("merge_restoring", back.sum(1))
+        return short & ~back
 
     def _split(self, tissue: Tissue, params: Params, skip: bool) -> Tissue:
         """The many-fold vertices of the ``"resolve"`` tissues that separate, split
@@ -370,7 +380,8 @@ class T1Pass:
         ``max_valence``), with the energy rule ``t1_energy`` (a T1 that would have raised
         the energy, kept instead) and with ``"resolve"`` ``split_refused`` (a many-fold
         vertex that separates but has no dead edge or vertex slot, or whose new edge would
-        give a cell more than ``max_sides`` sides)."""
+        give a cell more than ``max_sides`` sides) and ``merge_restoring`` (a short edge left
+        as it is because its merge would split straight back)."""
         return {k: int(v) for k, v in self._refused.items()}
 
     # ------------------------------------------------------------ event log

@@ -1,0 +1,157 @@
+"""Junction policies on the Fig. 6 case: the paper's rule against merge-then-resolve-by-force.
+
+``python experiments/junction_policy/run.py [OUT_DIR] [--seeds N]`` runs, one after the
+other and one thread each, the budding job of ``experiments/budding_fig6`` (the §8 sheet,
+f = 0.5, T = 5.5, t ≤ 40, 3D) for c ∈ {0, 0.1, 0.2} with ``topology.junctions`` = ``paper``
+and ``resolve``, ``N`` seeds each (default 8), into ``OUT_DIR/<policy>_c<c>`` (default
+``multirun/junction_policy``). A job whose directory already holds its results is skipped
+and an unfinished one is resumed by the app, so a re-run continues where the last stopped.
+After every job the tables of this directory are written again from the jobs finished so
+far (:func:`tables`): ``runs.csv``, ``by_point.csv``, ``fisher.csv``, ``speed.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+from scipy.stats import fisher_exact
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+POLICIES = ("paper", "resolve")
+CS = (0.0, 0.1, 0.2)
+OUTCOMES = ("pinched", "closed_flat", "collapsed", "max_time", "failed", "max_steps", "stalled")
+
+
+def command(out: Path, policy: str, c: float, seeds: int) -> list[str]:
+    """The app command of one job (``threads=1``: one process, one thread)."""
+    return [sys.executable, "-m", "torchvertex", "experiment=budding", "tissue=budding", "threads=1",
+            "experiment.T=[5.5]", "experiment.f=0.5", f"experiment.c={c}", f"experiment.n_seeds={seeds}",
+            "experiment.compare_2d=false", "experiment.dynamics.t_max=40", "experiment.dynamics.max_steps=12000",
+            "experiment.dynamics.check_every=50", f"experiment.topology.junctions={policy}",
+            f"hydra.run.dir={out}"]
+
+
+def done(job: Path) -> bool:
+    return (job / "results.parquet").exists() and (job / "job_summary.json").exists()
+
+
+def storm_measures(events: pd.DataFrame) -> pd.DataFrame:
+    """Per tissue, for any policy: ``attempts`` (every time a junction reached its threshold
+    and was acted on: a T1, a kept re-extension or a merge; a split resolves its merge),
+    distinct ``junctions`` (edge ids), ``repeat_fraction`` (attempts that re-form a junction
+    seen before), ``max_attempts`` of one junction, and the ``merges``, ``splits`` and the
+    splits that exchange neighbours (``split_t1``)."""
+    moves = events[events["kind"].isin(["t1", "kept", "merge"])]
+    per = moves.groupby(["tissue", "edge"]).size().groupby("tissue")
+    out = pd.DataFrame({"attempts": per.sum(), "junctions": per.size(), "max_attempts": per.max()})
+    out["repeat_fraction"] = 1 - out["junctions"] / out["attempts"]
+    kinds = events.groupby(["tissue", "kind"], observed=True).size().unstack(fill_value=0)
+    for k in ("t1", "kept", "merge", "split", "t2"):
+        out[f"n_{k}_events"] = kinds[k].reindex(out.index, fill_value=0) if k in kinds else 0
+    splits = events[events["kind"] == "split"]
+    out["split_t1"] = splits[splits["lost_a"] >= 0].groupby("tissue").size().reindex(out.index, fill_value=0)
+    return out
+
+
+def many_fold_at_end(job: Path) -> pd.Series:
+    """Per tissue, the number of vertices of four or more edges in its final state."""
+    from torchvertex import trajectory
+    from torchvertex.topology.junctions import valences
+
+    t = trajectory.read_tissue(job / "final.h5")
+    return pd.Series(((valences(t) >= 4) & t.vertex_alive).sum(1).numpy(), name="many_fold_end")
+
+
+def runs_table(out: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """One row per run of the finished jobs, and one row per job (its speed)."""
+    rows, speed = [], []
+    for policy in POLICIES:
+        for c in CS:
+            job = out / f"{policy}_c{c}"
+            if not done(job):
+                continue
+            res = pd.read_parquet(job / "results.parquet")
+            storms = storm_measures(pd.read_parquet(job / "events.parquet"))
+            res = res.join(storms, on="tissue").join(many_fold_at_end(job), on="tissue").fillna(0)
+            rows.append(res.assign(policy=policy))
+            summary = json.loads((job / "job_summary.json").read_text())
+            speed.append({"policy": policy, "c": c, **{k: summary.get(k) for k in (
+                "tissues", "steps", "tissue_steps", "wall_time", "tissue_steps_per_second", "threads", "compile")}})
+    if not rows:
+        return pd.DataFrame(), pd.DataFrame()
+    cols = ["policy", "c", "seed", "outcome", "reason", "t_end", "step_end", "n_t1", "n_t2", "attempts", "junctions",
+            "repeat_fraction", "max_attempts", "n_merge_events", "n_split_events", "split_t1", "many_fold_end",
+            "bud_height", "overhang", "neck_radius", "energy"]
+    return pd.concat(rows, ignore_index=True)[cols].sort_values(["policy", "c", "seed"]), pd.DataFrame(speed)
+
+
+def by_point(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per (policy, c): runs, T1s and attempts (median, range), repeat fraction, failures, outcomes."""
+    rows = []
+    for (policy, c), g in runs.groupby(["policy", "c"]):
+        row = {"policy": policy, "c": c, "runs": len(g), "n_t1_median": g["n_t1"].median(),
+               "n_t1_min": g["n_t1"].min(), "n_t1_max": g["n_t1"].max(), "attempts_median": g["attempts"].median(),
+               "repeat_fraction_median": g["repeat_fraction"].median(), "max_attempts": g["max_attempts"].max(),
+               "failed": int((g["outcome"] == "failed").sum()),
+               "failed_with_many_fold": int(((g["outcome"] == "failed") & (g["many_fold_end"] > 0)).sum())}
+        row.update({o: int((g["outcome"] == o).sum()) for o in OUTCOMES})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def fisher(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per c and outcome: the counts under both policies and Fisher's exact two-sided p-value
+    (outcome against the others, paper vs resolve)."""
+    rows = []
+    for c, g in runs.groupby("c"):
+        a, b = g[g["policy"] == "paper"], g[g["policy"] == "resolve"]
+        if a.empty or b.empty:
+            continue
+        for o in OUTCOMES:
+            ka, kb = int((a["outcome"] == o).sum()), int((b["outcome"] == o).sum())
+            if ka == kb == 0:
+                continue
+            p = fisher_exact([[ka, len(a) - ka], [kb, len(b) - kb]])[1]
+            rows.append({"c": c, "outcome": o, "paper": f"{ka}/{len(a)}", "resolve": f"{kb}/{len(b)}", "p": p})
+    return pd.DataFrame(rows)
+
+
+def tables(out: Path) -> None:
+    """Write the tables of this directory from the jobs under ``out`` finished so far."""
+    runs, speed = runs_table(out)
+    if runs.empty:
+        return
+    runs.to_csv(HERE / "runs.csv", index=False)
+    by_point(runs).to_csv(HERE / "by_point.csv", index=False)
+    fisher(runs).to_csv(HERE / "fisher.csv", index=False)
+    speed.to_csv(HERE / "speed.csv", index=False)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", nargs="?", default=str(ROOT / "multirun" / "junction_policy"))
+    ap.add_argument("--seeds", type=int, default=8)
+    ap.add_argument("--tables-only", action="store_true")
+    args = ap.parse_args()
+    out = Path(args.out)
+    if not args.tables_only:
+        for c in CS:
+            for policy in POLICIES:
+                job = out / f"{policy}_c{c}"
+                if not done(job):
+                    print(f"job {job.name}", flush=True)
+                    subprocess.run(command(job, policy, c, args.seeds), check=False, cwd=ROOT,
+                                   env={**os.environ, "CI": "true", "OMP_NUM_THREADS": "1"})
+                tables(out)
+    tables(out)
+
+
+if __name__ == "__main__":
+    main()
