@@ -186,10 +186,11 @@ def job_values(job: Path | str) -> dict[str, Any]:
             else:
                 values[k] = v
 
-    try:
-        leaves(json.loads((job / CONFIG).read_text()))
-    except (OSError, ValueError, AttributeError):
-        pass
+    if (job / CONFIG).is_file():
+        try:
+            leaves(json.loads((job / CONFIG).read_text()))
+        except (OSError, ValueError, AttributeError) as exc:
+            log.warning("cannot read %s (%s): the job's settings from it are missing", job / CONFIG, exc)
     if (job / OVERRIDES).is_file():
         from omegaconf import OmegaConf
 
