@@ -25,7 +25,10 @@ The new vertex and edge take dead slots: the edge is one the vertex absorbed (a 
 whose half-edges start at it, as a merge or a T2 leaves them), so a junction that merges and
 splits again keeps its edge id and its attempt count (a merge is an attempt of the junction,
 the split that follows resolves it and is no attempt of its own); the vertex is the next
-free dead slot of the tissue. A vertex without such slots (none was ever merged into it) is not split.
+free dead slot of the tissue. A vertex without a dead edge of its own (its own went to an
+earlier split, or a merge into another vertex left its dead edges with a dead origin) takes
+one that no many-fold vertex owns; a split into such an edge is not counted as a T1 (the cells
+that lost contact there are another junction's). A tissue without free slots waits.
 """
 
 from __future__ import annotations
@@ -312,18 +315,24 @@ def split_manyfold(tissue: Tissue, params: Params, pattern: Pattern | None, acti
     d = s["d"].gather(2, opt.view(B, M, 1, 1).expand(B, M, 1, 3)).squeeze(2)
     go = (best > 0) if force is None else torch.isfinite(best)
     go = go & s["ok"]
-    own = _own_dead_edges(tissue)
-    e = gather_at(own, s["v"])
+    e_own = gather_at(_own_dead_edges(tissue), s["v"])
     room = (gather_at(tissue.sides, chosen["alpha"]) < tissue.max_sides) & (
         gather_at(tissue.sides, chosen["beta"]) < tissue.max_sides)
-    fit = go & (e >= 0) & room
+    fit = go & room
     order = torch.argsort(torch.where(fit, -best, math.inf), dim=1, stable=True)
     key = torch.empty_like(order).scatter_(1, order, torch.arange(M, device=tissue.device).expand(B, M))
     sel = select_disjoint(s["faces"], fit, key, tissue.n_cells, rounds)
+    # slots: the vertex's own dead edge, else one no many-fold vertex owns; a dead vertex
+    owner = tissue.origin.long()[:, 0::2]
+    held = gather_at(tissue.vertex_alive, owner) & (gather_at(valences(tissue), owner) >= 4)
+    orphans, _ = compact(~tissue.edge_alive & ~held, M)
+    need = sel & (e_own < 0)
+    e = torch.where(need, orphans.gather(1, (torch.cumsum(need, 1) - 1).clamp_min(0)), e_own)
     pool, _ = compact(~tissue.vertex_alive, M)
     w = pool.gather(1, (torch.cumsum(sel, 1) - 1).clamp_min(0))
-    win = sel & (w >= 0)
+    win = sel & (w >= 0) & (e >= 0)
     refused = ((go & ~fit) | (sel & ~win)).sum(1)
+    s["own_edge"] = e_own >= 0
     lim = torch.full_like(chosen["sigma"], float(threshold)) if threshold is not None else (
         factor * chosen["sigma"].abs() * tissue.dt.unsqueeze(1)).clamp_min(min_threshold)
     s.update(chosen, d=d, e=e, w_vertex=w, win=win, length=new_length_factor * lim)
@@ -377,7 +386,7 @@ def _split_rewire(tissue: Tissue, s: dict[str, torch.Tensor]) -> Tissue:
     stale = gather_at(tissue.face.long(), torch.stack([n0, n1], -1))
     again = ((stale[..., 0] == s["beta"]) & (stale[..., 1] == s["alpha"])) | (
         (stale[..., 0] == s["alpha"]) & (stale[..., 1] == s["beta"]))
-    s["exchange"] = win & ~again
+    s["exchange"] = win & ~again & s["own_edge"]
     s["count"] = gather_at(tissue.edge_t1_count.long(), e)  # the attempt was the merge; the split resolves it
     return tissue.replace(
         x=x, origin=org.to(torch.int32), next=nxt.to(torch.int32), face=face.to(torch.int32),

@@ -14,6 +14,7 @@ import torch
 from ..errors import ConfigError, MeshError
 from ..extrusion import extrude
 from ..geometry import edge_lengths
+from ..halfedge import gather_at
 from ..kernels import any_true
 from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
@@ -21,7 +22,7 @@ from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
 from .invariants import check_topology, euler_characteristic
-from .junctions import manyfold, restoring, split_manyfold
+from .junctions import manyfold, restoring, split_manyfold, valences
 from .kernel import (
     KIND_T2,
     KINDS,
@@ -268,7 +269,7 @@ class T1Pass:
                 short = short & eligible_edges(tissue)
         if not (skip and not bool(any_true(short))):
             if "resolve" in self.policies:
-                short = self._leave_restoring(tissue, params, short)
+                short = self._leave_restoring(tissue, params, short, skip)
             tissue, log, capacity, rejected = self._resolve(tissue, short, length, skip)
             self._log(log)
             self._count_refusals("t1_capacity", capacity)
@@ -318,25 +319,38 @@ class T1Pass:
         return (tissue.put(rows, sub, new), log, whole.index_copy(0, rows, capacity.to(whole.dtype)),
                 whole.index_copy(0, rows, rejected.to(whole.dtype)))
 
-    def _leave_restoring(self, tissue: Tissue, params: Params, short: torch.Tensor) -> torch.Tensor:
+    def _leave_restoring(self, tissue: Tissue, params: Params, short: torch.Tensor, skip: bool) -> torch.Tensor:
         """``short`` without the edges of ``"resolve"`` tissues whose merge would split straight
-        back (:func:`.junctions.restoring`; counted in ``refusals["merge_restoring"]``)."""
-        active = (self.policy_codes(tissue) == RESOLVE).unsqueeze(1)
-        back = restoring(tissue, params, self.split_pattern, short & active, self.max_events, self.max_valence)
+        back (:func:`.junctions.restoring`; counted in ``refusals["merge_restoring"]``). With
+        ``skip`` (CPU) the candidates and the star width are cut to the batch's own (syncs)."""
+        cand = short & (self.policy_codes(tissue) == RESOLVE).unsqueeze(1)
+        M, W = self.max_events, self.max_valence
+        if skip:
+            M = min(M, int(cand.sum(1).amax()))
+            if M == 0:
+                return short
+            ends = gather_at(valences(tissue), tissue.edge_vertices.long().flatten(1)).view(*short.shape, 2)
+            W = min(W, max(int(torch.where(cand, ends.sum(-1) - 2, 0).amax()), 4))
+        back = restoring(tissue, params, self.split_pattern, cand, M, W)
         self._count_refusals("merge_restoring", back.sum(1))
         return short & ~back
 
     def _split(self, tissue: Tissue, params: Params, skip: bool) -> Tissue:
         """The many-fold vertices of the ``"resolve"`` tissues that separate, split
-        (:func:`.junctions.split_manyfold`; with ``skip``, only when there is one)."""
+        (:func:`.junctions.split_manyfold`). With ``skip`` (CPU) only when there is one, the
+        candidates and the star width cut to the batch's own (syncs)."""
         active = self.policy_codes(tissue) == RESOLVE
-        if skip and not bool(any_true(manyfold(tissue) & active.unsqueeze(1))):
-            return tissue
+        M, W = self.max_events, self.max_valence
+        if skip:
+            cand = manyfold(tissue) & active.unsqueeze(1)
+            M = min(M, int(cand.sum(1).amax()))
+            if M == 0:
+                return tissue
+            W = min(W, int(torch.where(cand, valences(tissue), 0).amax()))
         tissue, rows, refused = split_manyfold(
             tissue, params, self.split_pattern, active, threshold=self.threshold,
             factor=self.threshold_factor * self.mobility, min_threshold=self.min_threshold,
-            new_length_factor=self.new_length_factor, max_vertices=self.max_events, rounds=self.rounds,
-            max_valence=self.max_valence)
+            new_length_factor=self.new_length_factor, max_vertices=M, rounds=self.rounds, max_valence=W)
         self._log(rows)
         self._count_refusals("split_refused", refused)
         return tissue
