@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 from pathlib import Path
 
@@ -268,3 +269,31 @@ def test_a_short_edge_is_judged_by_the_vertex_its_merge_would_make():
         torch.testing.assert_close(w0[torch.isfinite(w0)].sort().values, w1[torch.isfinite(w1)].sort().values,
                                    rtol=1e-5, atol=1e-5)
         assert bool(junctions.restoring(t, params, pat, short)[0, e]) == back
+
+
+def test_no_host_sync_in_the_resolve_pass():
+    """The ``"resolve"`` pass on its GPU path (no host-side test, fixed shapes) queues its
+    work without a host sync between two checks of the budding loop (the stand-in
+    accelerator of tests/test_host_sync.py), with merges and splits in the window."""
+    import test_host_sync as hs
+
+    from torchvertex.dynamics import RunState, integrate
+
+    config = budding.Config(T=(8.0,), n_seeds=2, f=0.5, compare_2d=False, tissue=hs._TINY, dynamics=hs._DYNAMICS,
+                            device=str(hs.DEVICE), topology=TopologyConfig(min_threshold=0.05, t2_area=0.05,
+                                                                           junctions="resolve"))
+    cfg = config.dynamics
+    with hs.stand_in_accelerator() as acc:
+        ens = budding.ensemble_of(config)
+        topo_pass = ens.topology
+        topo_pass.skip_idle = False
+        topo_pass.flush_every = 100 * cfg.check_every
+        state = integrate(RunState.start(ens.tissue, cfg), ens.source, cfg, ens.ext, topo_pass, until=cfg.check_every)
+        topo_pass.take_events()
+        acc.recording = True
+        state = integrate(state, ens.source, cfg, ens.ext, topo_pass, until=state.step + cfg.check_every)
+        acc.recording = False
+        events = topo_pass.take_events()
+    syncs = collections.Counter(str(s) for s in acc.syncs)
+    assert not syncs, "\n".join(f"{n} x {s}" for s, n in syncs.most_common())
+    assert {"merge", "split"} <= set(events["kind"])
