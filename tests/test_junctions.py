@@ -162,12 +162,6 @@ def random_events(batch: int, rounds: int, seed: int = 0) -> dict[str, int]:
     return counts
 
 
-def test_random_t1s_merges_splits_and_t2s_keep_every_invariant():
-    counts = random_events(batch=8, rounds=40)
-    assert min(counts.values()) > 20, counts
-
-
-@pytest.mark.slow
 def test_ten_thousand_random_events_on_64_sheets_keep_every_invariant():
     counts = random_events(batch=64, rounds=60)
     assert sum(counts.values()) >= 10_000 and min(counts.values()) > 300, counts
