@@ -63,7 +63,9 @@ def manyfold(tissue: Tissue) -> torch.Tensor:
 
 def _per(value: Value, idx: torch.Tensor, n: int, like: torch.Tensor) -> torch.Tensor:
     """A parameter (number or tensor broadcasting against ``[B, n]``) at ``idx [B, ...]``."""
-    v = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    if not isinstance(value, torch.Tensor):  # a fill, not a copy of host data to the device
+        return torch.full(idx.shape, float(value), dtype=like.dtype, device=like.device)
+    v = value.to(dtype=like.dtype, device=like.device)
     return v.expand(like.shape[0], n).gather(1, idx.clamp_min(0).flatten(1)).view(idx.shape)
 
 
