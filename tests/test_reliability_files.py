@@ -1,7 +1,6 @@
 """Issue 32, items 4, 5 and 7: files checked on load, outputs written atomically, a failed
 write or a signal ends a job with one line, one status vocabulary, the crawl guard on."""
 
-import dataclasses
 import os
 import resource
 import signal
@@ -19,7 +18,7 @@ import torch
 import torchvertex as tv
 from torchvertex import render, results, trajectory
 from torchvertex.errors import FileFormatError
-from torchvertex.runner import Ensemble, run_ensemble, state_at
+from torchvertex.runner import Ensemble, refill_period, run_ensemble, state_at
 from torchvertex.tissue import MAX_STEPS, MAX_TIME, STALLED
 from torchvertex.trajectory import Trajectory, TrajectoryWriter, check_resumes, drawable_runs
 
@@ -96,7 +95,7 @@ def _resume_into(path: Path, ensemble_tissue: tv.Tissue) -> None:
 # one row per bad file: (id, make the file in tmp_path, what reads it, error type, message)
 BAD_FILES = [
     ("nan positions", lambda p: _rewrite(_recorded(p), "x", 1, _nan_x), _load, FileFormatError,
-     r"frame 1 \(step 10\) of run 'run': field x holds non-finite values in tissue 0 \(status running\)"),
+     r"frame 1 \(step 10\) of run 'run': field x holds non-finite values in tissue 0 \(status max_steps\)"),
     ("nan clock", lambda p: _rewrite(_recorded(p), "t", 1, lambda a: np.array([a[0], np.nan])), _load,
      FileFormatError, r"frame 1 .*field t holds non-finite values in tissue 1"),
     ("broken next, valid checksums", lambda p: _rewrite(_recorded(p), "next", 1, _broken_next), _load,
@@ -254,14 +253,14 @@ def test_simulate_and_the_runner_say_max_steps_when_the_step_budget_runs_out():
 def test_the_default_crawl_guard_stops_a_collapsing_tissue_alone_as_stalled():
     """T = −200 collapses one tissue's step (about 3e-5, 0.3 % of dt_max): without the guard
     it holds the batch to max_steps; by default it stops as ``stalled`` at the first window
-    (100 steps) and the other tissues run exactly as without it."""
+    (50 steps) and the other tissues run exactly as without it."""
     tissue, pattern = _sheets(3), _pattern([1.0, -200.0, 1.5])
     base = dict(t_max=2.0, force_tol=1e-4, max_steps=400, check_every=100)
     held = tv.simulate(tissue, pattern, tv.DynamicsConfig(**base, stall_fraction=None))
     assert held.steps == 400 and held.tissue.status.tolist() == [MAX_TIME, MAX_STEPS, MAX_TIME]
     run = tv.simulate(tissue, pattern, tv.DynamicsConfig(**base))
     assert run.tissue.status.tolist() == [MAX_TIME, STALLED, MAX_TIME] and run.steps == 200
-    assert float(run.tissue.t[1]) < 0.01 * 0.01 * 100
+    assert float(run.tissue.t[1]) < 0.01 * 0.01 * 50
     assert torch.equal(run.tissue.x[[0, 2]], held.tissue.x[[0, 2]])
     assert torch.equal(run.tissue.t[[0, 2]], held.tissue.t[[0, 2]])
 
@@ -282,4 +281,7 @@ def test_the_crawl_guard_threshold():
     assert tv.DynamicsConfig(stall_fraction=None).stall_threshold is None
     with pytest.raises(tv.errors.ConfigError, match=r"dynamics\.stall_fraction"):
         tv.DynamicsConfig(stall_fraction=1.5)
-    assert dataclasses.replace(tv.DynamicsConfig(), progress_window=100).progress_window == 100
+    assert tv.DynamicsConfig().progress_window == 50
+    # the window divides the committed jobs' check and record periods: their refill periods stay
+    for check, record in ((100, 20), (100, 50), (50, 50)):
+        assert refill_period(tv.DynamicsConfig(check_every=check, record_every=record)) == check

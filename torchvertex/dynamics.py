@@ -95,9 +95,11 @@ class DynamicsConfig:
     e.g. a negative tension) cannot hold the batch to ``max_steps``. The threshold is
     ``min_progress`` (simulated time per step) when set, else ``stall_fraction · dt_max``;
     both ``None`` switch the guard off. The default, a mean step below 1 % of ``dt_max``
-    over 100 steps, lies far below the steps of the committed studies' runs (their T1
+    over 50 steps, lies far below the steps of the committed studies' runs (their T1
     storms and pinch-offs included) and far above a collapsing tissue's (about 0.3 % of
-    ``dt_max`` for a tension of −200).
+    ``dt_max`` for a tension of −200); 50 divides the check and record periods of the
+    committed jobs, so a queued job's refill period (:func:`torchvertex.runner.refill_period`)
+    is what it was without the guard.
 
     Attributes:
         integrator: ``"euler"`` (displacement-limited explicit Euler) or ``"heun"``
@@ -151,7 +153,7 @@ class DynamicsConfig:
     max_steps: int = 1_000_000
     min_progress: float | None = None
     stall_fraction: float | None = 0.01
-    progress_window: int = 100
+    progress_window: int = 50
     record_every: int = 20
     check_every: int = 100
     compile: bool | None = False
