@@ -285,3 +285,24 @@ def test_the_crawl_guard_threshold():
     # the window divides the committed jobs' check and record periods: their refill periods stay
     for check, record in ((100, 20), (100, 50), (50, 50)):
         assert refill_period(tv.DynamicsConfig(check_every=check, record_every=record)) == check
+
+
+def test_the_default_crawl_guard_would_not_have_stopped_any_run_of_the_committed_diagram():
+    # the committed phase diagram ran without the guard; its time series (one row per
+    # 50 steps, the guard's window) give every window's mean step: the default threshold
+    # must lie below all of them, else turning the guard on would change those outcomes
+    from omegaconf import OmegaConf
+
+    from torchvertex.dynamics import DynamicsConfig
+
+    exp = ROOT / "experiments" / "pinchoff_phase_diagram"
+    spec = OmegaConf.load(ROOT / "conf" / "experiment" / "pinchoff.yaml")
+    cfg = DynamicsConfig(dt_max=float(spec.dynamics.dt_max), record_every=int(spec.dynamics.record_every))
+    assert cfg.record_every == cfg.progress_window
+    series = pd.concat([pd.read_parquet(p, columns=["tissue", "step", "t"]).assign(shard=k)
+                        for k, p in enumerate(sorted((exp / "run").glob("shard-*/timeseries.parquet")))])
+    series = series.sort_values(["shard", "tissue", "step"], kind="stable")
+    grouped = series.groupby(["shard", "tissue"])
+    mean_step = (grouped["t"].diff() / grouped["step"].diff()).dropna()
+    assert len(mean_step) > 40_000
+    assert mean_step.min() > 10 * cfg.stall_threshold
