@@ -35,8 +35,9 @@ RUNNING, EQUILIBRATED, MAX_TIME, FAILED, PINCHED, COLLAPSED, CLOSED_FLAT, MAX_ST
 STATUS_NAMES = ("running", "equilibrated", "max_time", "failed", "pinched", "collapsed", "closed_flat", "max_steps",
                 "stalled")
 #: Failure reasons (``Tissue.reason``), meaningful when ``status == FAILED``.
-REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "loop overflow")
-NO_REASON, REASON_NAN, REASON_AREA, REASON_DT, REASON_OVERFLOW = 0, 1, 2, 3, 4
+REASON_NAMES = ("", "non-finite state", "cell area collapsed", "step size underflow", "loop overflow",
+                "division capacity exhausted")
+NO_REASON, REASON_NAN, REASON_AREA, REASON_DT, REASON_OVERFLOW, REASON_CAPACITY = 0, 1, 2, 3, 4, 5
 
 DEFAULT_MAX_SIDES = 10
 
@@ -259,6 +260,41 @@ class Tissue:
         loops = self.loops[b].cpu().numpy()
         mask = self.loop_mask[b].cpu().numpy()
         return [[int(v) for v, m in zip(loop, row) if m] for loop, row in zip(loops, mask)]
+
+    def with_capacity(self, divisions: int) -> Tissue:
+        """A copy with spare slots for ``divisions`` more cell divisions in every tissue.
+
+        A division (:func:`torchvertex.topology.division.divide`) takes one cell slot, two
+        vertex slots and three edge slots. Dead slots (left by T2 extrusions and merges) are
+        reused first; this appends ``divisions`` dead cells, ``2 divisions`` dead vertices
+        and ``3 divisions`` dead edges at the end of each id range (existing ids are kept).
+        A spare vertex sits at vertex 0 with ``free`` false; a spare half-edge starts at the
+        first spare vertex, is its own ``next`` and has ``face == -1``; a spare cell has no
+        loop (``face_start == -1``). Spare slots carry no energy. Shapes grow to
+        ``V + 2n``, ``E + 3n``, ``C + n``.
+
+        Raises:
+            MeshError: ``divisions`` is not an integer ``>= 0``.
+        """
+        n = check_size(divisions, "divisions", 0)
+        if n == 0:
+            return self
+        B, V, H, dev = self.batch_size, self.n_vertices, self.origin.shape[1], self.device
+
+        def pad(t: torch.Tensor, k: int, value: object) -> torch.Tensor:
+            fill = torch.full((B, k, *t.shape[2:]), value, dtype=t.dtype, device=dev) if not isinstance(
+                value, torch.Tensor) else value.to(t.dtype).expand(B, k, *t.shape[2:])
+            return torch.cat([t, fill], 1)
+
+        spare_he = torch.arange(H, H + 6 * n, dtype=self.next.dtype, device=dev).expand(B, 6 * n)
+        out = self.replace(
+            x=pad(self.x, 2 * n, self.x[:, :1]), free=pad(self.free, 2 * n, False),
+            vertex_alive=pad(self.vertex_alive, 2 * n, False), edge_alive=pad(self.edge_alive, 3 * n, False),
+            edge_noise=pad(self.edge_noise, 3 * n, 0.0), edge_t1_count=pad(self.edge_t1_count, 3 * n, 0),
+            edge_t1_time=pad(self.edge_t1_time, 3 * n, -float("inf")), cell_type=pad(self.cell_type, n, 0),
+        )
+        return out.with_topology(pad(self.origin, 6 * n, V), torch.cat([self.next, spare_he], 1),
+                                 pad(self.face, 6 * n, -1), pad(self.face_start, n, -1))
 
     # ------------------------------------------------------------ constructors
     @staticmethod
