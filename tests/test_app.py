@@ -87,7 +87,7 @@ def test_appended_unknown_key_is_rejected_by_the_study_config():
 def test_wrong_type_is_an_error_naming_the_key():
     # f takes a value or a list, which OmegaConf cannot type: the study's config refuses it,
     # still before anything runs and naming the key
-    with pytest.raises(ConfigError, match=r"experiment\.f must hold finite numbers, got 'abc'"):
+    with pytest.raises(ConfigError, match=r"experiment\.f must be a number or a list of numbers, got 'abc'"):
         study_config(_compose(["experiment.f=abc"]))
     with pytest.raises(ConfigCompositionException) as info:
         _compose(["experiment.n_seeds=1.5"])
