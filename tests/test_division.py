@@ -18,6 +18,7 @@ from torchvertex.topology.division import (
     DIVIDED,
     LOOP_FULL,
     NO_CAPACITY,
+    NO_CUT,
     NOT_ASKED,
     ROW_COLUMNS,
     cut_directions,
@@ -148,13 +149,13 @@ def test_random_rule_is_uniform_in_the_cell_plane():
     assert d[..., 2].abs().max() < 1e-12
 
 
-def test_hundreds_of_random_divisions_and_t1s_keep_every_invariant():
+def test_hundreds_of_random_divisions_t1s_and_merges_keep_every_invariant():
     B = 8
     t = tv.hex_sheet(5, 5, z_noise=0.05, batch_size=B, seed=list(range(B)), max_sides=12).with_capacity(160)
     chi = euler_characteristic(t)
     gen = torch.Generator().manual_seed(3)
     rates = torch.linspace(0.05, 0.4, B).unsqueeze(1)
-    total, again = 0, 0
+    total, again, reused, n_v = 0, 0, 0, t.n_vertices - 2 * 160
     born = torch.zeros(B, t.n_cells, dtype=torch.bool)
     rules = ["random", "long", "short", [1.0, 0.3, 0.0]]
     for k in range(16):
@@ -172,10 +173,12 @@ def test_hundreds_of_random_divisions_and_t1s_keep_every_invariant():
         born = born | ev.divided | torch.zeros_like(born).scatter(1, ev.daughter.clamp_min(0), ev.divided)
         total += int(m.sum())
         t = t_new
+        reused += int((ev.vertices[m] < n_v).sum())
         edges = torch.randint(0, t.n_edges, (B, 3), generator=gen)
-        t, _ = tv.transition(t, torch.where(t.edge_alive.gather(1, edges), edges, -1))
+        policy = "merge" if k % 3 == 2 else "intercalate"  # merges leave dead slots for divisions to take
+        t, _ = tv.transition(t, torch.where(t.edge_alive.gather(1, edges), edges, -1), policy=policy)
         check_topology(t, chi)
-    assert total >= 300 and again >= 50
+    assert total >= 300 and again >= 50 and reused > 0
     # the fast-dividing sheets ran out of spare slots and stopped, as documented; the others go on
     stopped = t.status == FAILED
     assert ((t.status == RUNNING) | (stopped & (t.reason == REASON_CAPACITY))).all()
@@ -289,3 +292,62 @@ def test_divide_makes_no_host_sync():
         status = t.status.inner.clone()
     assert not acc.syncs, [str(s) for s in acc.syncs]
     assert all(bool((c > 0).all()) for c in counts) and bool((status == RUNNING).all())
+
+
+def test_the_energy_jumps_by_the_daughters_and_the_new_edge_terms():
+    """Flat sheet, per-edge σ and per-cell A0 inherited: the split edges keep their total
+    length and σ, so ΔE = Σ_divisions [f(M') + f(D) − f(M)] + σ_new l_new with the cell terms
+    f = a (A − A0)² + b P² (bending is 0 in the plane; :mod:`torchvertex.energy`)."""
+    B = 2
+    t = tv.hex_sheet(6, 6, batch_size=B, seed=[0, 1]).with_capacity(12)
+    gen = torch.Generator().manual_seed(0)
+    sigma = 1 + 0.3 * torch.rand(B, t.n_edges, generator=gen, dtype=torch.float64)
+    A0 = 2 + torch.rand(B, t.n_cells, generator=gen, dtype=torch.float64)
+    a, b, s_new = 1.3, 0.1, 0.7
+    e0, _ = tv.energy_and_forces(t, tv.Params(a=a, b=b, sigma=sigma, A0=A0, c=0.3))
+    new, ev = divide(t, mask_of(t, {0: [0, 8, 15, 22, 29], 1: [3, 9, 14, 27, 35]}), "random")
+    assert int(ev.divided.sum()) >= 8
+    p1 = tv.Params(a=a, b=b, sigma=ev.inherit_edges(sigma, s_new), A0=ev.inherit(A0), c=0.3)
+    e1, f1 = tv.energy_and_forces(new, p1)
+    g0, g1 = tissue_geometry(t), tissue_geometry(new)
+    d = ev.daughter.clamp_min(0)
+    f = lambda area, per: a * (area - A0) ** 2 + b * per**2  # noqa: E731
+    jump = (f(g1.area, g1.perimeter) + f(g1.area.gather(1, d), g1.perimeter.gather(1, d))
+            - f(g0.area, g0.perimeter)) * ev.divided
+    p, q = ev.vertices.clamp_min(0).unbind(-1)
+    length = torch.linalg.vector_norm(gather_rows(new.x, p) - gather_rows(new.x, q), dim=-1)
+    torch.testing.assert_close(e1 - e0, (jump + s_new * length * ev.divided).sum(1), rtol=1e-11, atol=1e-11)
+    assert torch.isfinite(f1).all()
+
+
+def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return x.gather(1, idx.unsqueeze(-1).expand(*idx.shape, x.shape[-1]))
+
+
+def test_a_nonconvex_cell_crossed_four_times_is_refused():
+    u = one_cell([(0, 0), (3, 0), (3, 3), (2, 3), (2, 1), (1, 1), (1, 3), (0, 3)])
+    new, ev = divide(u, mask_of(u, {0: [0]}), [1.0, 0.0, 0.0])  # a horizontal cut crosses both arms
+    assert ev.outcome[0, 0] == NO_CUT and torch.equal(new.next, u.next)
+    new, ev = divide(u, mask_of(u, {0: [0]}), [0.0, 1.0, 0.0])  # a vertical one, the base twice
+    assert ev.divided[0, 0] and new.sides[0].tolist() == [6, 6]
+    check_topology(new, euler_characteristic(u))
+
+
+def test_callable_and_tensor_rules_and_bad_arguments():
+    t = tv.hex_sheet(5, 5, batch_size=2, seed=[0, 1]).with_capacity(6)
+    want = mask_of(t, {0: [6, 18], 1: [12]})
+    axis = torch.tensor([0.6, 0.8, 0.0], dtype=torch.float64)
+    a, ea = divide(t, want, axis)
+    b, eb = divide(t, want, lambda tissue: axis.expand(tissue.batch_size, tissue.n_cells, 3))
+    c, ec = divide(t, want, axis.expand(2, 3))
+    assert same_state(a, b) and same_state(a, c) and torch.equal(ea.outcome, eb.outcome)
+    with pytest.raises(ValueError, match="unknown division direction"):
+        divide(t, want, "diagonal")
+    with pytest.raises(ValueError, match="broadcast"):
+        divide(t, want, torch.ones(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="bool mask"):
+        divide(t, want.long(), "long")
+    with pytest.raises(ValueError, match="min_fraction"):
+        divide(t, want, "long", min_fraction=0.5)
+    new, ev = divide(t, want, [0.0, 0.0, 1.0])  # along the normal: no plane to cut in
+    assert (ev.outcome[want] == NO_CUT).all() and not ev.divided.any()

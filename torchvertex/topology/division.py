@@ -85,6 +85,8 @@ class Divisions:
             line runs along it), 0 where no division.
         vertices: ``[B, C, 2]`` int64 the new vertices ``p, q`` (``-1``: none).
         edge: ``[B, C]`` int64 the new edge ``p → q`` between the daughters (``-1``: none).
+        crossed: ``[B, C, 2]`` int64 the two crossed edges (they keep their first halves).
+        halves: ``[B, C, 2]`` int64 the new edges that hold the crossed edges' second halves.
         cell_type: ``[B, C]`` int64 the mother's type.
         time: ``[B]`` time of the call.
     """
@@ -95,6 +97,8 @@ class Divisions:
     direction: torch.Tensor
     vertices: torch.Tensor
     edge: torch.Tensor
+    crossed: torch.Tensor
+    halves: torch.Tensor
     cell_type: torch.Tensor
     time: torch.Tensor
 
@@ -114,6 +118,18 @@ class Divisions:
         values = values.expand(B, C, *values.shape[2:])
         mothers = torch.arange(C, device=values.device).expand(B, C)
         return scatter_at(values, self.daughter, gather_at_rows(values, mothers), self.divided)
+
+    def inherit_edges(self, values: torch.Tensor, new_edge: float | torch.Tensor) -> torch.Tensor:
+        """Per-edge ``values`` ``[B, E, ...]`` (a tension ``σ``, a bending ``c``) after the call:
+        each crossed edge's second half takes the crossed edge's value, the new edge between
+        the daughters ``new_edge`` (a number, or ``[B, C, ...]`` per mother)."""
+        B, C = self.divided.shape
+        values = values.expand(B, *values.shape[1:])
+        w = self.divided.unsqueeze(-1).expand(B, C, 2)
+        out = scatter_at(values, self.halves, gather_at_rows(values, self.crossed.clamp_min(0).view(B, 2 * C))
+                         .view(B, C, 2, *values.shape[2:]), w)
+        fill = torch.as_tensor(new_edge, dtype=values.dtype, device=values.device).expand(B, C, *values.shape[2:])
+        return scatter_at(out, self.edge, fill, self.divided)
 
 
 def gather_at_rows(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -385,17 +401,19 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
         reason=torch.where(short & running, REASON_CAPACITY, tissue.reason),
     ).with_topology(org.to(torch.int32), nxt.to(torch.int32), face.to(torch.int32), fs.to(torch.int32))
     outcome = torch.where(win, DIVIDED, torch.where(asked, NO_CAPACITY, outcome))
-    return new, _record(tissue, win, outcome, cut, sl, time)
+    return new, _record(tissue, win, outcome, cut, he, sl, time)
 
 
 def _record(tissue: Tissue, win: torch.Tensor, outcome: torch.Tensor, cut: dict[str, torch.Tensor],
-            sl: dict[str, torch.Tensor], time: torch.Tensor | None) -> Divisions:
+            he: dict[str, torch.Tensor], sl: dict[str, torch.Tensor], time: torch.Tensor | None) -> Divisions:
     """The :class:`Divisions` of a call."""
+    w2 = win.unsqueeze(-1).expand(*win.shape, 2)
     return Divisions(
         divided=win, outcome=outcome, daughter=torch.where(win, sl["D"], -1),
         direction=cut["direction"] * win.unsqueeze(-1),
         vertices=torch.where(win.unsqueeze(-1), torch.stack([sl["p"], sl["q"]], -1), -1),
-        edge=torch.where(win, sl["ed"], -1), cell_type=tissue.cell_type,
+        edge=torch.where(win, sl["ed"], -1), crossed=torch.where(w2, torch.stack([he["a"], he["b"]], -1) >> 1, -1),
+        halves=torch.where(w2, torch.stack([sl["ea"], sl["eb"]], -1), -1), cell_type=tissue.cell_type,
         time=tissue.t if time is None else time,
     )
 
