@@ -60,6 +60,7 @@ detection live in :mod:`torchvertex.outcomes`.
 """
 
 from ..outcomes import NoPatchError, PinchCriterion
+from .division import divide as divide  # the cell division operation (.division)
 from .invariants import TopologyError, check_topology, euler_characteristic, topology_problems
 from .kernel import (
     INTERCALATE,
