@@ -113,14 +113,17 @@ def test_hertwig_cuts_an_elongated_cell_across_its_long_axis():
         g = tissue_geometry(new)
         torch.testing.assert_close(g.area[0, 0] + g.area[0, 1], tissue_geometry(cell).area[0, 0])
     # on a stretched sheet Hertwig's rule cuts every interior cell across the stretch (x)
-    sheet = tv.hex_sheet(6, 6)
-    x = sheet.x.clone()
-    x[..., 0] *= 1.6
+    # sheets stretched 1.6-fold along angles φ: Hertwig's cut is perpendicular to φ, the short rule's along it
+    phi = torch.tensor([0.0, 0.4, 1.1, 2.0, 2.9], dtype=torch.float64)
+    sheet = tv.hex_sheet(6, 6, batch_size=len(phi))
+    e = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)], -1).unsqueeze(1)  # [B, 1, 3]
+    x = sheet.x + 0.6 * (sheet.x * e).sum(-1, keepdim=True) * e
     sheet = sheet.replace(x=x).with_capacity(40)
-    new, ev = divide(sheet, sheet.cell_alive.clone(), "long")
-    d = ev.direction[ev.divided]
-    assert ev.divided.sum() > 8 and (d[:, 1].abs() > 0.99).all()
-    check_topology(new, euler_characteristic(sheet))
+    for rule, along in (("long", False), ("short", True)):
+        new, ev = divide(sheet, sheet.cell_alive.clone(), rule)
+        cosine = (ev.direction * e).sum(-1).abs()[ev.divided]
+        assert ev.divided.sum() > 8 * len(phi) and ((cosine > 0.99) if along else (cosine < 0.01)).all()
+        check_topology(new, euler_characteristic(sheet))
 
 
 def test_random_directions_are_reproducible_and_independent_of_the_batch():
@@ -261,6 +264,11 @@ def test_events_rows_inherit_and_a_divided_sheet_relaxes():
     A0 = torch.rand(2, t.n_cells, dtype=torch.float64) + 2.0
     inherited = ev.inherit(A0)
     assert torch.equal(inherited[ev.daughter >= 0], A0[ev.divided]) or d.numel() == 0
+    assert torch.equal(ev.inherit(torch.arange(t.n_cells)), ev.inherit(torch.arange(t.n_cells).expand(2, -1)))
+    sigma = ev.inherit_edges(torch.arange(t.n_edges, dtype=torch.float64), -1.0)
+    assert torch.equal(sigma.gather(1, ev.halves.clamp_min(0).flatten(1)).view_as(ev.crossed)[ev.divided],
+                       ev.crossed[ev.divided].double())
+    assert (sigma.gather(1, ev.edge.clamp_min(0))[ev.divided] == -1).all()
     p = tv.Params(A0=ev.inherit(torch.full((2, t.n_cells), 2.6, dtype=torch.float64)), c=0.0)
     e, f = tv.energy_and_forces(new, p)
     assert torch.isfinite(e).all() and torch.isfinite(f).all()

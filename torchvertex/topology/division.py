@@ -42,8 +42,10 @@ the others are *deferred* (outcome ``DEFERRED``) and may be asked again in a lat
 division that would leave a daughter or a neighbour with more than ``K`` sides is refused
 (``LOOP_FULL``) and the mesh is left as it is.
 
-No Python loop over tissues, cells or events, and no host sync (a callable direction rule
-may make its own).
+No Python loop over tissues, cells or events, and no host sync (checked on the stand-in
+accelerator of tests/test_host_sync.py): a fixed axis given as Python numbers is one copy
+from the host (give a device tensor to avoid it), and a callable direction rule may make
+syncs of its own.
 """
 
 from __future__ import annotations
@@ -113,17 +115,19 @@ class Divisions:
         return torch.stack([c.to(torch.float64) for c in cols], -1).view(B * C, len(cols))
 
     def inherit(self, values: torch.Tensor) -> torch.Tensor:
-        """Per-cell ``values`` ``[B, C, ...]`` with each new daughter's slot given its mother's."""
+        """Per-cell ``values`` (``[B, C, ...]``, ``[C]`` or ``[B, 1]``: a parameter ``A0``, a clock)
+        as ``[B, C, ...]``, each new daughter's slot given its mother's value."""
         B, C = self.divided.shape
         values = values.expand(B, C, *values.shape[2:])
         mothers = torch.arange(C, device=values.device).expand(B, C)
         return scatter_at(values, self.daughter, gather_at_rows(values, mothers), self.divided)
 
     def inherit_edges(self, values: torch.Tensor, new_edge: float | torch.Tensor) -> torch.Tensor:
-        """Per-edge ``values`` ``[B, E, ...]`` (a tension ``σ``, a bending ``c``) after the call:
+        """Per-edge ``values`` ``[B, E, ...]`` or ``[E]`` (a tension ``σ``, a bending ``c``) after the call:
         each crossed edge's second half takes the crossed edge's value, the new edge between
         the daughters ``new_edge`` (a number, or ``[B, C, ...]`` per mother)."""
         B, C = self.divided.shape
+        values = values.unsqueeze(0) if values.dim() == 1 else values
         values = values.expand(B, *values.shape[1:])
         w = self.divided.unsqueeze(-1).expand(B, C, 2)
         out = scatter_at(values, self.halves, gather_at_rows(values, self.crossed.clamp_min(0).view(B, 2 * C))
