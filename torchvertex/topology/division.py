@@ -119,24 +119,24 @@ class Divisions:
         as ``[B, C, ...]``, each new daughter's slot given its mother's value."""
         B, C = self.divided.shape
         values = values.expand(B, C, *values.shape[2:])
-        mothers = torch.arange(C, device=values.device).expand(B, C)
-        return scatter_at(values, self.daughter, gather_at_rows(values, mothers), self.divided)
+        return scatter_at(values, self.daughter, values, self.divided)  # event c is mother c
 
     def inherit_edges(self, values: torch.Tensor, new_edge: float | torch.Tensor) -> torch.Tensor:
-        """Per-edge ``values`` ``[B, E, ...]`` or ``[E]`` (a tension ``σ``, a bending ``c``) after the call:
-        each crossed edge's second half takes the crossed edge's value, the new edge between
-        the daughters ``new_edge`` (a number, or ``[B, C, ...]`` per mother)."""
+        """Per-edge ``values`` ``[B, E, ...]`` or ``[E]`` (a tension ``σ``, a bending ``c``) as
+        ``[B, E, ...]`` after the call: each crossed edge's second half takes the crossed
+        edge's value, the new edge between the daughters ``new_edge`` (a number, or
+        ``[B, C, ...]`` per mother)."""
         B, C = self.divided.shape
         values = values.unsqueeze(0) if values.dim() == 1 else values
         values = values.expand(B, *values.shape[1:])
         w = self.divided.unsqueeze(-1).expand(B, C, 2)
-        out = scatter_at(values, self.halves, gather_at_rows(values, self.crossed.clamp_min(0).view(B, 2 * C))
+        out = scatter_at(values, self.halves, _gather_rows(values, self.crossed.clamp_min(0).view(B, 2 * C))
                          .view(B, C, 2, *values.shape[2:]), w)
         fill = torch.as_tensor(new_edge, dtype=values.dtype, device=values.device).expand(B, C, *values.shape[2:])
         return scatter_at(out, self.edge, fill, self.divided)
 
 
-def gather_at_rows(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+def _gather_rows(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``values[b, idx[b, k], ...]`` for ``values`` ``[B, N, ...]`` and ``idx`` ``[B, M]``."""
     tail = values.shape[2:]
     return values.gather(1, idx.view(*idx.shape, *([1] * len(tail))).expand(*idx.shape, *tail))
@@ -333,9 +333,9 @@ def _new_vertices(tissue: Tissue, win: torch.Tensor, he: dict[str, torch.Tensor]
     x, free, alive = tissue.x, tissue.free, tissue.vertex_alive
     for h, f, v in ((he["a"], cut["fi"], sl["p"]), (he["b"], cut["fj"], sl["q"])):
         u, w = gather_at(org, h), gather_at(org, h ^ 1)
-        xu, xw = gather_at_rows(x, u), gather_at_rows(x, w)
+        xu, xw = _gather_rows(x, u), _gather_rows(x, w)
         x = scatter_at(x, v, xu + f.unsqueeze(-1) * (xw - xu), win)
-        free = scatter_at(free, v, gather_at_rows(free, u) | gather_at_rows(free, w), win)
+        free = scatter_at(free, v, _gather_rows(free, u) | _gather_rows(free, w), win)
         alive = scatter_at(alive, v, torch.ones_like(win), win)
     return dict(x=x, free=free, vertex_alive=alive)
 
