@@ -359,3 +359,15 @@ def test_callable_and_tensor_rules_and_bad_arguments():
         divide(t, want, "long", min_fraction=0.5)
     new, ev = divide(t, want, [0.0, 0.0, 1.0])  # along the normal: no plane to cut in
     assert (ev.outcome[want] == NO_CUT).all() and not ev.divided.any()
+
+
+def test_float32_tissues_divide_in_their_dtype():
+    t = tv.hex_sheet(6, 6, z_noise=0.1, batch_size=3, seed=[0, 1, 2], dtype=torch.float32).with_capacity(40)
+    chi = euler_characteristic(t)
+    gen = torch.Generator().manual_seed(1)
+    for rule in ("random", "long", "short"):
+        t, ev = divide(t, t.cell_alive & (torch.rand(3, t.n_cells, generator=gen) < 0.4), rule)
+        check_topology(t, chi)
+        assert ev.divided.any() and ev.direction.dtype == t.x.dtype == t.edge_noise.dtype == torch.float32
+    e, f = tv.energy_and_forces(t, tv.Params())
+    assert torch.isfinite(e).all() and torch.isfinite(f).all() and (t.status == RUNNING).all()
