@@ -291,3 +291,10 @@ def test_no_host_sync_in_the_resolve_pass():
     syncs = collections.Counter(str(s) for s in acc.syncs)
     assert not syncs, "\n".join(f"{n} x {s}" for s, n in syncs.most_common())
     assert {"merge", "split"} <= set(events["kind"])
+
+
+def test_a_star_wider_than_the_walks_is_no_candidate():
+    t, pat, _ = four_fold(1.0, 1.0)
+    v = int(torch.nonzero(junctions.valences(t)[0] == 4)[0])
+    short = t.edge_alive & (t.edge_vertices.long() == v).any(-1)  # the four edges at the four-fold vertex
+    assert not bool(junctions.restoring(t, pat.resolve(t), pat, short, 8, max_valence=4).any())

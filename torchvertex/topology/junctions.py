@@ -264,9 +264,11 @@ def merged_stars(tissue: Tissue, short: torch.Tensor, max_events: int = 8, max_v
     star.scatter_(2, dest, torch.cat([out_h[..., 1:], out_t[..., 1:]], -1))
     out = star[..., :W]
     k = (ki + kj - 2).squeeze(-1)
+    fits = k <= W
+    k = k.clamp_max(W)  # (a star too wide for the walks is no candidate; its indices stay in range)
     ends = gather_at(tissue.origin.long(), torch.stack([h, h + 1], -1))
     xv = tissue.x.gather(1, ends.flatten(1).unsqueeze(-1).expand(B, 2 * M, 3)).view(B, M, 2, 3).mean(2)
-    return dict(v=ends[..., 0], ok=cand & closed_h & closed_t & inner_h & inner_t & (k >= 4) & (k <= W), out=out,
+    return dict(v=ends[..., 0], ok=cand & closed_h & closed_t & inner_h & inner_t & (k >= 4) & fits, out=out,
                 faces=torch.where(out >= 0, gather_at(face, out.clamp_min(0)), -1), k=k, xv=xv, e=e,
                 ki=ki.squeeze(-1), kj=kj.squeeze(-1))
 
