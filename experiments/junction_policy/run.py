@@ -4,7 +4,8 @@
 other and one thread each, the budding job of ``experiments/budding_fig6`` (the §8 sheet,
 f = 0.5, T = 5.5, t ≤ 40, 3D) for c ∈ {0, 0.1, 0.2} with ``topology.junctions`` = ``paper``
 and ``resolve``, ``N`` seeds each (default 8), into ``OUT_DIR/<policy>_c<c>`` (default
-``multirun/junction_policy``). A job whose directory already holds its results is skipped
+``multirun/junction_policy``), then the paper's rule at c = 0.1 to t = 80 (:data:`LONG`,
+``paper_c0.1_t80``). A job whose directory already holds its results is skipped
 and an unfinished one is resumed by the app, so a re-run continues where the last stopped.
 After every job the tables of this directory are written again from the jobs finished so
 far (:func:`tables`): ``runs.csv``, ``by_point.csv``, ``fisher.csv``, ``speed.csv``.
@@ -26,14 +27,22 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 POLICIES = ("paper", "resolve")
 CS = (0.0, 0.1, 0.2)
+T_MAX = 40.0
+#: A longer window for the paper's rule where its rings are still open at t = 40 (policy, c, t_max).
+LONG = (("paper", 0.1, 80.0),)
 OUTCOMES = ("pinched", "closed_flat", "collapsed", "max_time", "failed", "max_steps", "stalled")
 
 
-def command(out: Path, policy: str, c: float, seeds: int) -> list[str]:
+def job_name(policy: str, c: float, t_max: float = T_MAX) -> str:
+    return f"{policy}_c{c}" + ("" if t_max == T_MAX else f"_t{t_max:g}")
+
+
+def command(out: Path, policy: str, c: float, seeds: int, t_max: float = T_MAX) -> list[str]:
     """The app command of one job (``threads=1``: one process, one thread)."""
     return [sys.executable, "-m", "torchvertex", "experiment=budding", "tissue=budding", "threads=1",
             "experiment.T=[5.5]", "experiment.f=0.5", f"experiment.c={c}", f"experiment.n_seeds={seeds}",
-            "experiment.compare_2d=false", "experiment.dynamics.t_max=40", "experiment.dynamics.max_steps=12000",
+            "experiment.compare_2d=false", f"experiment.dynamics.t_max={t_max:g}",
+            f"experiment.dynamics.max_steps={int(300 * t_max)}",
             "experiment.dynamics.check_every=50", f"experiment.topology.junctions={policy}",
             f"hydra.run.dir={out}"]
 
@@ -72,31 +81,31 @@ def many_fold_at_end(job: Path) -> pd.Series:
 def runs_table(out: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     """One row per run of the finished jobs, and one row per job (its speed)."""
     rows, speed = [], []
-    for policy in POLICIES:
-        for c in CS:
-            job = out / f"{policy}_c{c}"
-            if not done(job):
-                continue
-            res = pd.read_parquet(job / "results.parquet")
-            storms = storm_measures(pd.read_parquet(job / "events.parquet"))
-            res = res.join(storms, on="tissue").join(many_fold_at_end(job), on="tissue").fillna(0)
-            rows.append(res.assign(policy=policy))
-            summary = json.loads((job / "job_summary.json").read_text())
-            speed.append({"policy": policy, "c": c, **{k: summary.get(k) for k in (
-                "tissues", "steps", "tissue_steps", "wall_time", "tissue_steps_per_second", "threads", "compile")}})
+    for policy, c, t_max in [(p, c, T_MAX) for p in POLICIES for c in CS] + list(LONG):
+        job = out / job_name(policy, c, t_max)
+        if not done(job):
+            continue
+        res = pd.read_parquet(job / "results.parquet")
+        storms = storm_measures(pd.read_parquet(job / "events.parquet"))
+        res = res.join(storms, on="tissue").join(many_fold_at_end(job), on="tissue").fillna(0)
+        rows.append(res.assign(policy=policy, t_max=t_max))
+        summary = json.loads((job / "job_summary.json").read_text())
+        speed.append({"policy": policy, "c": c, "t_max": t_max, **{k: summary.get(k) for k in (
+            "tissues", "steps", "tissue_steps", "wall_time", "tissue_steps_per_second", "threads", "compile")}})
     if not rows:
         return pd.DataFrame(), pd.DataFrame()
-    cols = ["policy", "c", "seed", "outcome", "reason", "t_end", "step_end", "n_t1", "n_t2", "attempts", "junctions",
-            "repeat_fraction", "max_attempts", "n_merge_events", "n_split_events", "split_t1", "many_fold_end",
-            "bud_height", "overhang", "neck_radius", "energy"]
-    return pd.concat(rows, ignore_index=True)[cols].sort_values(["policy", "c", "seed"]), pd.DataFrame(speed)
+    cols = ["policy", "c", "t_max", "seed", "outcome", "reason", "t_end", "step_end", "n_t1", "n_t2", "attempts",
+            "junctions", "repeat_fraction", "max_attempts", "n_merge_events", "n_split_events", "split_t1",
+            "many_fold_end", "bud_height", "overhang", "neck_radius", "energy"]
+    return pd.concat(rows, ignore_index=True)[cols].sort_values(["policy", "c", "t_max", "seed"]), pd.DataFrame(speed)
 
 
 def by_point(runs: pd.DataFrame) -> pd.DataFrame:
     """Per (policy, c): runs, T1s and attempts (median, range), repeat fraction, failures, outcomes."""
     rows = []
-    for (policy, c), g in runs.groupby(["policy", "c"]):
-        row = {"policy": policy, "c": c, "runs": len(g), "n_t1_median": g["n_t1"].median(),
+    for (policy, c, t_max), g in runs.groupby(["policy", "c", "t_max"]):
+        row = {"policy": policy, "c": c, "t_max": t_max, "runs": len(g), "t_end_median": g["t_end"].median(),
+               "n_t1_median": g["n_t1"].median(),
                "n_t1_min": g["n_t1"].min(), "n_t1_max": g["n_t1"].max(), "attempts_median": g["attempts"].median(),
                "repeat_fraction_median": g["repeat_fraction"].median(), "max_attempts": g["max_attempts"].max(),
                "failed": int((g["outcome"] == "failed").sum()),
@@ -108,18 +117,20 @@ def by_point(runs: pd.DataFrame) -> pd.DataFrame:
 
 def fisher(runs: pd.DataFrame) -> pd.DataFrame:
     """Per c and outcome: the counts under both policies and Fisher's exact two-sided p-value
-    (outcome against the others, paper vs resolve)."""
+    (outcome against the others, paper vs resolve), in the same window and, where the paper's
+    rule had a longer one, that against resolve's."""
     rows = []
-    for c, g in runs.groupby("c"):
-        a, b = g[g["policy"] == "paper"], g[g["policy"] == "resolve"]
-        if a.empty or b.empty:
+    for (c, t_max), a in runs[runs["policy"] == "paper"].groupby(["c", "t_max"]):
+        b = runs[(runs["policy"] == "resolve") & (runs["c"] == c) & (runs["t_max"] == T_MAX)]
+        if b.empty:
             continue
         for o in OUTCOMES:
             ka, kb = int((a["outcome"] == o).sum()), int((b["outcome"] == o).sum())
             if ka == kb == 0:
                 continue
             p = fisher_exact([[ka, len(a) - ka], [kb, len(b) - kb]])[1]
-            rows.append({"c": c, "outcome": o, "paper": f"{ka}/{len(a)}", "resolve": f"{kb}/{len(b)}", "p": p})
+            rows.append({"c": c, "paper_t_max": t_max, "resolve_t_max": T_MAX, "outcome": o, "paper": f"{ka}/{len(a)}",
+                         "resolve": f"{kb}/{len(b)}", "p": p})
     return pd.DataFrame(rows)
 
 
@@ -142,14 +153,13 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     if not args.tables_only:
-        for c in CS:
-            for policy in POLICIES:
-                job = out / f"{policy}_c{c}"
-                if not done(job):
-                    print(f"job {job.name}", flush=True)
-                    subprocess.run(command(job, policy, c, args.seeds), check=False, cwd=ROOT,
-                                   env={**os.environ, "CI": "true", "OMP_NUM_THREADS": "1"})
-                tables(out)
+        for policy, c, t_max in [(p, c, T_MAX) for c in CS for p in POLICIES] + list(LONG):
+            job = out / job_name(policy, c, t_max)
+            if not done(job):
+                print(f"job {job.name}", flush=True)
+                subprocess.run(command(job, policy, c, args.seeds, t_max), check=False, cwd=ROOT,
+                               env={**os.environ, "CI": "true", "OMP_NUM_THREADS": "1"})
+            tables(out)
     tables(out)
 
 
