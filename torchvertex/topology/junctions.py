@@ -75,12 +75,13 @@ def corner_forces(tissue: Tissue, params: Params, cells: torch.Tensor
 
     Each loop corner of each cell gets two positions of its own: the end of the incoming
     edge and the start of the outgoing one (a zero-length edge between them, left out of
-    the perimeter). The cells' energies (area, perimeter, their share of the line tension,
-    and the bending of each edge with the neighbour's normal held fixed) are differentiated
-    with respect to them by one autograd call. Returns ``f_out, f_in`` ``[B, N, K, 3]``: the
-    force at slot ``k`` through the outgoing half-edge ``loop_he[k]`` and through the
-    incoming one ``loop_he[k − 1]`` (energy over length); their sum over the corners of a
-    vertex is the vertex's force. Also the perimeters ``[B, N]``.
+    the perimeter, as is an edge of zero length, whose tension has no direction). The
+    cells' energies (area, perimeter, their share of the line tension, and the bending of
+    each edge with the neighbour's normal held fixed) are differentiated with respect to
+    them by one autograd call. Returns ``f_out, f_in`` ``[B, N, K, 3]``: the force at slot
+    ``k`` through the outgoing half-edge ``loop_he[k]`` and through the incoming one
+    ``loop_he[k − 1]`` (energy over length); their sum over the corners of a vertex is the
+    vertex's force. Also the perimeters ``[B, N]``.
     """
     B, N = cells.shape
     K, C, E = tissue.max_sides, tissue.n_cells, tissue.n_edges
@@ -92,8 +93,9 @@ def corner_forces(tissue: Tissue, params: Params, cells: torch.Tensor
     edge = he.clamp_min(0) >> 1
     wsig = half_edge_weights(he, tissue.face, tissue.dtype) * _per(params.sigma, edge, E, xl)
     with torch.enable_grad():
+        real = mask & ((torch.roll(xl, -1, dims=2) - xl) ** 2).sum(-1).gt(0)  # a zero-length edge has no direction
         g = loop_geometry(torch.stack([x_in, x_out], 3).flatten(2, 3),
-                          torch.stack([torch.zeros_like(mask), mask], -1).flatten(2))
+                          torch.stack([torch.zeros_like(mask), real], -1).flatten(2))
         alive = mask[..., 0]
         e = (area_elasticity_energy(g.area, _per(params.a, cells, C, xl[..., 0, 0]),
                                     _per(params.A0, cells, C, xl[..., 0, 0]))
@@ -126,7 +128,22 @@ def _stars(tissue: Tissue, candidates: torch.Tensor, max_vertices: int, max_vale
     out, faces, closed, inner = walk_vertex(tissue.next.long(), tissue.face.long(), o0, max_valence)
     k = (out >= 0).sum(-1)
     xv = gather_at(tissue.x.flatten(1), 3 * v.unsqueeze(-1) + torch.arange(3, device=v.device)).view(*v.shape, 3)
-    return dict(v=v, ok=ok & closed & inner & (k >= 4), out=out, faces=faces, k=k, xv=xv)
+    own = gather_at(_own_dead_edges(tissue), v)
+    key = torch.where(own >= 0, own, tissue.n_edges + v)
+    count = torch.where(own >= 0, gather_at(tissue.edge_t1_count.long(), own), 0)
+    return dict(v=v, ok=ok & closed & inner & (k >= 4), out=out, faces=faces, k=k, xv=xv, key=key, count_key=count)
+
+
+def junction_draw(tissue: Tissue, key: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """``[B, M]`` uniform numbers in [0, 1) from each tissue's seed, keyed on a junction
+    (``key``: its edge id, or ``E`` + the vertex id for a vertex without one) and its attempt
+    ``count`` ``[B, M]``: the new edge's tension noise of a split. Keyed on the junction, not
+    on the draw counter or the candidate slot, the number is the same when a short edge is
+    judged before its merge (:func:`restoring`) and when the merged vertex is split."""
+    B, M = key.shape
+    seed = tissue.seed.unsqueeze(1).expand(B, M).reshape(-1)
+    counter = key.long() * 1_000_003 + count.long() * 7_919 + 0x51ED270B
+    return rng.uniform(seed, counter.reshape(-1), (1,), tissue.dtype).view(B, M)
 
 
 def _options(W: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -231,7 +248,7 @@ def split_rates(tissue: Tissue, params: Params, pattern: Pattern | None, s: dict
     u_prev, u_first, u_last, u_next = pick(u, a3 - 1), pick(u, a3), pick(u, a3 + p - 1), pick(u, a3 + p)
     inside = (_angle(u_prev, d, nn) < _angle(u_prev, u_next, nn)) & (_angle(u_last, -d, nn)
                                                                       < _angle(u_last, u_first, nn))
-    draw = rng.uniform(tissue.seed, tissue.rng_counter, (M,), tissue.dtype)
+    draw = junction_draw(tissue, s["key"], s["count_key"])
     sigma = pair_tension(pattern, params, tissue, alpha, beta, xv, 2 * draw - 1, out >> 1)
     b_a, b_b = _per(params.b, alpha, tissue.n_cells, x[..., 0]), _per(params.b, beta, tissue.n_cells, x[..., 0])
     per = perim.view(B, M, W)
@@ -270,19 +287,25 @@ def merged_stars(tissue: Tissue, short: torch.Tensor, max_events: int = 8, max_v
     xv = tissue.x.gather(1, ends.flatten(1).unsqueeze(-1).expand(B, 2 * M, 3)).view(B, M, 2, 3).mean(2)
     return dict(v=ends[..., 0], ok=cand & closed_h & closed_t & inner_h & inner_t & (k >= 4) & fits, out=out,
                 faces=torch.where(out >= 0, gather_at(face, out.clamp_min(0)), -1), k=k, xv=xv, e=e,
+                key=e.clamp_min(0), count_key=gather_at(tissue.edge_t1_count.long(), e) + 1, ends=ends,
                 ki=ki.squeeze(-1), kj=kj.squeeze(-1))
 
 
 def restoring(tissue: Tissue, params: Params, pattern: Pattern | None, short: torch.Tensor, max_events: int = 8,
               max_valence: int = 8) -> torch.Tensor:
     """``[B, E]`` bool, the short edges ``short`` ``[B, E]`` whose merge would split straight
-    back: the fastest split of the vertex the merge would make (:func:`merged_stars`; forces
-    at the current positions, the short edge's own left out) restores the edge, and it
-    separates. Such an edge is not shrinking to a point; under ``"resolve"`` it is left as it
-    is (else it would merge and split again at every pass). Only the first ``max_events``
-    short edges of each tissue are tested, the ones the kernel takes."""
+    back: the fastest split of the vertex the merge would make (:func:`merged_stars`, with
+    both ends of the edge at its midpoint, where the merge puts the vertex: the merged
+    vertex's forces, the zero-length edge's own none) restores the edge, and it separates.
+    Such an edge is not shrinking to a point; under ``"resolve"`` it is left as it is (else
+    it would merge and split again at every pass). Only the first ``max_events`` short edges
+    of each tissue are tested, the ones the kernel takes."""
     s = merged_stars(tissue, short, max_events, max_valence)
-    split_rates(tissue, params, pattern, s)
+    B, M = s["e"].shape
+    ends = s["ends"]  # both ends at the midpoint, where the merge puts its vertex: the rates are the merged vertex's
+    at = tissue.replace(x=scatter_at(tissue.x, ends, s["xv"].unsqueeze(-2).expand(B, M, 2, 3),
+                                     s["ok"].unsqueeze(-1).expand(B, M, 2)))
+    split_rates(at, params, pattern, s)
     best, opt = s["w"].max(-1)
     a, p = s["a"].gather(2, opt.unsqueeze(-1)).squeeze(-1), s["p"].gather(2, opt.unsqueeze(-1)).squeeze(-1)
     ki, kj = s["ki"], s["kj"]
