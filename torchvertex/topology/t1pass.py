@@ -97,6 +97,11 @@ class T1Pass:
             edge rescaled to the same length (VertAX's rule, :mod:`torchvertex.flipcheck`);
             a rejected T1 is logged as ``"kept"`` and counted in
             ``refusals["t1_energy"]``. Needs ``pattern``.
+        leave_restoring: with ``"resolve"``, leave a short edge as it is when the vertex its
+            merge would make splits straight back (:func:`.junctions.restoring`). Off by
+            default: on the Fig. 6 case such edges settle far below the threshold, their
+            stiffness ``σ / l`` drives the step down and 7 of 8 runs stalled
+            (experiments/junction_policy); merged and re-extended they do not.
         pinch: a :class:`PinchCriterion`, or None for no pinch-off / collapse detection.
         t2_area: extrude crushed triangles (:mod:`torchvertex.extrusion`): a three-sided
             cell whose area is below ``t2_area · A0`` or whose three edges are all below
@@ -138,6 +143,7 @@ class T1Pass:
         pinch: PinchCriterion | None = None,
         t2_area: float | None = None,
         energy_rule: bool = False,
+        leave_restoring: bool = False,
         max_events: int = 16,
         rounds: int = 3,
         max_valence: int = 8,
@@ -169,6 +175,7 @@ class T1Pass:
         if energy_rule and pattern is None:
             raise ConfigError("energy_rule needs the run's pattern: T1Pass(..., pattern=pattern)")
         self.energy_rule = pattern if energy_rule else None
+        self.leave_restoring = bool(leave_restoring)
         #: the pattern the splits of ``"resolve"`` read the new edge's tension from (per row)
         self.split_pattern = pattern if "resolve" in self.policies else None
         self.threshold = threshold
@@ -268,7 +275,7 @@ class T1Pass:
             if not (skip and not bool(any_true(short))):  # (no short edge at all: eligibility need not be known)
                 short = short & eligible_edges(tissue)
         if not (skip and not bool(any_true(short))):
-            if "resolve" in self.policies:
+            if self.leave_restoring and "resolve" in self.policies:
                 short = self._leave_restoring(tissue, params, short, skip)
             tissue, log, capacity, rejected = self._resolve(tissue, short, length, skip)
             self._log(log)
