@@ -252,8 +252,8 @@ def test_simulate_and_the_runner_say_max_steps_when_the_step_budget_runs_out():
 
 def test_the_default_crawl_guard_stops_a_collapsing_tissue_alone_as_stalled():
     """T = −200 collapses one tissue's step (about 3e-5, 0.3 % of dt_max): without the guard
-    it holds the batch to max_steps; by default it stops as ``stalled`` at the first window
-    (50 steps) and the other tissues run exactly as without it."""
+    it holds the batch to max_steps; by default it stops as ``stalled`` at the first judged window
+    (steps 51-100; the first window is not judged) and the other tissues run exactly as without it."""
     tissue, pattern = _sheets(3), _pattern([1.0, -200.0, 1.5])
     base = dict(t_max=2.0, force_tol=1e-4, max_steps=400, check_every=100)
     held = tv.simulate(tissue, pattern, tv.DynamicsConfig(**base, stall_fraction=None))

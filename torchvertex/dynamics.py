@@ -91,15 +91,19 @@ class DynamicsConfig:
     either way. The crawl guard is a per-tissue progress budget, on by default: a running
     tissue whose clock advanced by less than ``stall_threshold * progress_window`` over a
     window of ``progress_window`` steps (windows end at the global steps that are multiples
-    of it) stops as ``STALLED``, so one tissue crawling with tiny steps (a collapsing step,
-    e.g. a negative tension) cannot hold the batch to ``max_steps``. The threshold is
+    of it; a run's first window, partial or whole, is not judged: a displacement-limited
+    step starts small where the initial forces are large and grows) stops as ``STALLED``,
+    so one tissue crawling with tiny steps (a collapsing step, e.g. a negative tension)
+    cannot hold the batch to ``max_steps``. The threshold is
     ``min_progress`` (simulated time per step) when set, else ``stall_fraction · dt_max``;
     both ``None`` switch the guard off. The default, a mean step below 1 % of ``dt_max``
     over 50 steps, lies far below the steps of the committed studies' runs (their T1
     storms and pinch-offs included) and far above a collapsing tissue's (about 0.3 % of
     ``dt_max`` for a tension of −200); 50 divides the check and record periods of the
     committed jobs, so a queued job's refill period (:func:`torchvertex.runner.refill_period`)
-    is what it was without the guard.
+    is what it was without the guard. The threshold is relative to ``dt_max``, the
+    resolution the run asks for: a run whose ``dt_max`` lies far above every step the
+    integrator can take sets ``min_progress`` instead.
 
     Attributes:
         integrator: ``"euler"`` (displacement-limited explicit Euler) or ``"heun"``
@@ -383,7 +387,8 @@ class RunState:
         tissue: the batch.
         stiffness: ``[B]`` secant stiffness of the last smooth step (the euler/heun
             stability cap, :func:`stiffness_estimate`); NaN before the first step.
-        t_mark: ``[B]`` each tissue's clock at the start of the current progress window.
+        t_mark: ``[B]`` each tissue's clock at the start of the current progress window
+            (``-inf`` in a run's first window, which the crawl guard does not judge).
         stop_step: ``[B]`` int64 last step each tissue was running at (its stop step).
         step: steps taken by the batch (a global counter: the record, check and progress
             windows and the topology pass's call count follow it).
@@ -405,7 +410,8 @@ class RunState:
         if cfg.dt0 is not None:
             dt = torch.full_like(tissue.dt, cfg.dt0).where(tissue.status == RUNNING, tissue.dt)
             tissue = tissue.replace(dt=dt)
-        return RunState(tissue, torch.full_like(tissue.t, math.nan), tissue.t, torch.zeros_like(tissue.status))
+        return RunState(tissue, torch.full_like(tissue.t, math.nan), torch.full_like(tissue.t, -math.inf),
+                        torch.zeros_like(tissue.status))
 
     @property
     def controller(self) -> dict[str, torch.Tensor]:
