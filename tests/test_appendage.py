@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import time
 
@@ -220,3 +221,15 @@ def test_full_ensemble(tmp_path):
     for col in ("n_t1", "t_end", "energy"):
         assert sps.mannwhitneyu(results[col], other[col]).pvalue > 0.001, col
     assert _intervals_overlap(results, other, ["collapsed", "max_time"])
+
+
+def test_the_appendage_tables_keep_the_jobs_identity(short_run):
+    # the study rewrites results and timeseries with its own columns: they keep the
+    # runner's identity, so the sweep checks them as it checks any job's tables
+    from torchvertex.results import table_identity
+
+    _, out = short_run
+    summary = json.loads((out / "job_summary.json").read_text())
+    for name in ("results", "timeseries"):
+        identity = table_identity(out / f"{name}.parquet")
+        assert identity is not None and identity["job_hash"] == summary["job_hash"]

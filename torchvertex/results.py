@@ -79,6 +79,13 @@ def write_parquet(df: pd.DataFrame, path: Path | str, metadata: Mapping[str, Any
     return _atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
+def write_figure(fig: Any, path: Path | str, dpi: int = 100, **savefig: Any) -> Path:
+    """Save a matplotlib figure to ``path`` (the format of its suffix, PNG by default)
+    atomically; ``savefig`` goes to :meth:`~matplotlib.figure.Figure.savefig`; returns the path."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    return _atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format=fmt, **savefig))
+
+
 def write_csv(df: pd.DataFrame, path: Path | str) -> Path:
     """Write ``df`` to ``path`` (CSV, no index) atomically; returns the path."""
     return _atomic(path, lambda tmp: df.to_csv(tmp, index=False))

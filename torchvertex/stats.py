@@ -46,7 +46,7 @@ from matplotlib.figure import Figure
 from scipy import stats as sps
 
 from .errors import ConfigError, FileFormatError
-from .results import STANDARD_COLUMNS, TABLE_FILES, read_table
+from .results import STANDARD_COLUMNS, TABLE_FILES, read_table, write_csv, write_figure, write_text
 
 #: Columns that identify a tissue (or its job), never a parameter point.
 IDENTIFIERS = ("job", "tissue", "seed")
@@ -797,15 +797,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def write_outputs(outputs: dict[str, pd.DataFrame | Figure], out_dir: str | Path) -> None:
-    """Write DataFrames as ``<name>.csv`` plus a readable ``<name>.txt``, figures as PNG."""
+    """Write DataFrames as ``<name>.csv`` plus a readable ``<name>.txt``, figures as PNG,
+    each atomically."""
     path = Path(out_dir)
     path.mkdir(parents=True, exist_ok=True)
     for name, obj in outputs.items():
         if isinstance(obj, pd.DataFrame):
-            obj.to_csv(path / f"{name}.csv", index=False)
-            (path / f"{name}.txt").write_text(obj.to_string(index=False, float_format=lambda v: f"{v:.4g}") + "\n")
+            write_csv(obj, path / f"{name}.csv")
+            write_text(obj.to_string(index=False, float_format=lambda v: f"{v:.4g}") + "\n", path / f"{name}.txt")
         elif isinstance(obj, Figure):
-            obj.savefig(path / f"{name}.png", dpi=120)
+            write_figure(obj, path / f"{name}.png", dpi=120)
 
 
 __all__ = [

@@ -44,7 +44,7 @@ from ..field_types import check_field_types
 from ..geometry import max_height, tissue_geometry
 from ..params import Params
 from ..patterning import Pattern
-from ..results import write_parquet
+from ..results import table_identity, write_figure, write_parquet, write_text
 from ..rng import check_seed
 from ..runner import Ensemble, Finished, run_ensemble
 from ..settings import torch_dtype
@@ -432,13 +432,13 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     wall = time.perf_counter() - t0
     if out_dir is not None:
         out = Path(out_dir)
-        (out / "appendage_config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
-        write_parquet(results, out / "results.parquet")
-        write_parquet(ts, out / "timeseries.parquet")
+        write_text(json.dumps(dataclasses.asdict(config), indent=2), out / "appendage_config.json")
+        for table, name in ((results, "results"), (ts, "timeseries")):  # keep the runner's job identity
+            write_parquet(table, out / f"{name}.parquet", table_identity(out / f"{name}.parquet"))
         write_parquet(hz, out / "appendage_height.parquet")
         stats.write_outputs(report, out / "stats")
         for name, fig in figures.items():
-            fig.savefig(out / f"{name}.png", dpi=120)
+            write_figure(fig, out / f"{name}.png", dpi=120)
     return {"results": results, "timeseries": ts, "events": sol.events, "appendage_height": hz, "stats": tables,
             "figures": figures, "tissue": sol.tissue, "pattern": pat, "steps": sol.summary["steps"],
             "wall_time": wall}

@@ -65,7 +65,7 @@ from ..errors import ConfigError
 from ..field_types import check_field_types
 from ..geometry import max_height
 from ..patterning import Pattern
-from ..results import write_csv, write_parquet
+from ..results import write_csv, write_figure, write_parquet
 from ..rng import check_seed
 from ..runner import write_job_files
 from ..settings import torch_dtype
@@ -479,7 +479,7 @@ def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Pa
         ax.legend(fontsize=8)
         fig.tight_layout()
         p = out / f"{name}_{fname}.png"
-        fig.savefig(p)
+        write_figure(fig, p)
         files.append(p)
     if cfg.render:
         hs = result.tissues["h"].to_numpy()
@@ -510,7 +510,7 @@ def render_patch(tissue: Tissue, b: int, path: str | Path, title: str = "") -> P
                         title=title + (" (mirrored in z)" if mirrored else ""))
     fig = ax.figure
     fig.set_size_inches(7, 5.5)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    write_figure(fig, path, dpi=110, bbox_inches="tight")
     return Path(path)
 
 

@@ -57,7 +57,7 @@ from ..errors import ConfigError
 from ..field_types import check_field_types
 from ..outcomes import patch_measures
 from ..patterning import Pattern
-from ..results import write_text
+from ..results import write_figure, write_text
 from ..rng import check_seed
 from ..runner import Ensemble, Finished, compile_choice, locked, run_ensemble, write_job_files
 from ..settings import SheetConfig, TopologyConfig, torch_dtype
@@ -519,7 +519,7 @@ def _run(config: Config, why: str, out_dir: Path | str | None, progress: bool) -
     results = sol.results[RESULT_COLUMNS]
     if out_dir is not None:
         write_text(json.dumps(dataclasses.asdict(config), indent=2), Path(out_dir) / "budding_config.json")
-        plot_summary(results, sol.tissue, ens.source, known=sol.known).savefig(Path(out_dir) / "summary.png", dpi=100)
+        write_figure(plot_summary(results, sol.tissue, ens.source, known=sol.known), Path(out_dir) / "summary.png")
         write_job_files(out_dir, summary=summary)
     return {"results": results, "timeseries": sol.timeseries, "events": sol.events, "tissue": sol.tissue,
             **summary}

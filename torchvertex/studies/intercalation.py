@@ -41,6 +41,7 @@ from ..errors import ConfigError
 from ..field_types import check_field_types
 from ..geometry import edge_midpoints
 from ..patterning import Pattern, uniform_pattern
+from ..results import write_csv, write_figure, write_parquet
 from ..rng import check_seed
 from ..runner import Ensemble, run_ensemble
 from ..tissue import STATUS_NAMES, Tissue, hex_sheet
@@ -177,10 +178,10 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        ts.to_parquet(out / "intercalation_timeseries.parquet", index=False)
-        events.assign(policy=events["policy"].astype(str), kind=events["kind"].astype(str)).to_csv(
-            out / "intercalation_events.csv", index=False)
-        summary.to_csv(out / "intercalation_summary.csv", index=False)
+        write_parquet(ts, out / "intercalation_timeseries.parquet")
+        write_csv(events.assign(policy=events["policy"].astype(str), kind=events["kind"].astype(str)),
+                  out / "intercalation_events.csv")
+        write_csv(summary, out / "intercalation_summary.csv")
         result.figures = plot(result, out)
     log.info("single intercalation: %d cases, %d steps, wall time %.1f s (CPU %.1f s)", len(CASES),
              sol.summary["steps"], wall, cpu)
@@ -211,7 +212,7 @@ def plot(result: Result, out_dir: str | Path) -> dict[str, Path]:
         ax.set_xlabel("t")
     fig.tight_layout()
     panels = out / "intercalation_cases.png"
-    fig.savefig(panels, dpi=120)
+    write_figure(fig, panels, dpi=120)
     fig = Figure(figsize=(6, 4))
     ax = fig.subplots()
     for case in CASES:
@@ -222,7 +223,7 @@ def plot(result: Result, out_dir: str | Path) -> dict[str, Path]:
     ax.legend(title="case")
     fig.tight_layout()
     overlay = out / "intercalation_energy.png"
-    fig.savefig(overlay, dpi=120)
+    write_figure(fig, overlay, dpi=120)
     return {"cases": panels, "overlay": overlay}
 
 
