@@ -339,11 +339,12 @@ class Tissue:
             ConfigError: ``batch_size``, ``seed`` or ``dtype`` is invalid, or the batch's state
                 would not fit in the memory of ``device`` (the message names it and the estimate).
         """
-        seeds = _check_batch(batch_size, seed, dtype)
+        _check_batch_size(batch_size, dtype)
         topo = _polygon_topology(vertices, polygons, max_sides, dtype)
         n_cells = len(topo["polygons"])
         check_batch_memory(batch_size, state_bytes(len(topo["vertices"]), len(topo["origin"]) // 2, n_cells,
                                                    topo["max_sides"], dtype), device)
+        seeds = _check_batch(batch_size, seed, dtype)  # [B] only once the batch is known to fit
         cell_types = _check_cell_types(cell_types, n_cells, type_names)
 
         def rep(a: np.ndarray, dt: torch.dtype) -> torch.Tensor:
@@ -509,12 +510,17 @@ def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
     return dtype
 
 
-def _check_batch(batch_size: object, seed: int | Sequence[int], dtype: object) -> np.ndarray:
-    """The ``[B]`` int64 seeds, after checking ``batch_size``, ``seed`` (each in the
-    generator's range, :func:`torchvertex.rng.check_seed`) and ``dtype``."""
+def _check_batch_size(batch_size: object, dtype: object) -> None:
+    """Refuse a ``batch_size`` that is not a positive integer, or a ``dtype`` not float64/32."""
     check_dtype(dtype)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+
+
+def _check_batch(batch_size: object, seed: int | Sequence[int], dtype: object) -> np.ndarray:
+    """The ``[B]`` int64 seeds, after checking ``batch_size``, ``seed`` (each in the
+    generator's range, :func:`torchvertex.rng.check_seed`) and ``dtype``."""
+    _check_batch_size(batch_size, dtype)
     if isinstance(seed, (np.ndarray, torch.Tensor)):
         seed = seed.tolist()
     scalar = isinstance(seed, (str, bytes)) or not isinstance(seed, (range, Sequence))
