@@ -425,7 +425,7 @@ class RunState:
         if controller is None:
             return dataclasses.replace(RunState.start(tissue), step=int(step))
         t_mark = controller["t_mark"].to(tissue.t)
-        t_mark = torch.where(torch.isnan(t_mark), tissue.t, t_mark)
+        t_mark = torch.where(torch.isnan(t_mark), -math.inf, t_mark)
         stiffness = controller["stiffness"].to(tissue.t)
         return RunState(tissue, stiffness, t_mark, controller["stop_step"].to(tissue.status).clamp_min(0), int(step))
 
