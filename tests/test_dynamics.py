@@ -200,3 +200,15 @@ def test_compiled_step_tensors_equal_the_eager_ones():
         if rows == slice(None):
             seen = set(eager[1].tolist())
     assert seen == {RUNNING, FAILED, EQUILIBRATED, MAX_TIME}  # every branch taken in the full batch
+
+
+def test_relax_marks_a_spent_step_budget_max_steps():
+    from torchvertex.tissue import MAX_STEPS
+
+    t = tv.Tissue.stack([noisy(4, 4, seed=1, amp=0.1), tv.hex_sheet(4, 4)])
+    t = t.replace(status=torch.tensor([0, MAX_TIME]))
+    out = tv.relax(t, tv.Params(), tv.FireConfig(max_steps=10, check_every=5, force_tol=1e-12))
+    assert out.status.tolist() == [MAX_STEPS, MAX_TIME]  # the stopped tissue is left as it was
+    assert not torch.equal(out.x[0], t.x[0]) and torch.equal(out.x[1], t.x[1])
+    done = tv.relax(noisy(4, 4, seed=1, amp=0.1), tv.Params(), tv.FireConfig(force_tol=1e-8))
+    assert int(done.status[0]) == EQUILIBRATED

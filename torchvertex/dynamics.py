@@ -684,7 +684,7 @@ class FireConfig:
         max_step: largest displacement of any vertex in one step (length).
         force_tol: a tissue whose largest free vertex force is below this stops as
             ``equilibrated`` (energy/length).
-        max_steps: steps after which the still running tissues are left ``running``.
+        max_steps: steps after which the still running tissues stop as ``max_steps``.
         check_every: steps between convergence checks, where the batch is compacted to the
             tissues still running.
     """
@@ -716,7 +716,8 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
     to relax them again); the others end ``EQUILIBRATED``, ``FAILED`` with reason
     "non-finite state" (their positions or forces became NaN or infinite, checked every
     ``cfg.check_every`` steps; the others go on unaffected) or, after ``cfg.max_steps``,
-    still ``RUNNING``. Returns the relaxed batch.
+    ``MAX_STEPS`` (as :func:`simulate` marks a run whose step budget ran out). Returns the
+    relaxed batch.
     """
     dyn = DynamicsConfig()
     params = resolve_params(source, tissue)
@@ -768,4 +769,5 @@ def relax(tissue: Tissue, source: ParamSource, cfg: FireConfig = FireConfig(), e
         x = x + scale.view(shape) * dx
     if idx.numel():
         x_out[idx] = x
+        status[idx] = MAX_STEPS
     return tissue.replace(x=x_out, status=status, reason=reason)
