@@ -134,6 +134,67 @@ def test_short_edges_at_a_four_fold_vertex_merge_into_it():
     topo.check_topology(new)
 
 
+def stable_and_unstable_four_fold(n_stable: int) -> tuple[tv.Tissue, tv.Pattern, list[int], int]:
+    """A 12 × 12 sheet with ``n_stable + 1`` four-fold vertices far apart: the ``n_stable`` of
+    the lowest vertex ids are those of :func:`four_fold` (4.0, 4.0): either split makes an
+    edge of tension 4 against arms of 1, and they stay, as in the symmetric test above; the
+    one of the highest id has cells of tension 1 alone (it separates). Returns the sheet, its pattern, the stable
+    vertices and the unstable one."""
+    t = tv.hex_sheet(12, 12, type_names=TYPES)
+    interior = torch.nonzero(t.interior_edges[0]).flatten().tolist()
+    order = sorted(interior, key=lambda e: int(t.edge_vertices[0, e].min()))
+    picked: list[int] = []
+    used: set[int] = set()
+    nb = {c: set() for c in range(t.n_cells)}
+    for e in range(t.n_edges):
+        a, b = int(t.face[0, 2 * e]), int(t.face[0, 2 * e + 1])
+        if a >= 0 and b >= 0:
+            nb[a].add(b)
+            nb[b].add(a)
+
+    def near(e: int) -> set[int] | None:  # the four cells and their neighbours, None at the boundary
+        cells = set(four_cells(t, e))
+        return None if -1 in cells else cells.union(*(nb[c] for c in cells))
+
+    for e in order[:len(order) // 2]:  # low ids: the stable ones
+        if len(picked) < n_stable and (n := near(e)) is not None and not n & used:
+            picked.append(e)
+            used |= n
+    last = next(e for e in reversed(order) if (n := near(e)) is not None and not n & used)
+    ty = t.cell_type.clone()
+    for e in picked:
+        A, B, C, D = four_cells(t, e)
+        ty[0, [A, B]], ty[0, [C, D]] = 1, 2
+    t = t.replace(cell_type=ty)
+    for e in picked + [last]:
+        t, _ = topo.transition(t, [e], policy="merge")
+    pat = tv.Pattern.build(TYPES, tension={("ab", "ab"): 4.0, ("cd", "cd"): 4.0})
+    four = torch.nonzero(junctions.valences(t)[0] == 4).flatten().tolist()
+    return t, pat, four[:-1], four[-1]
+
+
+def test_every_many_fold_vertex_is_tested_when_there_are_more_than_the_pass_takes():
+    """The Fig. 6 run that failed under ``resolve`` (c = 0, seed 7, cell area collapsed at
+    t = 22.3): 15 many-fold vertices, the pass tests 8, always the 8 of the lowest ids, which
+    were stable; a seven-fold vertex of a higher id that separates (rate 6.9) was never
+    tested, and the triangle at it was crushed (its T2 would make a 9-fold vertex). Here three
+    stable four-fold vertices of low ids and one that separates, of the highest id, with
+    room for two candidates a pass: it splits within a few passes, the stable ones stay."""
+    t, pat, stable, loose = stable_and_unstable_four_fold(3)
+    assert len(stable) == 3 and loose > max(stable)
+    params = pat.resolve(t)
+    one = torch.ones(1, dtype=torch.bool)
+    for k in range(10):
+        t = t.replace(t=torch.full_like(t.t, 0.01 * k))
+        t, rows, _ = junctions.split_manyfold(t, params, pat, one, threshold=0.05, factor=2.0, min_threshold=0.0,
+                                              new_length_factor=2.2, max_vertices=2)
+        if rows[:, -1].any():
+            break
+    assert junctions.valences(t)[0, loose] == 3, f"not split after {k + 1} passes"
+    assert (junctions.valences(t)[0, stable] == 4).all()
+    topo.check_topology(t)
+
+
 # ----------------------------------------------------------- invariants
 def random_events(batch: int, rounds: int, seed: int = 0) -> dict[str, int]:
     """Random T1s, merges, forced splits and T2s on ``batch`` sheets, every invariant checked

@@ -119,7 +119,7 @@ def _stars(tissue: Tissue, candidates: torch.Tensor, max_vertices: int, max_vale
     outgoing half-edges in rotation order ``out`` ``[B, M, W]`` (``W = max_valence``, ``-1``
     after the last), ``faces[m]`` the cell between ``out[m − 1]`` and ``out[m]``, valence ``k``."""
     B, H = tissue.batch_size, 2 * tissue.n_edges
-    v, ok = compact(candidates, min(max_vertices, tissue.n_vertices))
+    v, ok = _rotated_compact(tissue, candidates, min(max_vertices, tissue.n_vertices))
     live = tissue.edge_alive.repeat_interleave(2, dim=1)
     org = torch.where(live, tissue.origin.long(), tissue.n_vertices)
     first = torch.full((B, tissue.n_vertices + 1), H, dtype=torch.long, device=tissue.device)
@@ -132,6 +132,21 @@ def _stars(tissue: Tissue, candidates: torch.Tensor, max_vertices: int, max_vale
     key = torch.where(own >= 0, own, tissue.n_edges + v)
     count = torch.where(own >= 0, gather_at(tissue.edge_t1_count.long(), own), 0)
     return dict(v=v, ok=ok & closed & inner & (k >= 4), out=out, faces=faces, k=k, xv=xv, key=key, count_key=count)
+
+
+def _rotated_compact(tissue: Tissue, candidates: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first ``m`` candidate vertices ``[B, V]`` of each tissue in cyclic order from an
+    offset drawn anew at every pass (from the tissue's seed and its time ``t``), as
+    :func:`~torchvertex.halfedge.compact` gives them from vertex 0: ``[B, m]`` ids (``-1``
+    padding) and a valid mask. With more than ``m`` many-fold vertices the same first ``m``
+    would otherwise be tested at every pass and the others never; each is now tested at a
+    pass with probability at least ``m / count``, whatever its slot."""
+    B, V = candidates.shape
+    tick = torch.floor(tissue.t.double() * 2.0 ** 24).long()  # changes at every step (dt >= 2^-24)
+    offset = (rng.uniform(tissue.seed, tick ^ 0x6A09E667, (1,), torch.float64).squeeze(-1) * V).long()
+    order = torch.remainder(torch.arange(V, device=candidates.device) + offset.unsqueeze(1), V)
+    slots, ok = compact(candidates.gather(1, order), m)
+    return torch.where(ok, order.gather(1, slots.clamp_min(0)), -1), ok
 
 
 def junction_draw(tissue: Tissue, key: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
