@@ -215,6 +215,14 @@ def job_identity(table: pd.DataFrame, config: Any = None, dynamics: Any = None) 
     return JobIdentity(job, cfg, ensemble, len(table), scope)
 
 
+def study_identity(config: Any) -> JobIdentity:
+    """The identity that tells a study job from others before its ensemble is built (the
+    app's check of its run directory, a job over worker processes): the hash of the study
+    ``config`` alone, which is all :meth:`JobIdentity.same_job` compares for a study."""
+    cfg = config_hash(config)
+    return JobIdentity(cfg, cfg, "", 0)
+
+
 def table_identity(path: Path | str) -> dict[str, Any] | None:
     """The identity a parquet file carries (None: it carries none, e.g. a study's own table).
 
@@ -271,4 +279,5 @@ def read_table(path: Path | str, kind: str, identity: Mapping[str, Any] | None =
 
 __all__ = ["IDENTITY_KEY", "REQUIRED_COLUMNS", "RUN_CONTROL", "STANDARD_COLUMNS", "TABLE_FILES",
            "TIMESERIES_COLUMNS", "JobIdentity", "TableFile", "config_hash", "job_identity", "read_table",
-           "table_fingerprint", "table_identity", "write_csv", "write_npz", "write_parquet", "write_text"]
+           "study_identity", "table_fingerprint", "table_identity", "write_csv", "write_npz", "write_parquet",
+           "write_text"]

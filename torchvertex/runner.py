@@ -543,15 +543,18 @@ def run_dir_owners(out: Path) -> tuple[dict[str, dict], list[str]]:
     return identities, unknown
 
 
-def claim_run_dir(out: Path | str, identity: JobIdentity, resume: bool = True, overwrite: bool = False) -> None:
-    """Make ``out`` this job's run directory before anything is written into it.
+def job_files(out: Path | str) -> list[str]:
+    """The names of the job files (:data:`JOB_FILES`) in ``out`` (empty: none, or no directory)."""
+    return _matching(Path(out), JOB_FILES)
 
-    * No job file (:data:`JOB_FILES`) there: nothing to do.
-    * Every identity found there (:func:`run_dir_owners`; a study's own tables, which name
-      no job, do not count) is this job's (:meth:`~torchvertex.results.JobIdentity.same_job`)
-      and ``resume``: a resume, nothing is touched.
-    * This job's own files without ``resume``, or ``overwrite``: every file of the old job
-      (:data:`JOB_FILES`, :data:`OLD_JOB_FILES`) is removed first.
+
+def check_run_dir(out: Path | str, identity: JobIdentity, overwrite: bool = False) -> bool:
+    """Whether the job files of ``out`` (:data:`JOB_FILES`) are all this job's; touches nothing.
+
+    Returns True when every identity found there (:func:`run_dir_owners`; a study's own
+    tables, which name no job, do not count) is this job's
+    (:meth:`~torchvertex.results.JobIdentity.same_job`), False when there are none or
+    (with ``overwrite``) another job's.
 
     Raises:
         ForeignJobError: another job's files are there (or files whose job cannot be told,
@@ -559,13 +562,11 @@ def claim_run_dir(out: Path | str, identity: JobIdentity, resume: bool = True, o
             message names the directory, the files and what differs.
     """
     out = Path(out)
-    found = _matching(out, JOB_FILES)
+    found = job_files(out)
     if not found:
-        return
+        return False
     known, unknown = run_dir_owners(out)
     same = bool(known) and not unknown and all(identity.same_job(v) for v in known.values())
-    if same and resume:
-        return
     if not same and not overwrite:
         other = sorted({str(v.get("config_hash")) for v in known.values() if not identity.same_job(v)})
         why = (f"; they name config_hash {', '.join(other)}, this job's is {identity.config_hash}" if other
@@ -573,6 +574,29 @@ def claim_run_dir(out: Path | str, identity: JobIdentity, resume: bool = True, o
         why += f"; unreadable or of no known job: {', '.join(sorted(unknown))}" if unknown else ""
         raise ForeignJobError(f"{out}: holds the files of another job ({', '.join(found)}){why}; use another run "
                               "directory, or set overwrite (experiment.overwrite=true) to clear them first")
+    return same
+
+
+def claim_run_dir(out: Path | str, identity: JobIdentity, resume: bool = True, overwrite: bool = False) -> None:
+    """Make ``out`` this job's run directory before anything is written into it.
+
+    * No job file (:data:`JOB_FILES`) there: nothing to do.
+    * Every job file there is this job's (:func:`check_run_dir`) and ``resume``: a resume,
+      nothing is touched.
+    * This job's own files without ``resume``, or ``overwrite``: every file of the old job
+      (:data:`JOB_FILES`, :data:`OLD_JOB_FILES`) is removed first.
+
+    Raises:
+        ForeignJobError: another job's files are there and ``overwrite`` is off
+            (:func:`check_run_dir`).
+    """
+    out = Path(out)
+    found = job_files(out)
+    if not found:
+        return
+    same = check_run_dir(out, identity, overwrite)
+    if same and resume:
+        return
     for name in _matching(out, JOB_FILES + OLD_JOB_FILES):
         path = out / name
         if path.is_dir():
@@ -905,5 +929,5 @@ def _bar(progress: bool, total: int, done: int = 0) -> Any:
 
 
 __all__ = ["COMPILE_WORK", "JOB_FILES", "OLD_JOB_FILES", "Ensemble", "Finished", "STANDARD_COLUMNS", "Solution",
-           "TIMESERIES_COLUMNS", "claim_run_dir", "compile_choice", "locked", "refill_period", "run_dir_owners",
-           "run_ensemble", "state_at", "write_job_files"]
+           "TIMESERIES_COLUMNS", "check_run_dir", "claim_run_dir", "compile_choice", "job_files", "locked",
+           "refill_period", "run_dir_owners", "run_ensemble", "state_at", "write_job_files"]

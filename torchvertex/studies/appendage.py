@@ -17,6 +17,12 @@ StochasticResolution`), so the replicas share their main features and differ in 
 Outputs (:func:`run`): a per-replica results table, the time series, the T1 event log, the
 ensemble statistics of :mod:`torchvertex.stats`, a figure of the energy profiles with the
 intercalation times marked and a rendering of the final 3D configurations.
+
+The run directory belongs to the job (:func:`torchvertex.runner.claim_run_dir`): locked
+while the study runs; another job's files there are refused
+(:class:`~torchvertex.errors.ForeignJobError`) unless ``overwrite`` clears them first; the
+same job again is a re-run (its old files are cleared: the ensemble has no resume). Every
+table it writes carries the job's identity.
 """
 
 from __future__ import annotations
@@ -46,7 +52,7 @@ from ..params import Params
 from ..patterning import Pattern
 from ..results import table_identity, write_figure, write_parquet, write_text
 from ..rng import check_seed
-from ..runner import Ensemble, Finished, run_ensemble
+from ..runner import Ensemble, Finished, locked, run_ensemble
 from ..settings import torch_dtype
 from ..tissue import COLLAPSED, RUNNING, Tissue, check_batch_memory, hex_sheet, hex_sheet_sizes, state_bytes
 from ..topology import StochasticResolution, T1Pass
@@ -125,6 +131,9 @@ class Config:
     per step, ``dt ≤ dt_max``, first step ``dt_max``) up to ``t_max = 60``, or until the
     largest force is below ``force_tol``, checked and recorded every 5 steps. ``device``
     and ``dtype`` (the ``device`` group) say where and in which precision it runs.
+
+    Run directory: ``overwrite`` clears another job's files there first instead of refusing
+    them (:func:`torchvertex.runner.claim_run_dir`).
     """
 
     nx: int = 13
@@ -161,6 +170,7 @@ class Config:
     dynamics: DynamicsConfig = field(default_factory=_default_dynamics)
     device: str = "cpu"
     dtype: str = "float64"
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         check_field_types(self, "experiment")
@@ -412,11 +422,23 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     and ``final_3d_all`` (every replica) figures. Files in ``out_dir``: the runner's
     standard outputs, ``appendage_height.parquet``, ``appendage_config.json``, ``stats/``
     and ``<figure>.png``. ``wall_time`` (seconds) is kept out of the results table so that
-    the table is reproducible bit for bit.
+    the table is reproducible bit for bit. ``out_dir`` is locked and claimed for the job
+    (module docstring).
+
+    Raises:
+        ForeignJobError: ``out_dir`` holds another job's files and ``config.overwrite`` is off.
+        RunDirectoryBusyError: another live job holds ``out_dir``.
     """
+    with locked(out_dir):
+        return _run(config, out_dir, progress)
+
+
+def _run(config: Config, out_dir: str | Path | None, progress: bool) -> dict[str, Any]:
+    """:func:`run` with the run directory locked."""
     t0 = time.perf_counter()
     ens, heights = ensemble_of(config)
-    sol = run_ensemble(ens, dynamics(config), out_dir, save_geometry=False, config=config, progress=progress)
+    sol = run_ensemble(ens, dynamics(config), out_dir, save_geometry=False, config=config, progress=progress,
+                       overwrite=config.overwrite)
     results = sol.results[RESULT_COLUMNS]
     e_start = dict(zip(results["tissue"], results["energy_start"], strict=True))
     ts = sol.timeseries.copy()
@@ -435,7 +457,8 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
         write_text(json.dumps(dataclasses.asdict(config), indent=2), out / "appendage_config.json")
         for table, name in ((results, "results"), (ts, "timeseries")):  # keep the runner's job identity
             write_parquet(table, out / f"{name}.parquet", table_identity(out / f"{name}.parquet"))
-        write_parquet(hz, out / "appendage_height.parquet")
+        write_parquet(hz, out / "appendage_height.parquet",
+                      {**(table_identity(out / "results.parquet") or {}), "table": "appendage_height"})
         stats.write_outputs(report, out / "stats")
         for name, fig in figures.items():
             write_figure(fig, out / f"{name}.png", dpi=120)

@@ -45,6 +45,14 @@ timings, threads); the study's ``{name}_tissues.csv`` (the same rows, the study'
 ``{name}_critical.{parquet,csv}`` (one row per case), ``{name}_height.png``,
 ``{name}_lambda.png`` and ``{name}_render.png`` (a buckled patch in 3D), with ``name``
 ``cable`` or ``stiffness``.
+
+The run directory belongs to the job (:func:`torchvertex.runner.claim_run_dir`): it is
+locked while the scan runs, and before anything is written a directory holding another
+job's files is refused (:class:`~torchvertex.errors.ForeignJobError`) unless
+``overwrite`` clears them; the same scan again is a re-run (its old files are cleared: a
+scan has no resume). ``results.parquet``, ``{name}_critical.parquet`` and
+``job_summary.json`` carry the job's identity (:class:`~torchvertex.results.JobIdentity`
+of the scan's points, one run per tissue).
 """
 
 from __future__ import annotations
@@ -65,9 +73,9 @@ from ..errors import ConfigError
 from ..field_types import check_field_types
 from ..geometry import max_height
 from ..patterning import Pattern
-from ..results import write_csv, write_figure, write_parquet
+from ..results import JobIdentity, job_identity, write_csv, write_figure, write_parquet
 from ..rng import check_seed
-from ..runner import write_job_files
+from ..runner import claim_run_dir, locked, write_job_files
 from ..settings import torch_dtype
 from ..stability import (
     StabilityConfig,
@@ -116,6 +124,7 @@ class _Common:
     render: bool = True
     device: str = "cpu"
     dtype: str = "float64"
+    overwrite: bool = False
 
     def _coerce(self, *names: str) -> None:
         # Hydra/OmegaConf hand sequences over as lists; store them as tuples (hashable, frozen)
@@ -170,6 +179,8 @@ class CableConfig(_Common):
         fire_dt_max: largest FIRE step (``FireConfig.dt_max``; 0.2 is stable for these sheets).
         eig_method: ``auto``, ``dense`` or ``lanczos`` (:class:`~torchvertex.stability.StabilityConfig`).
         render: draw a 3D picture of one buckled patch (the tissue of largest h).
+        overwrite: a run directory holding another job's files is cleared first instead of
+            refused (:func:`torchvertex.runner.claim_run_dir`).
     """
 
     T_values: tuple[float, ...] = field(default_factory=lambda: _grid(1.0, 3.5, 24))
@@ -293,12 +304,22 @@ def _equilibria(cfg: _Common, tissue: Tissue, pattern: Pattern, with_lambda: boo
 
 def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unstable_above: bool,
          out_dir: str | Path | None, progress: bool) -> BucklingResult:
+    """The scan with its run directory locked (:func:`~torchvertex.runner.locked`) and claimed."""
+    with locked(out_dir):
+        return _scan(cfg, name, values, make_pattern, unstable_above, out_dir, progress)
+
+
+def _scan(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unstable_above: bool,
+          out_dir: str | Path | None, progress: bool) -> BucklingResult:
     t_start = time.perf_counter()
-    if out_dir is not None:
-        write_job_files(out_dir, config=cfg)
     column = "T" if name == "cable" else "f"
     cases = [(s, c) for s in cfg.stretches for c in cfg.bendings]
     n = len(values)
+    points = _points(cfg, cases, values, column)
+    identity = job_identity(points, cfg)
+    if out_dir is not None:
+        claim_run_dir(out_dir, identity, resume=False, overwrite=cfg.overwrite)
+        write_job_files(out_dir, config=cfg)
 
     def say(msg: str) -> None:
         if progress:
@@ -320,18 +341,18 @@ def _run(cfg: _Common, name: str, values: tuple[float, ...], make_pattern, unsta
     if n_lam:
         say(f"λ_m bisection: {n_lam} batched evaluations, brackets {np.round(np.c_[lam_lo, lam_hi], 5).tolist()}")
     t_lam = time.perf_counter() - t0
-    results = _results(cfg, cases, values, column, eq, pattern)
+    results = _results(points, eq, pattern)
     critical = _critical(cases, vals, lam, (lo, hi, spacing), (lam_lo, lam_hi), unstable_above)
     timings = dict(flat_relax=eq.t_flat, eigensolver=eq.t_eig, relax_3d=eq.t_3d, bisection=t_bisect,
                    lambda_bisection=t_lam)
     result = BucklingResult(results[TISSUE_COLUMNS[:3] + [column] + TISSUE_COLUMNS[3:]], critical, timings,
                             eq.flat, eq.buckled, results)
     if out_dir is not None:
-        result.files = _write(result, name, column, cfg, Path(out_dir))
+        result.files = _write(result, name, column, cfg, Path(out_dir), identity)
     timings["total"] = time.perf_counter() - t_start
     if out_dir is not None:
         write_job_files(out_dir, summary={"tissues": len(results), "wall_time": timings["total"], **timings,
-                                          "threads": torch.get_num_threads()})
+                                          "threads": torch.get_num_threads(), **identity.metadata()})
     say(f"done in {timings['total']:.1f}s")
     return result
 
@@ -362,16 +383,20 @@ def _bisect_height(cfg: _Common, cases: list[tuple[float, float]], vals: np.ndar
     return lo, hi, spacing
 
 
-def _results(cfg: _Common, cases: list[tuple[float, float]], values: tuple[float, ...], column: str,
-             eq: _Equilibria, pattern: Pattern) -> pd.DataFrame:
+def _points(cfg: _Common, cases: list[tuple[float, float]], values: tuple[float, ...], column: str) -> pd.DataFrame:
+    """The scan's points, one row per tissue of the batch (the job's ensemble table):
+    ``tissue, case, stretch, c, <T|f>, seed``."""
+    B = len(cases) * len(values)
+    return pd.DataFrame({"tissue": np.arange(B), "case": [case_label(s, c) for s, c in cases for _ in values],
+                         "stretch": [s for s, _ in cases for _ in values], "c": [c for _, c in cases for _ in values],
+                         column: [v for _ in cases for v in values], "seed": cfg.seed + np.arange(B)})
+
+
+def _results(points: pd.DataFrame, eq: _Equilibria, pattern: Pattern) -> pd.DataFrame:
     """One row per tissue in the runner's layout: the scan point, the 3D relaxation's
     outcome and reason, its energy and height, then the study's measures."""
-    B = eq.buckled.batch_size
     height = max_height(eq.buckled).cpu().double().numpy()
-    point = pd.DataFrame({"tissue": np.arange(B), "case": [case_label(s, c) for s, c in cases for _ in values],
-                          "stretch": [s for s, _ in cases for _ in values], "c": [c for _, c in cases for _ in values],
-                          column: [v for _ in cases for v in values], "seed": cfg.seed + np.arange(B)})
-    return point.assign(
+    return points.assign(
         outcome=[STATUS_NAMES[int(k)] for k in eq.buckled.status.cpu()],
         reason=[REASON_NAMES[int(k)] for k in eq.buckled.reason.cpu()],
         energy=energy(eq.buckled, pattern).detach().cpu().double().numpy(),
@@ -451,13 +476,14 @@ def run_stiffness(config: StiffnessConfig = StiffnessConfig(), out_dir: str | Pa
 
 
 # ------------------------------------------------------------------- output
-def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Path) -> list[Path]:
+def _write(result: BucklingResult, name: str, column: str, cfg: _Common, out: Path,
+           identity: JobIdentity) -> list[Path]:
     from matplotlib.figure import Figure
 
     out.mkdir(parents=True, exist_ok=True)
-    files = [write_parquet(result.results, out / "results.parquet"),
+    files = [write_parquet(result.results, out / "results.parquet", identity.metadata("results")),
              write_csv(result.tissues, out / f"{name}_tissues.csv"),
-             write_parquet(result.critical, out / f"{name}_critical.parquet"),
+             write_parquet(result.critical, out / f"{name}_critical.parquet", identity.metadata("critical")),
              write_csv(result.critical, out / f"{name}_critical.csv")]
     label = {"T": "cable tension T", "f": "stiffness factor f"}[column]
     for quantity, ylabel, fname in (("h", "patch height h", "height"), ("lambda_m", "λ_m of J = −ηH", "lambda")):

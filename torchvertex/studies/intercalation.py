@@ -22,6 +22,12 @@ Dynamics: explicit Euler with a fixed step ``dt`` (η = 1). Outputs: the time se
 the flat uniform equilibrium), ``|F|(t)`` (norm of the concatenated free-vertex force
 vector) and the number of T1s; the event log; a per-case summary with the T1 time of the
 highlighted edge; a four-panel energy/force figure and an overlay of the four energies.
+
+The run directory belongs to the job (:func:`torchvertex.runner.claim_run_dir`): locked
+while the study runs; another job's files there are refused
+(:class:`~torchvertex.errors.ForeignJobError`) unless ``overwrite`` clears them first; the
+same job again is a re-run (its old files are cleared: the four cases have no resume). The
+runner's tables and ``intercalation_timeseries.parquet`` carry the job's identity.
 """
 
 from __future__ import annotations
@@ -41,9 +47,9 @@ from ..errors import ConfigError
 from ..field_types import check_field_types
 from ..geometry import edge_midpoints
 from ..patterning import Pattern, uniform_pattern
-from ..results import write_csv, write_figure, write_parquet
+from ..results import table_identity, write_csv, write_figure, write_parquet
 from ..rng import check_seed
-from ..runner import Ensemble, run_ensemble
+from ..runner import Ensemble, locked, run_ensemble
 from ..tissue import STATUS_NAMES, Tissue, hex_sheet
 from ..topology import T1Pass
 
@@ -55,7 +61,11 @@ TYPES = ("cell", "pair")
 
 @dataclass(frozen=True)
 class Config:
-    """Settings of the single-intercalation study (defaults: docs/physics.md §6.3, §8)."""
+    """Settings of the single-intercalation study (defaults: docs/physics.md §6.3, §8).
+
+    ``overwrite``: a run directory holding another job's files is cleared first instead of
+    refused (:func:`torchvertex.runner.claim_run_dir`).
+    """
 
     nx: int = 16
     ny: int = 19
@@ -68,6 +78,7 @@ class Config:
     record_every: int = 10
     threshold: float | None = None
     seed: int = 0
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         check_field_types(self, "experiment")
@@ -143,7 +154,19 @@ def build(config: Config) -> tuple[Tissue, Pattern, T1Pass, int]:
 
 
 def run(config: Config = Config(), out_dir: str | Path | None = None, progress: bool = False) -> Result:
-    """Run the four cases in one batch; write tables and figures to ``out_dir`` if given."""
+    """Run the four cases in one batch; write tables and figures to ``out_dir`` if given
+    (locked and claimed for the job: module docstring).
+
+    Raises:
+        ForeignJobError: ``out_dir`` holds another job's files and ``config.overwrite`` is off.
+        RunDirectoryBusyError: another live job holds ``out_dir``.
+    """
+    with locked(out_dir):
+        return _run(config, out_dir, progress)
+
+
+def _run(config: Config, out_dir: str | Path | None, progress: bool) -> Result:
+    """:func:`run` with the run directory locked."""
     start, cpu_start = time.perf_counter(), time.process_time()
     sheet, pattern, t1_pass, edge = build(config)
     uniform = uniform_pattern(TYPES)
@@ -153,7 +176,7 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
                          max_steps=int(round(config.t_max / config.dt)) + 10)
     table = pd.DataFrame({"tissue": np.arange(len(CASES)), "case": list(CASES), "policy": list(t1_pass.policies)})
     sol = run_ensemble(Ensemble(sheet, pattern, table, topology=t1_pass), dyn, out_dir, save_geometry=False,
-                       config=config, progress=progress)
+                       config=config, progress=progress, overwrite=config.overwrite)
     names = np.asarray(CASES)
     ts = sol.timeseries.copy()
     ts.insert(0, "case", names[ts["tissue"].to_numpy()])
@@ -178,7 +201,8 @@ def run(config: Config = Config(), out_dir: str | Path | None = None, progress: 
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        write_parquet(ts, out / "intercalation_timeseries.parquet")
+        identity = {**(table_identity(out / "results.parquet") or {}), "table": "intercalation_timeseries"}
+        write_parquet(ts, out / "intercalation_timeseries.parquet", identity)
         write_csv(events.assign(policy=events["policy"].astype(str), kind=events["kind"].astype(str)),
                   out / "intercalation_events.csv")
         write_csv(summary, out / "intercalation_summary.csv")
