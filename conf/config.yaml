@@ -17,6 +17,11 @@ progress: null    # progress bar; null = only on a terminal and not when CI is s
 hydra:
   job:
     chdir: false
+  # Hydra writes its record of the job (config.yaml, hydra.yaml, overrides.yaml) before the
+  # job starts: into a staging directory of this start, which the app makes the run
+  # directory's .hydra/ only once the job owns the directory (torchvertex.app.claimed), so
+  # that a job refused there leaves the first job's .hydra/ as it was
+  output_subdir: .hydra-new-${now:%Y%m%d%H%M%S%f}
   run:
     dir: ${tv_run_dir:outputs/${experiment.name}/${now:%Y-%m-%d_%H-%M-%S}}   # experiment.run_dir when set
   sweep:

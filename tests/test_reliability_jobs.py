@@ -4,6 +4,7 @@ readers never swallow a bad input (issue 32, items 1-3). Real runs on a tiny she
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from torchvertex import runner, stats, sweep
+from torchvertex import app, runner, stats, sweep
 from torchvertex.dynamics import DynamicsConfig
 from torchvertex.errors import ConfigError, FileFormatError, ForeignJobError, RunDirectoryBusyError
 from torchvertex.results import job_identity, table_identity, write_parquet
@@ -180,6 +181,102 @@ def test_unrelated_files_are_no_clash_and_are_kept(tmp_path):
     (tmp_path / "run.log").write_text("hydra's log")
     runner.claim_run_dir(tmp_path, _identity_b(), overwrite=True)
     assert (tmp_path / "notes.md").exists() and (tmp_path / "run.log").exists()
+
+
+# ------------------------------------------------------------ Hydra's record of a job (.hydra/)
+#: Hydra's record of the first job, as the app leaves it in its run directory.
+FIRST_RECORD = {"config.yaml": "experiment:\n  name: budding\n", "overrides.yaml": "- experiment.c=0.0\n",
+                "hydra.yaml": "hydra:\n  job:\n    name: first\n"}
+
+
+def _with_record(src: Path, d: Path) -> Path:
+    """A copy of the finished job ``src`` in ``d`` with a ``.hydra/`` record, and the staging
+    directory into which Hydra has written a second job's record."""
+    shutil.copytree(src, d)
+    for root, text in ((d / ".hydra", None), (d / ".hydra-new-1", "second")):
+        root.mkdir()
+        for name, first in FIRST_RECORD.items():
+            (root / name).write_text(first if text is None else f"{text} {name}\n")
+    return d / ".hydra-new-1"
+
+
+def _record(d: Path) -> dict[str, str]:
+    return {p.name: p.read_text() for p in (d / ".hydra").iterdir()}
+
+
+def _staging_left(d: Path) -> list[str]:
+    return [p.name for p in d.iterdir() if p.name.startswith(app.HYDRA_STAGING)]
+
+
+@pytest.mark.parametrize(("case", "config", "error", "kept"), [
+    ("another job's files", _config(T=(2.5,)), ForeignJobError, True),
+    ("another live job", _config(), RunDirectoryBusyError, True),
+    ("the same job (a resume)", _config(batch_size=1), None, False),
+    ("another job, overwrite", _config(T=(2.5,), overwrite=True), None, False),
+])
+def test_a_refused_job_leaves_the_first_jobs_hydra_record_as_it_was(jobs, tmp_path, case, config, error, kept):
+    d = tmp_path / "a"
+    staged = _with_record(jobs["a"], d)
+    before = _snapshot(d)
+    held = None
+    if error is RunDirectoryBusyError:
+        held = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); "
+                                 "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)",
+                                 str(d / ".lock")], stdout=subprocess.PIPE, text=True)
+        assert held.stdout.readline().strip() == "held"
+    try:
+        if error is None:
+            with app.claimed(d, config, staged):
+                assert _record(d) == {name: f"second {name}\n" for name in FIRST_RECORD}, case
+        else:
+            with pytest.raises(error), app.claimed(d, config, staged):
+                pytest.fail(f"{case}: the job ran")
+    finally:
+        if held is not None:
+            held.kill()
+            held.wait()
+    assert _staging_left(d) == [], case
+    if kept:
+        assert _record(d) == FIRST_RECORD and _snapshot(d) == before, case
+    else:
+        assert _record(d) == {name: f"second {name}\n" for name in FIRST_RECORD}, case
+
+
+def test_a_job_failing_before_its_claim_keeps_its_record_only_in_a_new_directory(jobs, tmp_path):
+    new = tmp_path / "new"
+    new.mkdir()
+    (new / ".hydra-new-1").mkdir()
+    (new / ".hydra-new-1" / "config.yaml").write_text("second")
+    app.settle_record(new / ".hydra-new-1", new, owned=False)  # e.g. a config refused by the study
+    assert (new / ".hydra" / "config.yaml").read_text() == "second" and _staging_left(new) == []
+    d = tmp_path / "a"
+    staged = _with_record(jobs["a"], d)
+    app.settle_record(staged, d, owned=False)
+    assert _record(d) == FIRST_RECORD and _staging_left(d) == []
+
+
+def test_through_hydra_a_refused_job_keeps_the_first_jobs_hydra_and_overwrite_replaces_it(jobs, tmp_path):
+    """Hydra writes its record before the job starts: into a staging directory, which
+    becomes ``.hydra/`` only once the job owns the run directory."""
+    d = tmp_path / "a"
+    _with_record(jobs["a"], d)
+    shutil.rmtree(d / ".hydra-new-1")
+    before = _snapshot(d)
+    tiny = ["experiment=intercalation", "experiment.nx=4", "experiment.ny=4", "experiment.t_max=0.05", "threads=1",
+            "progress=false", f"hydra.run.dir={d}"]
+    env = {**os.environ, "CI": "true", "HYDRA_FULL_ERROR": "0"}
+    refused = subprocess.run([sys.executable, "-m", "torchvertex", *tiny], cwd=ROOT, env=env, capture_output=True,
+                             text=True, timeout=120)
+    assert refused.returncode != 0 and "ForeignJobError" in refused.stderr and str(d) in refused.stderr
+    assert _record(d) == FIRST_RECORD and _staging_left(d) == []
+    assert {k: v for k, v in _snapshot(d).items() if not k.endswith(".log")} == \
+        {k: v for k, v in before.items() if not k.endswith(".log")}
+    done = subprocess.run([sys.executable, "-m", "torchvertex", *tiny, "experiment.overwrite=true"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "experiment.overwrite=true" in (d / ".hydra" / "overrides.yaml").read_text()
+    assert "intercalation" in (d / ".hydra" / "config.yaml").read_text() and _staging_left(d) == []
+    assert sweep.job_status(d)["status"].tolist() == ["complete"] and not (d / "final.h5").exists()
 
 
 # ------------------------------------------------------------ 2. completeness from identity

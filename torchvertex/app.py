@@ -6,8 +6,18 @@
 1. sets torch's thread count for this job (:func:`job_threads`), so jobs that a parallel
    launcher runs side by side do not oversubscribe the cores;
 2. builds the study's frozen ``Config`` from ``cfg.experiment`` (:func:`study_config`);
-3. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``;
-4. prints the study's ``summarize(result)`` (when it has one) and where the files are.
+3. takes the run directory for the job (:func:`claimed`): its lock, and a refusal of
+   another job's directory before anything is written
+   (:func:`~torchvertex.runner.check_run_dir`);
+4. calls ``study.run(config, out_dir=<Hydra output dir>, progress=...)``;
+5. prints the study's ``summarize(result)`` (when it has one) and where the files are.
+
+**Hydra's record of the job** (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``) is
+written by Hydra before the job starts, into ``hydra.output_subdir``. ``conf/config.yaml``
+points that at a staging directory of this job (:data:`HYDRA_STAGING`), which becomes the
+run directory's ``.hydra/`` only once the job owns the directory: a job refused there
+(another job's files, or another live job) drops its record and leaves the first job's
+``.hydra/`` as it was (:func:`settle_record`).
 
 A job ends on SIGINT (Ctrl-C) or SIGTERM with one line on stderr saying what it kept in its
 run directory and how to resume, and exit status 130 / 143; a write that fails (disk full,
@@ -23,6 +33,7 @@ import errno
 import importlib
 import logging
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -34,6 +45,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .config import build_config
+from .errors import ForeignJobError, RunDirectoryBusyError
+from .results import study_identity
+from .runner import check_run_dir, job_files, locked
 from .studies import load_study
 
 log = logging.getLogger(__name__)
@@ -184,22 +198,97 @@ def job_guard(out: Path, resumable: bool) -> Iterator[None]:
             signal.signal(sig, handler)
 
 
+#: The prefix of ``hydra.output_subdir`` in ``conf/config.yaml``: Hydra writes a job's
+#: record there (one directory per job start), and :func:`settle_record` makes it ``.hydra``.
+HYDRA_STAGING = ".hydra-new"
+#: Where a run directory keeps Hydra's record of the job that owns it.
+HYDRA_RECORD = ".hydra"
+
+
+def staged_record(out: Path | str) -> Path | None:
+    """The staging directory into which Hydra wrote this job's record in ``out`` (None:
+    outside Hydra, or ``hydra.output_subdir`` is not a staging directory)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        subdir = HydraConfig.get().output_subdir
+    except (ValueError, ImportError):
+        return None
+    if subdir is None or not str(subdir).startswith(HYDRA_STAGING):
+        return None
+    return Path(out) / str(subdir)
+
+
+def settle_record(staged: Path | None, out: Path | str, owned: bool, refused: bool = False) -> None:
+    """Put Hydra's record ``staged`` of this job in its place. It becomes ``out/.hydra``
+    (replacing the old one) when the job owns ``out``, or when the job failed before it
+    (a config refused) in a new directory (no ``.hydra`` and no job file there); it is
+    removed, and the directory's ``.hydra`` stays as it was, when the job was ``refused``
+    the directory (another job's files, another live job) or failed in an old one."""
+    if staged is None or not staged.is_dir():
+        return
+    out = Path(out)
+    record = out / HYDRA_RECORD
+    if refused or not (owned or (not record.exists() and not job_files(out))):
+        shutil.rmtree(staged, ignore_errors=True)
+        return
+    old = out / f"{HYDRA_RECORD}.{os.getpid()}.old"
+    if record.exists():
+        os.replace(record, old)
+    os.replace(staged, record)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def claimed(out: Path, config: Any, staged: Path | None = None) -> Iterator[None]:
+    """Take ``out`` for the job of the study ``config`` while the block runs: hold its lock
+    (:func:`~torchvertex.runner.locked`), refuse another job's files there unless
+    ``config.overwrite`` (:func:`~torchvertex.runner.check_run_dir`, nothing is touched),
+    then settle Hydra's record ``staged`` (:func:`settle_record`: it is kept once the job
+    owns the directory, dropped when the job is refused).
+
+    Raises:
+        ForeignJobError: ``out`` holds another job's files.
+        RunDirectoryBusyError: another live job holds ``out``.
+    """
+    owned = refused = False
+    try:
+        with locked(out):
+            check_run_dir(out, study_identity(config), overwrite=bool(getattr(config, "overwrite", False)))
+            owned = True
+            settle_record(staged, out, owned=True)
+            yield
+    except (ForeignJobError, RunDirectoryBusyError):
+        refused = not owned
+        raise
+    finally:
+        if not owned:
+            settle_record(staged, out, owned=False, refused=refused)
+
+
 def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     """Run the study that ``cfg`` (the composed app config) names; returns what the study returns.
 
     Raises:
+        ForeignJobError: the run directory holds another job's files (:func:`claimed`).
+        RunDirectoryBusyError: another live job holds the run directory.
         SystemExit: 130 / 143 on SIGINT / SIGTERM, 1 on a failed write, after one line on
             stderr (:func:`job_guard`).
     """
     cache = compile_cache()
     threads = job_threads(int(cfg.threads))
     torch.set_num_threads(threads)
-    study, config = study_config(cfg)
     out = Path(out_dir) if out_dir is not None else output_dir()
+    staged = staged_record(out)
+    try:
+        study, config = study_config(cfg)
+    except BaseException:
+        settle_record(staged, out, owned=False)
+        raise
     out.mkdir(parents=True, exist_ok=True)
     log.info("experiment %s, %d torch thread(s), output %s, compile cache %s", cfg.experiment.name, threads, out,
              cache)
-    with job_guard(out, bool(getattr(config, "resume", False))):
+    with claimed(out, config, staged), job_guard(out, bool(getattr(config, "resume", False))):
         result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
     summarize = getattr(importlib.import_module(study.module), "summarize", None)
     if summarize is not None:
@@ -207,5 +296,6 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     return result
 
 
-__all__ = ["JobTerminated", "compile_cache", "job_guard", "job_threads", "kept", "output_dir", "run_job",
-           "show_progress", "study_config", "write_failure"]
+__all__ = ["HYDRA_RECORD", "HYDRA_STAGING", "JobTerminated", "claimed", "compile_cache", "job_guard", "job_threads",
+           "kept", "output_dir", "run_job", "settle_record", "show_progress", "staged_record", "study_config",
+           "write_failure"]
