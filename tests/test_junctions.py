@@ -134,6 +134,28 @@ def test_short_edges_at_a_four_fold_vertex_merge_into_it():
     topo.check_topology(new)
 
 
+@pytest.mark.parametrize(("s_ab", "length", "held"), [(1.0, 0.3, False), (1.8, 0.3, False), (1.8, 0.6, True)])
+def test_a_split_is_made_only_where_its_new_edge_lengthens_at_its_threshold_length(s_ab, length, held):
+    """The restoring split of a four-fold vertex separates in the limit of a vanishing edge
+    (without the test it is made in every case); it is kept only where the new edge, made at
+    its threshold length, lengthens: the sign of the relative speed of its two vertices along
+    it, from the exact forces (``tv.forces``) of the sheet split without the test. A long
+    threshold and a tension near the arms' make it shrink there: the vertex stays."""
+    t, pat, _ = four_fold(s_ab, 1.0)
+    params, one = pat.resolve(t), torch.ones(1, dtype=torch.bool)
+    kw = dict(threshold=length, factor=2.0, min_threshold=0.0, new_length_factor=1.0)
+    free, rows_free, _ = junctions.split_manyfold(t, params, pat, one, hold=False, **kw)
+    kept, rows_kept, _ = junctions.split_manyfold(t, params, pat, one, **kw)
+    assert rows_free[:, -1].sum() == 1
+    e = int(rows_free[rows_free[:, -1] > 0][0, 2])
+    w, v = free.edge_vertices[0, e].long().tolist()
+    f, d = tv.forces(free, pat.resolve(free))[0], free.x[0, w] - free.x[0, v]
+    lengthens = float(((f[w] - f[v]) * d).sum()) > 0
+    assert lengthens != held
+    assert bool(rows_kept[:, -1].any()) == lengthens
+    assert junctions.valences(kept)[0].amax() == (4 if held else 3)
+
+
 def stable_and_unstable_four_fold(n_stable: int) -> tuple[tv.Tissue, tv.Pattern, list[int], int]:
     """A 12 × 12 sheet with ``n_stable + 1`` four-fold vertices far apart: the ``n_stable`` of
     the lowest vertex ids are those of :func:`four_fold` (4.0, 4.0): either split makes an

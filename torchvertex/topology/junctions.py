@@ -18,8 +18,13 @@ line tension from the pattern's rule for the pair ``α, β`` of cells it would s
 the perimeter stiffness of both). The split direction is ``d = P (F_1 − F_2) / |…|``; a split
 whose ``d`` would cross the edges (``d`` outside the sector of group 1 and its two boundary
 cells, or ``−d`` outside group 2's) is not a split. The vertex splits along the split with
-the largest ``w`` when it is positive, with the new edge ``new_length_factor`` times its T1
-threshold long, centred on the old vertex; otherwise it stays.
+the largest ``w`` when it is positive and the split *holds* (:func:`_holds`: made at its T1
+threshold length, the new edge lengthens under the exact forces of the split sheet; one
+that shrinks there would fall below its threshold and merge again, a flip-flop), with the
+new edge ``new_length_factor`` times its T1 threshold long, centred on the old vertex;
+otherwise it stays. The candidates are taken in cyclic order from an offset drawn at every
+pass (:func:`_rotated_compact`), so that every many-fold vertex is tested when a tissue has
+more than ``max_vertices``.
 
 The new vertex and edge take dead slots: the edge is one the vertex absorbed (a dead edge
 whose half-edges start at it, as a merge or a T2 leaves them), so a junction that merges and
@@ -331,8 +336,8 @@ def restoring(tissue: Tissue, params: Params, pattern: Pattern | None, short: to
 
 def split_manyfold(tissue: Tissue, params: Params, pattern: Pattern | None, active: torch.Tensor, *,
                    threshold: float | None, factor: float, min_threshold: float, new_length_factor: float,
-                   max_vertices: int = 8, rounds: int = 3, max_valence: int = 8, force: torch.Tensor | None = None
-                   ) -> tuple[Tissue, torch.Tensor, torch.Tensor]:
+                   max_vertices: int = 8, rounds: int = 3, max_valence: int = 8, force: torch.Tensor | None = None,
+                   hold: bool = True) -> tuple[Tissue, torch.Tensor, torch.Tensor]:
     """Split the many-fold vertices of the tissues ``active`` ``[B]`` that separate (module docstring).
 
     Args:
@@ -344,6 +349,9 @@ def split_manyfold(tissue: Tissue, params: Params, pattern: Pattern | None, acti
         max_vertices: candidate vertices per tissue and pass (more wait a pass).
         force: ``[B, V]`` bool, vertices to split along their fastest split even if it
             does not separate (tests; only ``k``-fold ones with a valid split).
+        hold: keep only the splits whose new edge lengthens at its threshold length
+            (:func:`_holds`); False: every split that separates in the limit of a
+            vanishing edge (the rule before, for comparison). Ignored with ``force``.
     Returns:
         The new batch, the event rows ``[B * M, 19]`` and ``[B]`` the separating splits
         refused for want of a dead edge or vertex slot or of loop capacity.
@@ -377,8 +385,48 @@ def split_manyfold(tissue: Tissue, params: Params, pattern: Pattern | None, acti
     s["own_edge"] = e_own >= 0
     lim = torch.full_like(chosen["sigma"], float(threshold)) if threshold is not None else (
         factor * chosen["sigma"].abs() * tissue.dt.unsqueeze(1)).clamp_min(min_threshold)
-    s.update(chosen, d=d, e=e, w_vertex=w, win=win, length=new_length_factor * lim)
+    s.update(chosen, d=d, e=e, w_vertex=w, win=win, length=lim)
+    if hold and force is None:
+        s["win"] = win & _holds(tissue, params, pattern, s)
+    s["length"] = new_length_factor * lim
     return _split_rewire(tissue, s), _split_rows(tissue, s), refused
+
+
+def _holds(tissue: Tissue, params: Params, pattern: Pattern | None, s: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``[B, M]`` bool, the splits ``s["win"]`` whose new edge, made at its T1 threshold
+    length ``s["length"]``, lengthens: with the exact forces of the split sheet (:func:`corner_forces`
+    summed over the corners at ``w`` and at ``v``), ``(F_w − F_v)·d > 0``. The new edge's
+    parameters: its tension ``s["sigma"]`` (:func:`pair_tension`) and the pattern's bending
+    of the pair α, β; the rest are the sheet's own. A split whose edge shrinks there would
+    fall below its threshold and merge again (a flip-flop): the vanishing edge separates,
+    but the edge has a stable length under its threshold, which the model, resolving no
+    edge that short, keeps as the many-fold vertex."""
+    trial = _split_rewire(tissue, dict(s))
+    B, M, W = s["faces"].shape
+    E, win = tissue.n_edges, s["win"]
+
+    def on_new_edge(value: Value, new: torch.Tensor) -> torch.Tensor:  # [B, E] with the new edges' values
+        v = value if isinstance(value, torch.Tensor) else torch.tensor(float(value), dtype=tissue.dtype)
+        v = v.to(dtype=tissue.dtype, device=tissue.device).expand(B, E).clone()
+        return scatter_at(v, s["e"], new.to(tissue.dtype), win)
+
+    c = params.c
+    if pattern is not None and pattern.has_bending:
+        T = len(pattern.type_names)
+        pair = gather_at(tissue.cell_type, s["beta"]) * T + gather_at(tissue.cell_type, s["alpha"])
+        c = on_new_edge(params.c, pattern.c.to(tissue.dtype).expand(B, T, T).reshape(B, T * T).gather(1, pair))
+    tp = Params.resolved(params.a, params.b, on_new_edge(params.sigma, s["sigma"]), params.A0, c)  # (no sync)
+    cells = s["faces"].flatten(1)
+    f_out, f_in, _ = corner_forces(trial, tp, cells)
+    corner = trial.loops.gather(1, cells.clamp_min(0).unsqueeze(-1).expand(B, M * W, trial.max_sides)).long()
+    real = (trial.loop_he.gather(1, cells.clamp_min(0).unsqueeze(-1).expand_as(corner)) >= 0) & (
+        cells >= 0).unsqueeze(-1)
+    f = ((f_out + f_in) * real.unsqueeze(-1)).view(B, M, W, trial.max_sides, 3)
+    corner = corner.view(B, M, W, trial.max_sides)
+    at_w = (corner == s["w_vertex"].view(B, M, 1, 1)).unsqueeze(-1)
+    at_v = (corner == s["v"].view(B, M, 1, 1)).unsqueeze(-1)
+    rel = ((f * at_w).sum((2, 3)) - (f * at_v).sum((2, 3))) * s["d"]
+    return rel.sum(-1) > 0
 
 
 def _own_dead_edges(tissue: Tissue) -> torch.Tensor:
