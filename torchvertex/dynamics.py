@@ -541,7 +541,8 @@ def simulate(
             of starting ``tissue`` afresh (``tissue`` is then ignored).
     Returns:
         :class:`SimResult`; ``timeseries`` has one row per tissue and record with columns
-        ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2``; ``extra["state"]``
+        ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2, n_div, n_apoptosis,
+        n_cells``; ``extra["state"]``
         is the final :class:`RunState`.
     """
     t_start = time.perf_counter()
@@ -650,24 +651,34 @@ def _rewired(x_before: torch.Tensor, next_before: torch.Tensor, x: torch.Tensor,
 
 def record_row(tissue: Tissue, e: torch.Tensor, f: torch.Tensor, active: torch.Tensor, step: torch.Tensor
             ) -> torch.Tensor:
-    """``[B, 9]`` one time-series row per tissue (the last column flags rows to keep)."""
+    """``[B, 12]`` one time-series row per tissue (:data:`RECORD_COLUMNS`, then a column that
+    flags rows to keep)."""
     fnorm = torch.linalg.vector_norm(f.flatten(1), dim=1)
-    cols = [step, tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1, tissue.n_t2, active]
+    cols = [step, tissue.t, tissue.dt, e, fnorm, max_height(tissue), tissue.n_t1, tissue.n_t2, tissue.n_div,
+            tissue.n_apoptosis, tissue.cell_alive.sum(1), active]
     return torch.stack([c.detach().to(torch.float64) for c in cols], 1)
 
 
+#: Columns of :func:`timeseries_table` after ``tissue``: the counters of divisions
+#: (``n_div``), of apoptotic cells removed (``n_apoptosis``) and the live cells (``n_cells``)
+#: follow the original ones.
+RECORD_COLUMNS = ("step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2", "n_div", "n_apoptosis",
+                  "n_cells")
+
+
 def timeseries_table(records: list[torch.Tensor]) -> pd.DataFrame:
-    """Time-series table ``tissue, step, t, dt, energy, force_norm, height, n_t1, n_t2`` from
-    :func:`record_row` rows ``[R] x [B, 9]`` (only flagged rows, one per tissue and step)."""
-    cols = ["step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
+    """Time-series table ``tissue`` and :data:`RECORD_COLUMNS` from :func:`record_row` rows
+    ``[R] x [B, 12]`` (only flagged rows, one per tissue and step)."""
+    cols = list(RECORD_COLUMNS)
     if not records:
         return pd.DataFrame(columns=["tissue", *cols])
-    data = torch.stack(records).cpu()  # [R, B, 9]
-    n_rec, batch, _ = data.shape
-    df = pd.DataFrame(data[..., :8].reshape(-1, 8).numpy(), columns=cols)
+    data = torch.stack(records).cpu()  # [R, B, 12]
+    n_rec, batch, width = data.shape
+    df = pd.DataFrame(data[..., :width - 1].reshape(-1, width - 1).numpy(), columns=cols)
     df.insert(0, "tissue", torch.arange(batch).repeat(n_rec).numpy())
-    df = df[data[..., 8].reshape(-1).numpy() > 0]
-    df = df.astype({"step": int, "n_t1": int, "n_t2": int}).drop_duplicates(subset=["tissue", "step"], keep="first")
+    df = df[data[..., width - 1].reshape(-1).numpy() > 0]
+    counts = {c: int for c in ("step", "n_t1", "n_t2", "n_div", "n_apoptosis", "n_cells")}
+    df = df.astype(counts).drop_duplicates(subset=["tissue", "step"], keep="first")
     return df.sort_values(["tissue", "step"]).reset_index(drop=True)
 
 

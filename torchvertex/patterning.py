@@ -10,7 +10,10 @@ geometry) into per-element :class:`Params` (docs/physics.md §4):
 * then, in this order: linear time ramps (:class:`Ramp`) and position-dependent profiles
   (:class:`MidlineProfile`) replace the tension of their type pair, and multiplicative
   noise scales it by ``1 + noise[B, T, T] * u`` with ``u`` uniform in [-1, 1] per edge,
-  held in ``Tissue.edge_noise`` and redrawn when a T1 creates the edge.
+  held in ``Tissue.edge_noise`` and redrawn when a T1 creates the edge;
+* with a life cycle (:meth:`Pattern.with_life`, :mod:`torchvertex.growth`), each cell's
+  ``A0`` grows from its value at birth and an apoptotic cell's ``A0`` falls to 0 while its
+  ``b`` rises, read from the tissue's living state at every call.
 
 Modifiers that depend on time or position are *active*: they are evaluated on detached
 positions, so they exert no force through their derivative.
@@ -27,6 +30,7 @@ import torch
 from . import rng
 from .errors import ConfigError, ParameterError
 from .geometry import cell_centroids, edge_midpoints
+from .growth import GrowthConfig, LifeCycle
 from .params import REFERENCE_A0, Params
 from .tissue import Tissue, check_dtype, same_tables
 
@@ -88,6 +92,8 @@ class Pattern:
     ramps: tuple[Ramp, ...] = ()
     profiles: tuple[MidlineProfile, ...] = ()
     has_bending: bool | None = None
+    #: growth, division and apoptosis (:meth:`with_life`); ``None``: cells neither grow nor die.
+    life: LifeCycle | None = None
     #: :meth:`resolve` takes ``compile`` (:func:`~torchvertex.params.resolve_params`).
     compiles = True
 
@@ -103,9 +109,24 @@ class Pattern:
     def quiet_after(self) -> torch.Tensor | None:
         """``[B]`` time after which no ramp changes the parameters (None without ramps);
         :func:`~torchvertex.simulate` declares no equilibrium before it."""
+        if self.life is not None:  # growing cells never stop changing their targets
+            return torch.full_like(self.a[:, 0], torch.inf)
         if not self.ramps:
             return None
         return torch.stack([r.t1 for r in self.ramps]).amax(0)
+
+    def with_life(self, config: GrowthConfig | LifeCycle) -> Pattern:
+        """This pattern with cells that grow, divide and die (:mod:`torchvertex.growth`): its
+        :meth:`resolve` applies the growth and apoptosis modifiers; give ``pattern.life`` to
+        the topology pass (``T1Pass(life=pattern.life)``) for the divisions.
+
+        Raises:
+            ConfigError: the config names a cell type the pattern lacks.
+        """
+        life = config if isinstance(config, LifeCycle) else LifeCycle.build(config, self.type_names, self.A0)
+        if life.type_names != self.type_names:
+            raise ConfigError(f"life cycle types {life.type_names} differ from the pattern's {self.type_names}")
+        return dataclasses.replace(self, life=dataclasses.replace(life, A0=self.A0))
 
     # ---------------------------------------------------------- construction
     @staticmethod
@@ -241,7 +262,12 @@ class Pattern:
                 fields[f.name] = torch.cat([getattr(o, f.name) for o in objs]) if isinstance(v, torch.Tensor) else v
             return cls(**fields)
 
+        lives = [None if p.life is None else p.life.config for p in patterns]
+        if any(c != lives[0] for c in lives):
+            raise ConfigError("patterns to stack must share one growth config (or none)")
         out = dataclasses.replace(cat(patterns, Pattern), has_bending=any(p.has_bending for p in patterns))
+        if ref.life is not None:
+            out = dataclasses.replace(out, life=dataclasses.replace(ref.life, A0=out.A0))
         ramps = tuple(cat([p.ramps[i] for p in patterns], Ramp) for i in range(len(ref.ramps)))
         profiles = tuple(cat([p.profiles[i] for p in patterns], MidlineProfile) for i in range(len(ref.profiles)))
         return dataclasses.replace(out, ramps=ramps, profiles=profiles).validate()
@@ -257,8 +283,9 @@ class Pattern:
             return dataclasses.replace(obj, **{f.name: getattr(obj, f.name)[idx] for f in dataclasses.fields(obj)
                                                if isinstance(getattr(obj, f.name), torch.Tensor)})
 
-        return dataclasses.replace(sub(self), ramps=tuple(sub(r) for r in self.ramps),
-                                   profiles=tuple(sub(p) for p in self.profiles))
+        out = dataclasses.replace(sub(self), ramps=tuple(sub(r) for r in self.ramps),
+                                  profiles=tuple(sub(p) for p in self.profiles))
+        return out if out.life is None else dataclasses.replace(out, life=dataclasses.replace(out.life, A0=out.A0))
 
     def expand(self, batch_size: int) -> Pattern:
         """This batch-1 pattern repeated for ``batch_size`` tissues."""
@@ -315,7 +342,7 @@ class Pattern:
         reuse = hit is not None and hit[0] is self and same_tables(hit[1], hit[2], key)
         fixed = hit[3] if reuse else self._fixed(tissue, compile)
         _RESOLVED["last"] = (self, key, tuple(t._version for t in key), fixed)
-        if not (self.ramps or self.profiles):
+        if not (self.ramps or self.profiles or self.life is not None):
             return fixed["params"]
         return self._modulated(tissue, fixed)
 
@@ -352,7 +379,8 @@ class Pattern:
                 hit = (lo == i) & (hi == j) & ~boundary
                 sigma = torch.where(hit, prof.value(mid), sigma)
         p = fixed["params"]
-        return Params.resolved(a=p.a, b=p.b, sigma=sigma * fixed["noise"], A0=p.A0, c=p.c)
+        A0, b = (p.A0, p.b) if self.life is None else self.life.modify(tissue, p.A0, p.b)
+        return Params.resolved(a=p.a, b=b, sigma=sigma * fixed["noise"], A0=A0, c=p.c)
 
 
 _RESOLVED: dict[str, tuple] = {}

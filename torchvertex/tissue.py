@@ -74,6 +74,16 @@ class Tissue:
         status: ``[B]`` int64 status code (``RUNNING`` ... ``COLLAPSED``).
         reason: ``[B]`` int64 failure reason code.
         type_names: names of the cell types.
+        cell_birth: ``[B, C]`` time each cell was born (its last division; 0 for the cells
+            a sheet starts with). Living state (:mod:`torchvertex.growth`): these fields
+            follow select/compaction, trajectory frames and resume like the others; left
+            out (``None``) they are filled as for a sheet that neither grows nor divides.
+        cell_growth: ``[B, C]`` the cell's preferred area at birth as a factor of its
+            type's ``A0`` (1 at the start; a division halves the mother's current factor).
+        cell_division: ``[B, C]`` scheduled time of the cell's next division (``+inf``: none).
+        cell_apoptosis: ``[B, C]`` time the cell starts (or started) apoptosis (``+inf``: never).
+        n_div: ``[B]`` int64 number of cell divisions so far.
+        n_apoptosis: ``[B]`` int64 number of apoptotic cells removed (by a T2) so far.
     """
 
     x: torch.Tensor
@@ -99,6 +109,21 @@ class Tissue:
     status: torch.Tensor
     reason: torch.Tensor
     type_names: tuple[str, ...] = ("cell",)
+    cell_birth: torch.Tensor | None = None
+    cell_growth: torch.Tensor | None = None
+    cell_division: torch.Tensor | None = None
+    cell_apoptosis: torch.Tensor | None = None
+    n_div: torch.Tensor | None = None
+    n_apoptosis: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.n_apoptosis is not None and self.cell_birth is not None and self.cell_growth is not None \
+                and self.cell_division is not None and self.cell_apoptosis is not None and self.n_div is not None:
+            return
+        for name, value in living_defaults(self.x.shape[0], self.face_start.shape[1], self.x.dtype,
+                                           self.x.device).items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -292,6 +317,8 @@ class Tissue:
             vertex_alive=pad(self.vertex_alive, 2 * n, False), edge_alive=pad(self.edge_alive, 3 * n, False),
             edge_noise=pad(self.edge_noise, 3 * n, 0.0), edge_t1_count=pad(self.edge_t1_count, 3 * n, 0),
             edge_t1_time=pad(self.edge_t1_time, 3 * n, -float("inf")), cell_type=pad(self.cell_type, n, 0),
+            cell_birth=pad(self.cell_birth, n, 0.0), cell_growth=pad(self.cell_growth, n, 1.0),
+            cell_division=pad(self.cell_division, n, math.inf), cell_apoptosis=pad(self.cell_apoptosis, n, math.inf),
         )
         return out.with_topology(pad(self.origin, 6 * n, V), torch.cat([self.next, spare_he], 1),
                                  pad(self.face, 6 * n, -1), pad(self.face_start, n, -1))
@@ -394,6 +421,20 @@ class Tissue:
             v = getattr(ref, f.name)
             fields[f.name] = torch.cat([getattr(t, f.name) for t in tissues]) if isinstance(v, torch.Tensor) else v
         return Tissue(**fields)
+
+
+def living_defaults(batch: int, n_cells: int, dtype: torch.dtype, device: torch.device | str | None = None
+                    ) -> dict[str, torch.Tensor]:
+    """The living-state fields of a :class:`Tissue` that neither grows nor divides: born at 0,
+    growth factor 1, no division or apoptosis scheduled (``[B, C]`` in ``dtype``), no
+    divisions or apoptoses counted (``[B]`` int64)."""
+    cells = (batch, n_cells)
+    return dict(cell_birth=torch.zeros(cells, dtype=dtype, device=device),
+                cell_growth=torch.ones(cells, dtype=dtype, device=device),
+                cell_division=torch.full(cells, math.inf, dtype=dtype, device=device),
+                cell_apoptosis=torch.full(cells, math.inf, dtype=dtype, device=device),
+                n_div=torch.zeros(batch, dtype=torch.int64, device=device),
+                n_apoptosis=torch.zeros(batch, dtype=torch.int64, device=device))
 
 
 # ---------------------------------------------------------------------- loops
@@ -554,14 +595,14 @@ def state_bytes(n_vertices: int, n_edges: int, n_cells: int, max_sides: int, dty
     """Bytes of one tissue's state tensors (the fields of :class:`Tissue`) for ``V`` vertices,
     ``E`` edges, ``C`` cells of capacity ``K`` in ``dtype``: per vertex ``x`` and ``free``
     and ``vertex_alive``, per edge two half-edges of three int32 slots plus the edge's
-    flags, noise, T1 count and time, per cell ``face_start``, ``cell_type`` and the two
-    ``[K]`` int32 loops (about 130 kB for the 20 x 23 sheet in float64; a running step
+    flags, noise, T1 count and time, per cell ``face_start``, ``cell_type``, the two
+    ``[K]`` int32 loops and the four living-state clocks (about 130 kB for the 20 x 23 sheet in float64; a running step
     needs several times its state, ``benchmarks/bench_memory.py``)."""
     f = torch.empty((), dtype=dtype).element_size()
     per_vertex = 3 * f + 3 + 1
     per_edge = 2 * 3 * 4 + 1 + 2 * f + 4
-    per_cell = 4 + 8 + 2 * 4 * max_sides
-    return n_vertices * per_vertex + n_edges * per_edge + n_cells * per_cell + 10 * 8
+    per_cell = 4 + 8 + 2 * 4 * max_sides + 4 * f
+    return n_vertices * per_vertex + n_edges * per_edge + n_cells * per_cell + 12 * 8
 
 
 def hex_sheet_sizes(nx: int, ny: int) -> tuple[int, int, int]:

@@ -77,8 +77,12 @@ VERSION = 2
 #: Oldest format version the reader understands.
 MIN_VERSION = 1
 #: Tissue fields a file may lack (written before the field existed) and how to fill them,
-#: from the batch size: ``n_t2`` (T2 extrusions, added in version 2) is zero.
-_OPTIONAL_FIELDS = {"n_t2": lambda batch: np.zeros(batch, dtype=np.int64)}
+#: from the batch size: ``n_t2`` (T2 extrusions, added in version 2) is zero; the living
+#: state (``cell_birth`` … ``n_apoptosis``, added with growth and division) is left to
+#: :class:`Tissue`, which fills it as for a sheet that neither grows nor divides.
+_LIVING_FIELDS = ("cell_birth", "cell_growth", "cell_division", "cell_apoptosis", "n_div", "n_apoptosis")
+_OPTIONAL_FIELDS = {"n_t2": lambda batch: np.zeros(batch, dtype=np.int64),
+                    **{name: lambda batch: None for name in _LIVING_FIELDS}}
 #: HDF5 structure versions of written files (1.8: checksummed object headers).
 _LIBVER = ("v108", "latest")
 #: Tensor fields of :class:`Tissue`, in declaration order; each is one dataset per frame.
@@ -633,7 +637,8 @@ class Trajectory:
         B, V, E, C, K = (self.sizes[n] for n in _SIZE_ATTRS)
         shapes = dict(x=(B, V, 3), origin=(B, 2 * E), next=(B, 2 * E), face=(B, 2 * E), face_start=(B, C),
                       loops=(B, C, K), loop_he=(B, C, K), free=(B, V, 3), cell_type=(B, C), vertex_alive=(B, V),
-                      edge_alive=(B, E), edge_noise=(B, E), edge_t1_count=(B, E), edge_t1_time=(B, E))
+                      edge_alive=(B, E), edge_noise=(B, E), edge_t1_count=(B, E), edge_t1_time=(B, E),
+                      cell_birth=(B, C), cell_growth=(B, C), cell_division=(B, C), cell_apoptosis=(B, C))
         frames = g["frames"]
         n = int(g.attrs["n_frames"])
         self.missing_fields = tuple(n for n in _OPTIONAL_FIELDS if n not in frames)
@@ -705,6 +710,8 @@ class Trajectory:
             for name in TISSUE_FIELDS:
                 if name in self.missing_fields:
                     value = _OPTIONAL_FIELDS[name](self.batch_size)
+                    if value is None:
+                        continue
                 else:
                     with self._guard(f"frame {i}, dataset frames/{name} of run {self.run!r}"):
                         value = frames[name][i]
@@ -754,7 +761,7 @@ class Trajectory:
 
 
 #: Float fields of :class:`Tissue` that may hold an infinity, and the one they may hold.
-_INFINITE_OK = {"edge_t1_time": -math.inf}
+_INFINITE_OK = {"edge_t1_time": -math.inf, "cell_division": math.inf, "cell_apoptosis": math.inf}
 
 
 def state_problems(tissue: Tissue) -> list[str]:

@@ -62,10 +62,11 @@ from ..halfedge import compact, gather_at, prev_half_edges, scatter_at, select_d
 from ..tissue import FAILED, REASON_CAPACITY, RUNNING, Tissue
 
 #: Outcome codes of :attr:`Divisions.outcome`, per cell.
-NOT_ASKED, DIVIDED, DEFERRED, LOOP_FULL, NO_CUT, NO_CAPACITY, NOT_ALIVE = range(7)
+NOT_ASKED, DIVIDED, DEFERRED, LOOP_FULL, NO_CUT, NO_CAPACITY, NOT_ALIVE, TOO_FEW_SIDES = range(8)
 OUTCOME_NAMES = ("not asked", "divided", "deferred (conflict with another division of the call)",
                  "a loop would exceed max_sides", "the plane does not cross exactly two edges",
-                 "the tissue's spare slots ran out (it stopped)", "dead cell or stopped tissue")
+                 "the tissue's spare slots ran out (it stopped)", "dead cell or stopped tissue",
+                 "a daughter would have fewer than min_sides sides")
 #: Named direction rules of :func:`divide`.
 RULES = ("long", "short", "random")
 #: Columns of :meth:`Divisions.rows`.
@@ -236,7 +237,7 @@ def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float) -> dict[str, torc
     return dict(i=i, j=j, fi=fi, fj=fj, direction=dp, ok=ok)
 
 
-def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], rounds: int
+def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], rounds: int, min_sides: int = 3
             ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
     """The divisions that go ahead ``[B, C]``, the outcome codes so far and the half-edges."""
     B, C, K = tissue.batch_size, tissue.n_cells, tissue.max_sides
@@ -253,14 +254,15 @@ def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], ro
     fits = ((sides - span + 2 <= K) & (span + 2 <= K) & ((na < 0) | (gain(na, nb) <= K))
             & ((nb < 0) | (gain(nb, na) <= K)))
     asked = want & live
-    ok = asked & cut["ok"] & fits
+    enough = (sides - span + 2 >= min_sides) & (span + 2 >= min_sides)
+    ok = asked & cut["ok"] & fits & enough
     mothers = torch.arange(C, device=dev).expand(B, C)
     claims = torch.stack([mothers, na, nb], -1)
     win = select_disjoint(claims, ok, mothers, C, rounds)
     outcome = torch.full((B, C), NOT_ASKED, dtype=torch.int64, device=dev)
     outcome = torch.where(want, NOT_ALIVE, outcome)
     outcome = torch.where(asked, NO_CUT, outcome)
-    outcome = torch.where(asked & cut["ok"], LOOP_FULL, outcome)
+    outcome = torch.where(asked & cut["ok"], torch.where(enough, LOOP_FULL, TOO_FEW_SIDES), outcome)
     outcome = torch.where(ok, DEFERRED, outcome)
     return win, outcome, dict(a=a, b=b)
 
@@ -359,7 +361,7 @@ def _new_edges(tissue: Tissue, win: torch.Tensor, he: dict[str, torch.Tensor], s
 
 
 def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", time: torch.Tensor | None = None,
-           min_fraction: float = 0.1, rounds: int = 3) -> tuple[Tissue, Divisions]:
+           min_fraction: float = 0.1, rounds: int = 3, min_sides: int = 3) -> tuple[Tissue, Divisions]:
     """Divide the cells ``cells`` ``[B, C]`` (bool) of every tissue at once (module docstring).
 
     Args:
@@ -373,6 +375,9 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
         min_fraction: the new vertices stay at least this fraction of the crossed edge's
             length from its ends (dimensionless, in ``(0, 0.5)``).
         rounds: greedy rounds of the conflict resolution (more rounds, fewer deferrals).
+        min_sides: a division that would leave a daughter with fewer sides is refused
+            (``TOO_FEW_SIDES``; 3, the default, refuses none: a cut through two adjacent
+            edges makes a triangle, and a triangle on the sheet's edge is never extruded).
     Returns:
         The new batch and the :class:`Divisions` (the event log's tensors). Every running
         tissue's ``rng_counter`` advances by one (the call draws the random directions and
@@ -386,8 +391,10 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
         raise ValueError(f"cells must be a [B, C] = [{B}, {C}] bool mask, got {cells.dtype} {tuple(cells.shape)}")
     if not 0 < min_fraction < 0.5:
         raise ValueError(f"min_fraction must lie in (0, 0.5), got {min_fraction}")
+    if isinstance(min_sides, bool) or not isinstance(min_sides, int) or not 3 <= min_sides <= K:
+        raise ValueError(f"min_sides must be an integer in [3, max_sides = {K}], got {min_sides!r}")
     cut = _cut(tissue, cut_directions(tissue, direction), min_fraction)
-    win, outcome, he = _select(tissue, cells.to(tissue.device), cut, rounds)
+    win, outcome, he = _select(tissue, cells.to(tissue.device), cut, rounds, min_sides)
     asked, (win, short, sl) = win, _allocate(tissue, win)
     slot = torch.arange(K, device=tissue.device)
     between = (slot > cut["i"].unsqueeze(-1)) & (slot <= cut["j"].unsqueeze(-1))
@@ -423,5 +430,5 @@ def _record(tissue: Tissue, win: torch.Tensor, outcome: torch.Tensor, cut: dict[
 
 
 __all__ = ["DEFERRED", "DIVIDED", "Direction", "Divisions", "LOOP_FULL", "NOT_ALIVE", "NOT_ASKED", "NO_CAPACITY",
-           "NO_CUT", "OUTCOME_NAMES", "ROW_COLUMNS", "RULES", "cut_directions", "divide", "division_capacity",
-           "plane_basis", "shape_axes"]
+           "NO_CUT", "OUTCOME_NAMES", "ROW_COLUMNS", "RULES", "TOO_FEW_SIDES", "cut_directions", "divide",
+           "division_capacity", "plane_basis", "shape_axes"]

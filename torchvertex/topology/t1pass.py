@@ -3,6 +3,7 @@ kernel, T2 extrusion, pinch-off detection, the on-device event log) and forced c
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Sequence
@@ -14,6 +15,7 @@ import torch
 from ..errors import ConfigError, MeshError
 from ..extrusion import extrude
 from ..geometry import edge_lengths
+from ..growth import LifeCycle
 from ..halfedge import gather_at
 from ..kernels import any_true
 from ..outcomes import NoPatchError, PinchCriterion
@@ -21,6 +23,7 @@ from ..params import Params
 from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
+from .division import Divisions, divide
 from .invariants import check_topology, euler_characteristic
 from .junctions import manyfold, restoring, split_manyfold, valences
 from .kernel import (
@@ -36,7 +39,14 @@ from .kernel import (
     t2_candidates,
 )
 
-_LOG_COLUMNS = LOG_COLUMNS
+#: Kinds of events of the pass: the kernel's, then a division and an apoptotic cell's removal
+#: (the T2 that extrudes it, logged as well with kind ``"t2"``), from a life cycle (``life``).
+EVENT_KINDS = (*KINDS, "division", "apoptosis")
+KIND_DIVISION, KIND_APOPTOSIS = len(KINDS), len(KINDS) + 1
+#: Columns a pass with a life cycle adds to the event log: a division's second daughter and
+#: the unit direction of its cut (``-1`` and 0 for other events).
+LIFE_COLUMNS = ("daughter", "dx", "dy", "dz")
+_LOG_COLUMNS = (*LOG_COLUMNS, *LIFE_COLUMNS)
 
 
 class ThresholdError(ConfigError):
@@ -119,6 +129,14 @@ class T1Pass:
         log_capacity: rows of the on-device event buffer between flushes.
         flush_every: calls between flushes of the event buffer to the host (the pass's only
             host sync; overflowing rows are counted and reported with a warning).
+        life: a :class:`~torchvertex.growth.LifeCycle` (``pattern.life`` of a pattern made
+            :meth:`~torchvertex.Pattern.with_life`): after the T1s and T2s of each call, the
+            cells that are due divide (:func:`.division.divide`, in one batched call; the
+            tissue needs spare slots, :meth:`~torchvertex.Tissue.with_capacity`) and their
+            daughters get their living state; the log gains ``"division"`` and
+            ``"apoptosis"`` rows and the columns :data:`LIFE_COLUMNS`, and an apoptotic
+            triangle is judged by T2 against its ``A0`` before the apoptotic decay. With
+            ``skip_idle`` (CPU) the division step runs only when a cell is due.
         compile: run the detection (edge lengths, thresholds, eligibility), the T1 kernel,
             the T2 candidates and the pinch measures ``torch.compile``-d
             (:mod:`torchvertex.topology.compiled`; the kernel stays eager with the energy
@@ -152,6 +170,7 @@ class T1Pass:
         log_capacity: int = 1 << 16,
         flush_every: int = 100,
         compile: bool = False,
+        life: LifeCycle | None = None,
     ) -> None:
         self.policies = _policy_codes(policy)
         for name, v in (("threshold_factor", threshold_factor), ("mobility", mobility),
@@ -193,6 +212,9 @@ class T1Pass:
         self.skip_idle = skip_idle
         self.log_capacity = log_capacity
         self.flush_every = flush_every
+        if life is not None and not isinstance(life, LifeCycle):
+            raise ConfigError(f"life must be a LifeCycle (pattern.with_life(config).life), got {type(life).__name__}")
+        self.life = life
         self.compile = bool(compile)
         self.reset()
 
@@ -231,6 +253,8 @@ class T1Pass:
             self.energy_rule = self.energy_rule.select(index)
         if self.split_pattern is not None:
             self.split_pattern = self.split_pattern.select(index)
+        if self.life is not None and self.life.A0.shape[0] > 1:
+            self.life = dataclasses.replace(self.life, A0=self.life.A0[torch.as_tensor(index, dtype=torch.long)])
         self._codes = None
 
     # ---------------------------------------------------------------- public
@@ -249,6 +273,8 @@ class T1Pass:
         self.policy_codes(tissue)
         if self.pinch is not None:
             self.pinch.validate(tissue)
+        if self.life is not None:
+            _validate_life(self.life, tissue)
 
     def thresholds(self, tissue: Tissue, params: Params) -> torch.Tensor:
         """``[B, E]`` T1 length threshold of every edge."""
@@ -287,6 +313,8 @@ class T1Pass:
             tissue = self._split(tissue, params, skip)
         if self.t2_area is not None:
             tissue = self._extrude(tissue, params, threshold, length, skip)
+        if self.life is not None:
+            tissue = self._divide(tissue, skip)
         self._calls += 1
         if self.pinch is not None and self._calls % self.pinch.every == 0:
             tissue = pinch_compiled(self.pinch, tissue, params.A0) if self.compile else self.pinch.apply(tissue,
@@ -368,6 +396,8 @@ class T1Pass:
         the edge lengths ``[B, E]`` if no T1 moved a vertex since they were measured)."""
         if skip and not bool(_has_triangle(tissue)):  # no triangle anywhere: nothing to check
             return tissue
+        if self.life is not None:  # an apoptotic cell is small against the cell it was
+            params = Params.resolved(params.a, params.b, params.sigma, self.life.reference_A0(tissue), params.c)
         if self.compile:  # the lengths always measured inside the graph (fused, cheaper than an eager
             # edge_lengths after a T1): one graph, not one with and one without them
             crushed, blocked = t2_candidates_compiled(tissue, threshold, None, params.A0, self.t2_area)
@@ -376,8 +406,11 @@ class T1Pass:
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(any_true(crushed)):
             return tissue
+        before = tissue
         tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds, self.max_valence)
         self._count_refusals("t2_refused", refused)
+        if self.life is not None:
+            tissue = self._log_apoptoses(before, tissue, rows)
         n = rows.shape[0]
         minus = torch.full((n,), -1.0, dtype=rows.dtype, device=rows.device)
         kind = torch.full_like(minus, KIND_T2)
@@ -386,6 +419,58 @@ class T1Pass:
                 rows[:, 10]]
         self._log(torch.stack(cols, -1))
         return tissue
+
+    def _log_apoptoses(self, before: Tissue, after: Tissue, rows: torch.Tensor) -> Tissue:
+        """Log the T2 rows ``[N, 11]`` of :func:`~torchvertex.extrusion.extrude` whose cell was
+        apoptotic (``t >= cell_apoptosis`` in ``before``) again as ``"apoptosis"`` rows, and
+        count them in ``n_apoptosis`` of ``after``."""
+        B, C = before.batch_size, before.n_cells
+        b, cell = rows[:, 0].long().clamp(0, B - 1), rows[:, 2].long().clamp(0, C - 1)
+        dying = (before.t.unsqueeze(1) >= before.cell_apoptosis).flatten()[b * C + cell]
+        hit = (rows[:, -1] > 0) & dying
+        n = rows.shape[0]
+        minus = torch.full((n,), -1.0, dtype=rows.dtype, device=rows.device)
+        cols = [rows[:, 0], rows[:, 1], minus, minus, minus, minus, minus, minus,
+                torch.full_like(minus, KIND_APOPTOSIS), torch.zeros_like(minus), *rows[:, 2:10].unbind(1),
+                minus, *torch.zeros(3, n, dtype=rows.dtype, device=rows.device), hit.to(rows.dtype)]
+        self._log(torch.stack(cols, -1))
+        count = torch.zeros_like(after.n_apoptosis).index_add_(0, b, hit.long())
+        return after.replace(n_apoptosis=after.n_apoptosis + count)
+
+    def _divide(self, tissue: Tissue, skip: bool) -> Tissue:
+        """The division step of the pass: the cells the life cycle finds due divide in one
+        :func:`.division.divide` call, the daughters get their living state
+        (:meth:`~torchvertex.growth.LifeCycle.born`) and the divisions are logged. With
+        ``skip`` (CPU) nothing runs when no cell is due (a sync)."""
+        life = self.life
+        due = life.due(tissue)
+        if skip and not bool(any_true(due)):
+            return tissue
+        new, div = divide(tissue, due, life.direction(tissue), min_fraction=life.config.min_fraction,
+                          rounds=self.rounds, min_sides=min(life.config.min_sides, tissue.max_sides))
+        new = life.born(tissue, new, div.divided, div.daughter, due)
+        self._log(self._division_rows(tissue, div))
+        return new
+
+    def _division_rows(self, tissue: Tissue, div: Divisions) -> torch.Tensor:
+        """``[B * C, 23]`` event rows of a :class:`~.division.Divisions` (:data:`_LOG_COLUMNS`
+        and a valid flag): the new edge, the daughters as the cells that gained it, the
+        mother as ``cell``, the cells across the two crossed edges as ``nb_a, nb_b`` (they
+        gained a side), ``p`` as ``vertex``, the second daughter and the cut's direction."""
+        B, C = tissue.batch_size, tissue.n_cells
+        f = torch.float64
+        mother = torch.arange(C, device=tissue.device).expand(B, C)
+        crossed = div.crossed.clamp_min(0)
+        face = tissue.face.long()
+        left, right = gather_at(face, 2 * crossed), gather_at(face, 2 * crossed + 1)
+        nb = torch.where(left == mother.unsqueeze(-1), right, left)
+        minus = torch.full((B, C), -1, dtype=torch.long, device=tissue.device)
+        policy = self.policy_codes(tissue).unsqueeze(1).expand(B, C)
+        cols = [torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, C), div.time.unsqueeze(1).expand(B, C),
+                div.edge, minus, minus, mother, div.daughter, policy, torch.full_like(minus, KIND_DIVISION),
+                torch.zeros_like(minus), mother, div.cell_type, nb[..., 0], nb[..., 1], minus, div.vertices[..., 0],
+                minus, minus, div.daughter, *div.direction.unbind(-1), div.divided]
+        return torch.stack([c.to(f) for c in cols], -1).view(B * C, len(cols))
 
     def _count_refusals(self, name: str, per_tissue: torch.Tensor) -> None:
         total = per_tissue.sum()
@@ -408,6 +493,10 @@ class T1Pass:
     # ------------------------------------------------------------ event log
     def _log(self, rows: torch.Tensor) -> None:
         """Append event rows ``[B * M, 19]`` (:data:`LOG_COLUMNS`, then a valid flag) to the device buffer."""
+        if rows.shape[1] == len(LOG_COLUMNS) + 1:  # a kernel's row: no daughter, no direction
+            pad = torch.zeros(rows.shape[0], len(LIFE_COLUMNS), dtype=rows.dtype, device=rows.device)
+            pad[:, 0] = -1.0
+            rows = torch.cat([rows[:, :-1], pad, rows[:, -1:]], 1)
         if self._buffer is None or self._buffer.device != rows.device:
             self._buffer = torch.zeros(self.log_capacity + 1, len(_LOG_COLUMNS), dtype=torch.float64,
                                        device=rows.device)
@@ -462,8 +551,24 @@ class T1Pass:
                   "nb_b", "nb_c", "vertex", "valence_before", "valence_after"):
             df[c] = df[c].astype(np.int64)
         df["policy"] = pd.Categorical.from_codes(df["policy"].astype(np.int64), categories=list(POLICIES))
-        df["kind"] = pd.Categorical.from_codes(df["kind"].astype(np.int64), categories=list(KINDS))
+        df["kind"] = pd.Categorical.from_codes(df["kind"].astype(np.int64), categories=list(EVENT_KINDS))
+        if self.life is None:
+            df = df.drop(columns=list(LIFE_COLUMNS))
+            df["kind"] = df["kind"].cat.remove_categories(["division", "apoptosis"])
+        else:
+            df["daughter"] = df["daughter"].astype(np.int64)
         return df.sort_values(["tissue", "time", "edge"], kind="stable").reset_index(drop=True)
+
+
+def _validate_life(life: LifeCycle, tissue: Tissue) -> None:
+    """Refuse a life cycle of other cell types, or one whose clocks were never started."""
+    if life.type_names != tissue.type_names:
+        raise ConfigError(f"life cycle types {life.type_names} differ from tissue types {tissue.type_names}")
+    if life.config.trigger in ("clock", "rate"):
+        dividing = torch.isfinite(life.cycle_mean.to(tissue.device))[tissue.cell_type] & tissue.cell_alive
+        if bool(dividing.any()) and not bool((dividing & torch.isfinite(tissue.cell_division)).any()):
+            raise ConfigError("no cell of the batch has a division clock; draw them first with "
+                              "tissue = pattern.life.start(tissue)")
 
 
 # ----------------------------------------------------------- forced changes
