@@ -356,3 +356,15 @@ def test_parameter_columns_of_two_studies_tables():
     assert stats.parameter_columns(appendage) == ["z_noise", "cable_amp"]
     fractions = stats.outcome_fractions(appendage)
     assert fractions[["z_noise", "cable_amp", "count", "n"]].values.tolist() == [[0.02, 2.0, 3, 3]]
+
+
+def test_profile_summary_of_runs_without_any_event_is_an_empty_table():
+    """An ensemble in which no tissue made a T1 has no aligned profile: the summary is an
+    empty table with its columns (it raised a TypeError on the object column)."""
+    ts = pd.DataFrame({"tissue": [0, 0], "t": [0.0, 1.0], "energy": [2.0, 1.0]})
+    none = pd.DataFrame({"tissue": pd.Series([], dtype="int64"),
+                         "time": pd.Series([], dtype="float64"), "kind": pd.Series([], dtype="object"),
+                         "edge": pd.Series([], dtype="int64")})
+    al = stats.align_profiles(ts, none, window=(-0.5, 0.5), n_points=5)
+    summ = stats.profile_summary(al, by=())
+    assert summ.empty and {"tau", "n", "mean", "median", "lower", "upper"} <= set(summ.columns)

@@ -522,7 +522,7 @@ def profile_summary(aligned: pd.DataFrame, results: pd.DataFrame | None = None,
     key = _columns(key)
     cols = [] if by is None and results is None else (_by(results, by, key) if results is not None else _columns(by))
     df = _join_params(aligned, results, cols, key, "aligned")
-    df = df.dropna(subset=[value])
+    df = df.dropna(subset=[value]).astype({value: "float64"})  # no profile at all: an empty float column
     g = df.groupby([*cols, "tau"], sort=True)[value]
     out = g.agg(n="count", mean="mean", median="median").reset_index()
     out["lower"] = g.quantile(quantiles[0]).to_numpy()
