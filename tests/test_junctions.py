@@ -156,6 +156,29 @@ def test_a_split_is_made_only_where_its_new_edge_lengthens_at_its_threshold_leng
     assert junctions.valences(kept)[0].amax() == (4 if held else 3)
 
 
+def test_a_split_restoring_an_earlier_merges_contact_is_no_t1():
+    """A five-fold vertex of two merges (the central edge, A | B, then an edge at its vertex):
+    its fastest split restores A | B into the slot of the second merge's edge. It restores a
+    contact, so it is no T1 (``n_t1`` stays 0, ``lost_a = -1``); judged by the slot's own
+    cells, as before, it was counted as one. C | D never lost a contact: a new edge between
+    them would be an exchange."""
+    t, pat, (A, B, C, D) = four_fold(0.2, 4.0)
+    v = int(torch.nonzero(junctions.valences(t)[0] == 4)[0])
+    ev = t.edge_vertices[0].long()
+    second = int(torch.nonzero(t.edge_alive[0] & ((ev[:, 0] == v) | (ev[:, 1] == v)))[0])
+    t, _ = topo.transition(t, [second], policy="merge")
+    assert valence_counts(t)[4:] == [0, 1]
+    cells = torch.tensor([[A, C]]), torch.tensor([[B, D]])
+    assert junctions.restores(t, *cells).tolist() == [[True, False]]
+    one = torch.ones(1, dtype=torch.bool)
+    new, rows, _ = junctions.split_manyfold(t, pat.resolve(t), pat, one, threshold=0.05, factor=2.0,
+                                            min_threshold=0.0, new_length_factor=2.2, hold=False)
+    row = rows[rows[:, -1] > 0]
+    assert len(row) == 1 and {int(row[0, 5]), int(row[0, 6])} == {A, B} and int(row[0, 2]) == second
+    assert int(row[0, 3]) == -1 and int(new.n_t1[0]) == 0
+    topo.check_topology(new)
+
+
 def stable_and_unstable_four_fold(n_stable: int) -> tuple[tv.Tissue, tv.Pattern, list[int], int]:
     """A 12 × 12 sheet with ``n_stable + 1`` four-fold vertices far apart: the ``n_stable`` of
     the lowest vertex ids are those of :func:`four_fold` (4.0, 4.0): either split makes an

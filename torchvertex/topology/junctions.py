@@ -32,8 +32,10 @@ splits again keeps its edge id and its attempt count (a merge is an attempt of t
 the split that follows resolves it and is no attempt of its own); the vertex is the next
 free dead slot of the tissue. A vertex without a dead edge of its own (its own went to an
 earlier split, or a merge into another vertex left its dead edges with a dead origin) takes
-one that no many-fold vertex owns; a split into such an edge is not counted as a T1 (the cells
-that lost contact there are another junction's). A tissue without free slots waits.
+one that no many-fold vertex owns. A split is a neighbour exchange (a T1, counted in
+``n_t1``) unless its new edge restores a contact that a merge removed (:func:`restores`: a
+dead edge still names its two cells), whichever slot it takes. A tissue without free slots
+waits.
 """
 
 from __future__ import annotations
@@ -473,10 +475,7 @@ def _split_rewire(tissue: Tissue, s: dict[str, torch.Tensor]) -> Tissue:
     changed = w2 & (cells >= 0)
     touched = torch.where(changed, cells, 0).view(B, -1)
     loops, loop_he, _ = build_loops(org, nxt, gather_at(tissue.face_start.long(), touched), tissue.max_sides)
-    stale = gather_at(tissue.face.long(), torch.stack([n0, n1], -1))
-    again = ((stale[..., 0] == s["beta"]) & (stale[..., 1] == s["alpha"])) | (
-        (stale[..., 0] == s["alpha"]) & (stale[..., 1] == s["beta"]))
-    s["exchange"] = win & ~again & s["own_edge"]
+    s["exchange"] = win & ~restores(tissue, s["alpha"], s["beta"])
     s["count"] = gather_at(tissue.edge_t1_count.long(), e)  # the attempt was the merge; the split resolves it
     return tissue.replace(
         x=x, origin=org.to(torch.int32), next=nxt.to(torch.int32), face=face.to(torch.int32),
@@ -490,15 +489,32 @@ def _split_rewire(tissue: Tissue, s: dict[str, torch.Tensor]) -> Tissue:
     )
 
 
+def restores(tissue: Tissue, alpha: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """``[B, M]`` bool, whether a new edge between cells ``alpha`` and ``beta`` ``[B, M]``
+    restores a contact that a merge removed: a dead edge of the tissue still names the two as
+    its cells (a merge leaves its edge's cells in place; a split that reuses the slot, or a
+    T2, whose extruded cell is dead, names others). Otherwise the split makes a pair of
+    neighbours that were not: a neighbour exchange, whichever dead slot its edge takes."""
+    f0, f1 = tissue.face[:, 0::2].long().unsqueeze(1), tissue.face[:, 1::2].long().unsqueeze(1)
+    a, b = alpha.unsqueeze(-1), beta.unsqueeze(-1)
+    same = ((f0 == a) & (f1 == b)) | ((f0 == b) & (f1 == a))
+    return (same & ~tissue.edge_alive.unsqueeze(1)).any(-1)
+
+
 def _split_rows(tissue: Tissue, s: dict[str, torch.Tensor]) -> torch.Tensor:
     """``[B * M, 19]`` event-log rows of the splits (:data:`~.kernel.LOG_COLUMNS`, a valid
-    flag last): the cells that lost contact at the junction's last merge when the split
-    exchanges neighbours (``-1`` when it restores them), the two that gain the new edge, the
-    vertex, its valence before and after."""
+    flag last): when the split exchanges neighbours, the cells that lost contact at the
+    junction's last merge (its own dead edge's cells; with an edge another junction left,
+    the cells next to the new edge's two ends, which it keeps apart), ``-1`` when it restores
+    a contact (:func:`restores`); the two that gain the new edge, the vertex, its valence
+    before and after."""
     win, e = s["win"], s["e"]
     B, M = win.shape
     none = torch.full_like(e, -1)
     stale = gather_at(tissue.face.long(), torch.stack([2 * e.clamp_min(0), 2 * e.clamp_min(0) + 1], -1))
+    kk = s["k"].clamp_min(1).unsqueeze(-1)
+    ends = s["faces"].gather(2, torch.remainder(torch.stack([s["a"] + 1, s["a"] + s["p"] + 1], -1), kk))
+    stale = torch.where(s["own_edge"].unsqueeze(-1), stale, ends)
     ex = s["exchange"]
     cols = [torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), tissue.t.unsqueeze(1).expand(B, M), e,
             torch.where(ex, stale[..., 0], none), torch.where(ex, stale[..., 1], none), s["alpha"], s["beta"],
