@@ -68,7 +68,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, "
           f"{args.nx}x{args.ny} = {n0} cells -> {cells} cells at t = {args.t_max}")
     print(f"steps {r.steps}, divisions {r.tissue.n_div.tolist()}, T1 {r.tissue.n_t1.tolist()}, "
-          f"T2 {r.tissue.n_t2.tolist()}, outcomes {r.outcomes}")
+          f"T2 {r.tissue.n_t2.tolist()}, outcomes {r.outcomes} "
+          f"{[tv.tissue.REASON_NAMES[int(i)] for i in r.tissue.reason]}")
     print(f"wall {wall:.2f} s, {1e3 * wall / r.steps:.2f} ms/step; division step {spent[0]:.2f} s over "
           f"{spent[1]} calls = {100 * spent[0] / wall:.1f} % of the run")
 

@@ -371,3 +371,19 @@ def test_float32_tissues_divide_in_their_dtype():
         assert ev.divided.any() and ev.direction.dtype == t.x.dtype == t.edge_noise.dtype == torch.float32
     e, f = tv.energy_and_forces(t, tv.Params())
     assert torch.isfinite(e).all() and torch.isfinite(f).all() and (t.status == RUNNING).all()
+
+
+def test_max_cells_cuts_only_the_first_asked_cells_and_defers_the_rest():
+    t = tv.hex_sheet(5, 5, z_noise=0.05, batch_size=2, seed=[0, 1], max_sides=12).with_capacity(12)
+    want = torch.zeros(2, t.n_cells, dtype=torch.bool)
+    want[0, [2, 12, 20]] = True
+    want[1, [7]] = True
+    for rule in ("random", "long", [1.0, 0.2, 0.0]):
+        full, ev_full = divide(t, want, rule)
+        some, ev = divide(t, want, rule, max_cells=3)
+        assert same_state(full, some) and torch.equal(ev.outcome, ev_full.outcome)
+        two, ev2 = divide(t, want, rule, max_cells=2)
+        assert ev2.outcome[0, 20] == DEFERRED and ev2.divided[0, [2, 12]].all() and ev2.divided[1, 7]
+        assert torch.equal(ev2.direction[0, 2], ev_full.direction[0, 2])
+    with pytest.raises(ValueError, match="max_cells"):
+        divide(t, want, max_cells=0)

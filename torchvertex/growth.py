@@ -43,7 +43,7 @@ import torch
 from . import rng
 from .errors import ConfigError
 from .geometry import geometry
-from .halfedge import scatter_at
+from .halfedge import compact, gather_at, scatter_at
 from .tissue import RUNNING, Tissue
 
 TRIGGERS = ("none", "clock", "rate", "area")
@@ -88,6 +88,9 @@ class GrowthConfig:
         min_sides: a division that would leave a daughter with fewer sides waits (4 by
             default: a triangle cut off a cell on the sheet's edge cannot be extruded, T2
             leaves the outside alone, and is crushed there).
+        retry_time: a clock-due division refused by the mesh (a loop full, too few sides,
+            no clean cut; not one deferred by a conflict) is asked again after this time,
+            not at every step.
         apoptosis_rate: ``{type: rate}`` apoptoses per cell and unit time (others none).
         apoptosis_time: ``τ``, the time over which an apoptotic cell's ``A0`` falls to 0.
         apoptosis_contractility: factor on ``b`` reached at the end of ``τ`` (``>= 1``; 20 by
@@ -107,6 +110,7 @@ class GrowthConfig:
     axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     min_fraction: float = 0.1
     min_sides: int = 4
+    retry_time: float = 0.1
     apoptosis_rate: dict[str, float] = field(default_factory=dict)
     apoptosis_time: float = 1.0
     apoptosis_contractility: float = 20.0
@@ -136,6 +140,8 @@ class GrowthConfig:
             raise ConfigError(f"growth.min_sides must be an integer >= 3, got {self.min_sides!r}")
         if not 0 < self.min_fraction < 0.5:
             raise ConfigError(f"growth.min_fraction must lie in (0, 0.5), got {self.min_fraction!r}")
+        if not (math.isfinite(self.retry_time) and self.retry_time > 0):
+            raise ConfigError(f"growth.retry_time must be a positive time, got {self.retry_time!r}")
         if not (math.isfinite(self.apoptosis_time) and self.apoptosis_time > 0):
             raise ConfigError(f"growth.apoptosis_time must be a positive time, got {self.apoptosis_time!r}")
         if not (math.isfinite(self.apoptosis_contractility) and self.apoptosis_contractility >= 1):
@@ -279,28 +285,39 @@ class LifeCycle:
         return ok & (tissue.t.unsqueeze(1) >= tissue.cell_division)
 
     def born(self, before: Tissue, after: Tissue, divided: torch.Tensor, daughter: torch.Tensor,
-             asked: torch.Tensor) -> Tissue:
+             asked: torch.Tensor, refused: torch.Tensor | None = None, slots: int | None = None) -> Tissue:
         """``after`` (the batch :func:`~torchvertex.topology.division.divide` made of ``before``)
         with the daughters' living state: both born now at half the mother's current ``A0``
         factor, each with new clocks; ``n_div`` counted. ``divided, asked [B, C]`` the mothers
-        that divided and those that were due, ``daughter [B, C]`` the second daughters' slots.
+        that divided and those that were due, ``daughter [B, C]`` the second daughters' slots,
+        ``refused [B, C]`` the due cells whose division the mesh refused (their clock moves
+        on by ``retry_time``), ``slots`` at least the most divisions of a tissue in the call
+        (``None``: the cell slots ``C``).
 
-        The stream: a tissue with a cell due advances its ``rng_counter`` by 2 (the
-        division's draws at ``c``, the clocks' at ``c + 1``), the others not at all, so a
-        tissue's draws do not depend on the other tissues of its batch."""
-        C, k = before.n_cells, self.config.draws
-        t = after.t.unsqueeze(1).expand(-1, C)
-        u = rng.uniform(before.seed, before.rng_counter + 1, (C, 2 * k + 2), before.dtype)
-        types = before.cell_type
-        s = self.growth_factor(before) / 2
+        The stream: the ``m``-th division of a tissue in the call (by mother id) draws the
+        ``m``-th row of the clocks' draw, at ``rng_counter + 1``, whatever ``slots`` is; a
+        tissue with a cell due advances its ``rng_counter`` by 2 (the division's draws at
+        ``c``, the clocks' at ``c + 1``), the others not at all, so a tissue's draws do not
+        depend on the other tissues of its batch."""
+        B, C, k = before.batch_size, before.n_cells, self.config.draws
+        M = C if slots is None else min(int(slots), C)
+        mothers, valid = compact(divided, M)  # [B, M]
+        u = rng.uniform(before.seed, before.rng_counter + 1, (M, 2 * k + 2), before.dtype)
+        types = gather_at(before.cell_type, mothers)
+        t = after.t.unsqueeze(1).expand(B, M)
+        s = gather_at(self.growth_factor(before), mothers) / 2
+        second = gather_at(daughter, mothers)
         fields = {}
-        for name, first, second in (
+        for name, one, two in (
                 ("cell_birth", t, t), ("cell_growth", s, s),
                 ("cell_division", t + self.durations(types, u[..., :k]), t + self.durations(types, u[..., k:2 * k])),
                 ("cell_apoptosis", self._apoptosis_times(after.t, types, u[..., 2 * k]),
                  self._apoptosis_times(after.t, types, u[..., 2 * k + 1]))):
-            value = torch.where(divided, first, getattr(before, name))
-            fields[name] = scatter_at(value, daughter.clamp_min(0), second, divided)
+            fields[name] = scatter_at(scatter_at(getattr(before, name), mothers, one, valid), second, two, valid)
+        if refused is not None:
+            now = after.t.unsqueeze(1)
+            fields["cell_division"] = torch.where(refused & ~divided, torch.maximum(
+                fields["cell_division"], now + self.config.retry_time), fields["cell_division"])
         wanted = asked.any(1) & (before.status == RUNNING)
         return after.replace(**fields, n_div=after.n_div + divided.sum(1),
                              rng_counter=torch.where(wanted, before.rng_counter + 2, before.rng_counter))

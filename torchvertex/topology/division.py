@@ -152,8 +152,18 @@ def plane_basis(normal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return u, torch.linalg.cross(normal, u)
 
 
-def shape_axes(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unit long and short axes ``[B, C, 3]`` of every cell's shape tensor, in its plane.
+def _subset(tissue: Tissue, cells: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loops and loop mask ``[B, M, K]`` of the cells ``cells [B, M]`` (``-1``: none, no
+    real slot), or of every cell (``cells`` None)."""
+    if cells is None:
+        return tissue.loops, tissue.loop_mask
+    idx = cells.clamp_min(0)
+    return _gather_rows(tissue.loops, idx), _gather_rows(tissue.loop_mask, idx) & (cells >= 0).unsqueeze(-1)
+
+
+def shape_axes(tissue: Tissue, cells: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit long and short axes ``[B, C, 3]`` of every cell's shape tensor, in its plane
+    (``[B, M, 3]`` of the cells ``cells [B, M]`` only, when given: the same values).
 
     The shape tensor is the second moment of the cell's area about its centroid ``c``,
     ``S = ∫ (r − c)(r − c)ᵀ dA``, summed over the triangles ``(c, x_k, x_{k+1})`` (each
@@ -161,10 +171,11 @@ def shape_axes(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
     taken in the plane of :func:`plane_basis`; the long axis is at angle
     ``½ atan2(2 S_uv, S_uu − S_vv)`` from ``u``. Units: the axes are unit vectors.
     """
-    g = geometry(tissue.x, tissue.loops, tissue.loop_mask)
-    c = g.centroids(tissue.loop_mask)
+    loops, mask = _subset(tissue, cells)
+    g = geometry(tissue.x, loops, mask)
+    c = g.centroids(mask)
     u, v = plane_basis(g.normal)
-    r = gather_loops(tissue.x, tissue.loops) - c.unsqueeze(2)  # padding repeats x_0: zero-area triangles
+    r = gather_loops(tissue.x, loops) - c.unsqueeze(2)  # padding repeats x_0: zero-area triangles
     p, q = (r * u.unsqueeze(2)).sum(-1), (r * v.unsqueeze(2)).sum(-1)
     p1, q1 = torch.roll(p, -1, 2), torch.roll(q, -1, 2)
     area = 0.5 * (p * q1 - p1 * q)
@@ -176,8 +187,9 @@ def shape_axes(tissue: Tissue) -> tuple[torch.Tensor, torch.Tensor]:
     return long, torch.linalg.cross(g.normal, long)
 
 
-def cut_directions(tissue: Tissue, rule: Direction) -> torch.Tensor:
-    """``[B, C, 3]`` the direction each cell's cut runs along (the plane holds it and the normal).
+def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None = None) -> torch.Tensor:
+    """``[B, C, 3]`` the direction each cell's cut runs along (the plane holds it and the normal);
+    ``[B, M, 3]`` for the cells ``cells [B, M]`` (``-1``: none) only, when given.
 
     Args:
         rule: ``"long"`` (Hertwig's rule: the cut crosses the long axis of the shape tensor,
@@ -194,30 +206,34 @@ def cut_directions(tissue: Tissue, rule: Direction) -> torch.Tensor:
         if rule not in RULES:
             raise ValueError(f"unknown division direction rule {rule!r}; use one of {RULES}, an axis or a callable")
         if rule == "random":
-            g = geometry(tissue.x, tissue.loops, tissue.loop_mask)
-            u, v = plane_basis(g.normal)
+            loops, mask = _subset(tissue, cells)
+            u, v = plane_basis(geometry(tissue.x, loops, mask).normal)
             angle = 2 * math.pi * rng.uniform(tissue.seed, tissue.rng_counter, (C, 2), tissue.dtype)[..., 0]
+            if cells is not None:  # each cell's own draw, whichever cells are asked
+                angle = angle.gather(1, cells.clamp_min(0))
             return torch.cos(angle).unsqueeze(-1) * u + torch.sin(angle).unsqueeze(-1) * v
-        long, short = shape_axes(tissue)
+        long, short = shape_axes(tissue, cells)
         return short if rule == "long" else long
     d = rule(tissue) if callable(rule) else torch.as_tensor(rule, dtype=tissue.dtype, device=tissue.device)
     d = d.to(tissue.dtype)
     if d.dim() == 2:
         d = d.unsqueeze(1)
     try:
-        return d.expand(B, C, 3)
+        d = d.expand(B, C, 3)
     except RuntimeError:
         raise ValueError(f"a division direction of shape {tuple(d.shape)} does not broadcast to "
                          f"[B, C, 3] = [{B}, {C}, 3]; give [3], [B, 3] or [B, C, 3]") from None
+    return d if cells is None else _gather_rows(d, cells.clamp_min(0))
 
 
-def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float) -> dict[str, torch.Tensor]:
-    """The cut of every cell along ``d`` ``[B, C, 3]``: the crossed loop slots ``i < j``, the
-    fractions along them, the in-plane unit direction and whether the cut is valid."""
-    K = tissue.max_sides
-    mask = tissue.loop_mask
-    xl = gather_loops(tissue.x, tissue.loops)
-    g = geometry(tissue.x, tissue.loops, mask)
+def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float, cells: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The cut of the cells ``cells [B, M]`` (``-1``: none) along ``d`` ``[B, M, 3]``, as
+    ``[B, C]`` tensors: the crossed loop slots ``i < j``, the fractions along them, the
+    in-plane unit direction, whether the cut is valid and ``seen`` (the cells cut)."""
+    B, C, K = tissue.batch_size, tissue.n_cells, tissue.max_sides
+    loops, mask = _subset(tissue, cells)
+    xl = gather_loops(tissue.x, loops)
+    g = geometry(tissue.x, loops, mask)
     n = g.normal
     dp = d - (d * n).sum(-1, keepdim=True) * n
     size = torch.linalg.vector_norm(dp, dim=-1)
@@ -231,10 +247,17 @@ def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float) -> dict[str, torc
     i = torch.where(cross, slot, K).amin(-1)
     j = torch.where(cross, slot, -1).amax(-1)
     frac = (s / (s - s1).where(cross, torch.ones_like(s))).clamp(min_fraction, 1 - min_fraction)
-    ok = good & (cross.sum(-1) == 2) & tissue.cell_alive
+    seen = cells >= 0
+    ok = good & (cross.sum(-1) == 2) & gather_at(tissue.cell_alive, cells) & seen
     i, j = torch.where(ok, i, 0), torch.where(ok, j, 0)
     fi, fj = frac.gather(2, i.unsqueeze(-1)).squeeze(-1), frac.gather(2, j.unsqueeze(-1)).squeeze(-1)
-    return dict(i=i, j=j, fi=fi, fj=fj, direction=dp, ok=ok)
+    out = dict(i=i, j=j, fi=fi, fj=fj, direction=dp, ok=ok, seen=seen)
+    full = dict(i=torch.zeros(B, C, dtype=i.dtype, device=i.device), fi=torch.zeros(B, C, dtype=fi.dtype,
+                                                                                  device=fi.device),
+                direction=torch.zeros(B, C, 3, dtype=dp.dtype, device=dp.device),
+                ok=torch.zeros(B, C, dtype=torch.bool, device=ok.device))
+    zero = dict(i="i", j="i", fi="fi", fj="fi", direction="direction", ok="ok", seen="ok")
+    return {k: scatter_at(full[zero[k]], cells, v, seen) for k, v in out.items()}
 
 
 def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], rounds: int, min_sides: int = 3
@@ -263,7 +286,7 @@ def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], ro
     outcome = torch.where(want, NOT_ALIVE, outcome)
     outcome = torch.where(asked, NO_CUT, outcome)
     outcome = torch.where(asked & cut["ok"], torch.where(enough, LOOP_FULL, TOO_FEW_SIDES), outcome)
-    outcome = torch.where(ok, DEFERRED, outcome)
+    outcome = torch.where(ok | (asked & ~cut["seen"]), DEFERRED, outcome)
     return win, outcome, dict(a=a, b=b)
 
 
@@ -361,7 +384,8 @@ def _new_edges(tissue: Tissue, win: torch.Tensor, he: dict[str, torch.Tensor], s
 
 
 def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", time: torch.Tensor | None = None,
-           min_fraction: float = 0.1, rounds: int = 3, min_sides: int = 3) -> tuple[Tissue, Divisions]:
+           min_fraction: float = 0.1, rounds: int = 3, min_sides: int = 3, max_cells: int | None = None
+           ) -> tuple[Tissue, Divisions]:
     """Divide the cells ``cells`` ``[B, C]`` (bool) of every tissue at once (module docstring).
 
     Args:
@@ -378,6 +402,9 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
         min_sides: a division that would leave a daughter with fewer sides is refused
             (``TOO_FEW_SIDES``; 3, the default, refuses none: a cut through two adjacent
             edges makes a triangle, and a triangle on the sheet's edge is never extruded).
+        max_cells: cut at most this many asked cells per tissue (those of lowest id; the
+            others are ``DEFERRED``), measuring only their geometry: the cost follows the
+            divisions, not the cell slots (``None``: every slot).
     Returns:
         The new batch and the :class:`Divisions` (the event log's tensors). Every running
         tissue's ``rng_counter`` advances by one (the call draws the random directions and
@@ -393,7 +420,12 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
         raise ValueError(f"min_fraction must lie in (0, 0.5), got {min_fraction}")
     if isinstance(min_sides, bool) or not isinstance(min_sides, int) or not 3 <= min_sides <= K:
         raise ValueError(f"min_sides must be an integer in [3, max_sides = {K}], got {min_sides!r}")
-    cut = _cut(tissue, cut_directions(tissue, direction), min_fraction)
+    if max_cells is not None and (isinstance(max_cells, bool) or not isinstance(max_cells, int) or max_cells < 1):
+        raise ValueError(f"max_cells must be a positive integer or None, got {max_cells!r}")
+    asked_cells = cells.to(tissue.device) & tissue.cell_alive
+    ids = torch.arange(C, device=tissue.device).expand(B, C) if max_cells is None or max_cells >= C else \
+        compact(asked_cells, max_cells)[0]
+    cut = _cut(tissue, cut_directions(tissue, direction, ids), min_fraction, ids)
     win, outcome, he = _select(tissue, cells.to(tissue.device), cut, rounds, min_sides)
     asked, (win, short, sl) = win, _allocate(tissue, win)
     slot = torch.arange(K, device=tissue.device)

@@ -16,14 +16,14 @@ from ..errors import ConfigError, MeshError
 from ..extrusion import extrude
 from ..geometry import edge_lengths
 from ..growth import LifeCycle
-from ..halfedge import gather_at
+from ..halfedge import compact, gather_at
 from ..kernels import any_true
 from ..outcomes import NoPatchError, PinchCriterion
 from ..params import Params
 from ..patterning import Pattern
 from ..tissue import RUNNING, Tissue, rows_first
 from .compiled import detect_compiled, pinch_compiled, resolve_compiled, t2_candidates_compiled
-from .division import Divisions, divide
+from .division import DEFERRED, DIVIDED, Divisions, divide
 from .invariants import check_topology, euler_characteristic
 from .junctions import manyfold, restoring, split_manyfold, valences
 from .kernel import (
@@ -135,8 +135,9 @@ class T1Pass:
             tissue needs spare slots, :meth:`~torchvertex.Tissue.with_capacity`) and their
             daughters get their living state; the log gains ``"division"`` and
             ``"apoptosis"`` rows and the columns :data:`LIFE_COLUMNS`, and an apoptotic
-            triangle is judged by T2 against its ``A0`` before the apoptotic decay. With
-            ``skip_idle`` (CPU) the division step runs only when a cell is due.
+            triangle is judged by T2 against its ``A0`` before the apoptotic decay. At most
+            ``max_events`` cells divide per tissue and call (the geometry is measured for
+            those only). With ``skip_idle`` (CPU) the division step runs only when a cell is due.
         compile: run the detection (edge lengths, thresholds, eligibility), the T1 kernel,
             the T2 candidates and the pinch measures ``torch.compile``-d
             (:mod:`torchvertex.topology.compiled`; the kernel stays eager with the energy
@@ -441,36 +442,46 @@ class T1Pass:
         """The division step of the pass: the cells the life cycle finds due divide in one
         :func:`.division.divide` call, the daughters get their living state
         (:meth:`~torchvertex.growth.LifeCycle.born`) and the divisions are logged. With
-        ``skip`` (CPU) nothing runs when no cell is due (a sync)."""
+        ``skip`` (CPU) nothing runs when no cell is due, and the cells cut are cut to the
+        most due in a tissue (a sync); at most ``max_events`` per tissue and call, the
+        others wait for the next call (``DEFERRED``)."""
         life = self.life
         due = life.due(tissue)
-        if skip and not bool(any_true(due)):
-            return tissue
+        M = self.max_events
+        if skip:
+            M = min(M, int(due.sum(1).amax()))
+            if M == 0:
+                return tissue
         new, div = divide(tissue, due, life.direction(tissue), min_fraction=life.config.min_fraction,
-                          rounds=self.rounds, min_sides=min(life.config.min_sides, tissue.max_sides))
-        new = life.born(tissue, new, div.divided, div.daughter, due)
-        self._log(self._division_rows(tissue, div))
+                          rounds=self.rounds, min_sides=min(life.config.min_sides, tissue.max_sides), max_cells=M)
+        refused = due & (div.outcome != DEFERRED) & (div.outcome != DIVIDED)
+        new = life.born(tissue, new, div.divided, div.daughter, due, refused, slots=M)
+        self._log(self._division_rows(tissue, div, M))
         return new
 
-    def _division_rows(self, tissue: Tissue, div: Divisions) -> torch.Tensor:
-        """``[B * C, 23]`` event rows of a :class:`~.division.Divisions` (:data:`_LOG_COLUMNS`
-        and a valid flag): the new edge, the daughters as the cells that gained it, the
-        mother as ``cell``, the cells across the two crossed edges as ``nb_a, nb_b`` (they
-        gained a side), ``p`` as ``vertex``, the second daughter and the cut's direction."""
-        B, C = tissue.batch_size, tissue.n_cells
-        f = torch.float64
-        mother = torch.arange(C, device=tissue.device).expand(B, C)
-        crossed = div.crossed.clamp_min(0)
+    def _division_rows(self, tissue: Tissue, div: Divisions, slots: int) -> torch.Tensor:
+        """``[B * M, 23]`` event rows of a :class:`~.division.Divisions` (:data:`_LOG_COLUMNS`
+        and a valid flag; ``M = slots``, at least the most divisions of a tissue in the call):
+        the new edge, the daughters as the cells that gained it, the mother as ``cell``, the
+        cells across the two crossed edges as ``nb_a, nb_b`` (they gained a side), ``p`` as
+        ``vertex``, the second daughter and the cut's direction."""
+        B = tissue.batch_size
+        mother, valid = compact(div.divided, min(slots, tissue.n_cells))  # [B, M]
+        M = mother.shape[1]
+        at = lambda v: gather_at(v, mother)  # noqa: E731
+        crossed = torch.stack([at(div.crossed[..., 0]), at(div.crossed[..., 1])], -1).clamp_min(0)
         face = tissue.face.long()
         left, right = gather_at(face, 2 * crossed), gather_at(face, 2 * crossed + 1)
         nb = torch.where(left == mother.unsqueeze(-1), right, left)
-        minus = torch.full((B, C), -1, dtype=torch.long, device=tissue.device)
-        policy = self.policy_codes(tissue).unsqueeze(1).expand(B, C)
-        cols = [torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, C), div.time.unsqueeze(1).expand(B, C),
-                div.edge, minus, minus, mother, div.daughter, policy, torch.full_like(minus, KIND_DIVISION),
-                torch.zeros_like(minus), mother, div.cell_type, nb[..., 0], nb[..., 1], minus, div.vertices[..., 0],
-                minus, minus, div.daughter, *div.direction.unbind(-1), div.divided]
-        return torch.stack([c.to(f) for c in cols], -1).view(B * C, len(cols))
+        minus = torch.full((B, M), -1, dtype=torch.long, device=tissue.device)
+        policy = self.policy_codes(tissue).unsqueeze(1).expand(B, M)
+        daughter = at(div.daughter)
+        direction = [at(c) for c in div.direction.unbind(-1)]
+        cols = [torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), div.time.unsqueeze(1).expand(B, M),
+                at(div.edge), minus, minus, mother, daughter, policy, torch.full_like(minus, KIND_DIVISION),
+                torch.zeros_like(minus), mother, at(div.cell_type), nb[..., 0], nb[..., 1], minus,
+                at(div.vertices[..., 0]), minus, minus, daughter, *direction, valid]
+        return torch.stack([c.to(torch.float64) for c in cols], -1).view(B * M, len(cols))
 
     def _count_refusals(self, name: str, per_tissue: torch.Tensor) -> None:
         total = per_tissue.sum()
