@@ -241,7 +241,8 @@ def settle_record(staged: Path | None, out: Path | str, owned: bool, refused: bo
 
 @contextlib.contextmanager
 def claimed(out: Path, config: Any, staged: Path | None = None) -> Iterator[None]:
-    """Take ``out`` for the job of the study ``config`` while the block runs: hold its lock
+    """Take ``out`` for the job of the study ``config`` (as the study's files name it: a
+    study module's ``job_config(config)`` where it has one) while the block runs: hold its lock
     (:func:`~torchvertex.runner.locked`), refuse another job's files there unless
     ``config.overwrite`` (:func:`~torchvertex.runner.check_run_dir`, nothing is touched),
     then settle Hydra's record ``staged`` (:func:`settle_record`: it is kept once the job
@@ -288,9 +289,12 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     out.mkdir(parents=True, exist_ok=True)
     log.info("experiment %s, %d torch thread(s), output %s, compile cache %s", cfg.experiment.name, threads, out,
              cache)
-    with claimed(out, config, staged), job_guard(out, bool(getattr(config, "resume", False))):
+    module = importlib.import_module(study.module)
+    named = getattr(module, "job_config", None)  # the config whose hash the study's files carry
+    with claimed(out, named(config) if named is not None else config, staged), \
+            job_guard(out, bool(getattr(config, "resume", False))):
         result = study.run(config, out_dir=out, progress=show_progress(cfg.progress))
-    summarize = getattr(importlib.import_module(study.module), "summarize", None)
+    summarize = getattr(module, "summarize", None)
     if summarize is not None:
         print(f"{summarize(result)}\nfiles: {out}")
     return result

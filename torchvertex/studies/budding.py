@@ -426,6 +426,14 @@ def ensemble_of(config: Config, extra: Sequence[Sequence[dict[str, Any]]] = ()) 
     return Ensemble(tissue, pat, table, topology=topo, measures=measures(config))
 
 
+def job_config(config: Config) -> Config:
+    """The config whose hash names this study's job in its files (the identity of
+    :mod:`torchvertex.results`): ``config`` with its compile choice decided
+    (:func:`resolved`), as :func:`run` passes it to the runner; the app checks a run
+    directory against it before the job starts."""
+    return resolved(config)[0]
+
+
 def resolved(config: Config) -> tuple[Config, str]:
     """``config`` with ``dynamics.compile`` decided (:func:`torchvertex.runner.compile_choice`
     where it is None) and why."""
@@ -609,5 +617,6 @@ def plot_summary(results: pd.DataFrame, tissue: Tissue, source: Pattern, per_row
     return fig
 
 
-__all__ = ["Config", "RefineConfig", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "measures",
-           "outcome_table", "pattern", "plot_summary", "refinement", "resolved", "run", "summarize", "worker_count"]
+__all__ = ["Config", "RefineConfig", "TYPES", "build", "build_pattern", "ensemble", "ensemble_of", "job_config",
+           "measures", "outcome_table", "pattern", "plot_summary", "refinement", "resolved", "run", "summarize",
+           "worker_count"]
