@@ -3,6 +3,7 @@
 import importlib
 import math
 
+import pytest
 import torch
 
 import torchvertex as tv
@@ -329,6 +330,7 @@ def test_walked_vertex_incidence_lists_the_same_slots_as_the_sorted_one():
             assert walked == sorted(int(n) for n in ref[b, i] if n < K1 * C), (b, i)
 
 
+@pytest.mark.slow  # inductor compiles of their own: 80-210 s on a cold cache (CI)
 def test_compiled_forces_do_not_depend_on_the_widest_cell_of_the_batch():
     """With dynamic widths (the default of runs with a topology pass) the compiled kernel
     too gives a tissue the same bits alone (loop width 6) and beside a tissue with a
@@ -479,6 +481,7 @@ def test_compiled_pattern_tables_equal_the_eager_ones():
     assert bool((eager["params"].c != 0).any())
 
 
+@pytest.mark.slow  # inductor compiles of their own: 80-210 s on a cold cache (CI)
 def test_the_graph_of_every_width_is_chosen_once_per_batch_and_sheet_without_a_timing(monkeypatch):
     """The compiled kernel with dynamic widths (runs with topology changes) is chosen
     without a timing, so the choice, and the bits, cannot depend on the machine's load;
@@ -500,6 +503,7 @@ def test_the_graph_of_every_width_is_chosen_once_per_batch_and_sheet_without_a_t
     assert len(keys) == 1 and keys[0][2] == 2 and keys[0][4] == (t.n_vertices, t.n_cells) and decisions[keys[0]]
 
 
+@pytest.mark.slow  # inductor compiles of their own: 80-210 s on a cold cache (CI)
 def test_compiled_kernel_stores_the_gathered_loop_positions_once(monkeypatch):
     """``kernels.stored`` makes inductor write the gathered loop positions into a buffer
     once, instead of re-gathering them lane by lane from the vertices in every consumer

@@ -131,10 +131,12 @@ def _multirun(tmp_path: Path, launcher: list[str]) -> pd.DataFrame:
     return results
 
 
+@pytest.mark.slow  # two 4-job multiruns of fresh processes (~70 s each); the joblib launcher is in test_app
 def test_tiny_sweep_through_joblib(tmp_path):
     _multirun(tmp_path, ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"])
 
 
+@pytest.mark.slow
 def test_tiny_sweep_through_submitit_local(tmp_path):
     results = _multirun(tmp_path, ["hydra/launcher=local"])
     assert (tmp_path / ".submitit").is_dir()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from test_extrusion import CENTRE, cable_on, triangle_sheet
 
@@ -55,6 +56,7 @@ def test_compiled_pass_equals_the_eager_pass_at_every_step_with_t1s_and_t2s():
     assert len(again.compiled.events()) > 0
 
 
+@pytest.mark.slow  # inductor compiles of their own: 80-210 s on a cold cache (CI)
 def test_compiled_pinch_detection_gives_the_eager_statuses():
     """``T1Pass(compile=True)`` runs the pinch criterion's measures compiled: each rule
     (pinched, closed flat, collapsed, none) gives the statuses of the eager criterion."""
