@@ -1,6 +1,6 @@
 """Junction policies on the Fig. 6 case: the paper's rule against merge-then-resolve-by-force.
 
-``python experiments/junction_policy/run.py [OUT_DIR] [--seeds N]`` runs, one after the
+``python experiments/junction_policy/run.py [OUT_DIR] [--seeds N] [--policies P ...]`` runs, one after the
 other and one thread each, the budding job of ``experiments/budding_fig6`` (the §8 sheet,
 f = 0.5, T = 5.5, t ≤ 40, 3D) for c ∈ {0, 0.1, 0.2} with ``topology.junctions`` = ``paper``
 and ``resolve``, ``N`` seeds each (default 8), into ``OUT_DIR/<policy>_c<c>`` (default
@@ -134,11 +134,25 @@ def fisher(runs: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _with_committed(new: pd.DataFrame, name: str) -> pd.DataFrame:
+    """``new`` rows, and the rows of this directory's ``name`` (the committed table) of the
+    jobs (policy, c, t_max) that ``new`` lacks: a run of one policy keeps the other's."""
+    path = HERE / name
+    if not path.exists():
+        return new
+    old = pd.read_csv(path)
+    have = set(zip(new["policy"], new["c"], new["t_max"])) if not new.empty else set()
+    keep = old[[k not in have for k in zip(old["policy"], old["c"], old["t_max"])]]
+    return pd.concat([keep, new], ignore_index=True).sort_values(["policy", "c", "t_max"], kind="stable")
+
+
 def tables(out: Path) -> None:
-    """Write the tables of this directory from the jobs under ``out`` finished so far."""
+    """Write the tables of this directory from the jobs under ``out`` finished so far (and
+    the committed rows of the jobs not there, :func:`_with_committed`)."""
     runs, speed = runs_table(out)
     if runs.empty:
         return
+    runs, speed = _with_committed(runs, "runs.csv"), _with_committed(speed, "speed.csv")
     runs.to_csv(HERE / "runs.csv", index=False)
     by_point(runs).to_csv(HERE / "by_point.csv", index=False)
     fisher(runs).to_csv(HERE / "fisher.csv", index=False)
@@ -150,10 +164,13 @@ def main() -> None:
     ap.add_argument("out", nargs="?", default=str(ROOT / "multirun" / "junction_policy"))
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--tables-only", action="store_true")
+    ap.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES,
+                    help="run these policies' jobs only (the tables keep the committed rows of the others)")
     args = ap.parse_args()
     out = Path(args.out)
     if not args.tables_only:
-        for policy, c, t_max in [(p, c, T_MAX) for c in CS for p in POLICIES] + list(LONG):
+        for policy, c, t_max in [(p, c, T_MAX) for c in CS for p in args.policies] + [
+                j for j in LONG if j[0] in args.policies]:
             job = out / job_name(policy, c, t_max)
             if not done(job):
                 print(f"job {job.name}", flush=True)
