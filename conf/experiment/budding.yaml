@@ -19,3 +19,7 @@ dynamics:
   t_max: 40.0
   max_step: 0.03
   dt_max: 0.03
+topology:
+  # merge-then-resolve-by-force (docs/physics.md §3.7; why: experiments/junction_policy/README.md,
+  # "Defaults"); experiment.topology.junctions=paper for the paper's rule
+  junctions: resolve
