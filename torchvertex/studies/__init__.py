@@ -43,6 +43,7 @@ STUDIES: dict[str, Study] = {
     "stiffness_buckling": Study("torchvertex.studies.buckling", "StiffnessConfig", "run_stiffness"),
     "intercalation": Study("torchvertex.studies.intercalation"),
     "appendage": Study("torchvertex.studies.appendage"),
+    "growth": Study("torchvertex.studies.growth"),
 }
 
 #: Experiment configs that are presets of a study (``conf/experiment/<preset>.yaml`` sets
