@@ -201,7 +201,7 @@ def test_area_trigger_divides_the_cells_that_reach_the_area():
 
 def random_mix(B: int, steps: int, seed: int) -> tuple[int, int, int]:
     """Random divisions, T1s, merges and T2s on B sheets, every invariant checked after each."""
-    t = tv.hex_sheet(5, 5, z_noise=0.05, batch_size=B, seed=list(range(B)), max_sides=14).with_capacity(40 * steps)
+    t = tv.hex_sheet(5, 5, z_noise=0.05, batch_size=B, seed=list(range(B)), max_sides=14).with_capacity(100 * steps)
     chi = euler_characteristic(t)
     gen = torch.Generator().manual_seed(seed)
     n_div = n_t2 = 0
@@ -229,16 +229,48 @@ def test_random_divisions_t1s_merges_and_t2s_keep_every_invariant():
 
 @pytest.mark.slow
 def test_ten_thousand_random_divisions_on_64_sheets_keep_every_invariant():
-    n_div, n_t2, n_t1 = random_mix(64, 10, seed=2)
+    n_div, n_t2, n_t1 = random_mix(64, 13, seed=2)
     assert n_div >= 10_000 and n_t2 > 0 and n_t1 > 0
 
 
 @pytest.mark.slow
 def test_a_sheet_grows_from_100_to_1000_cells_in_one_run():
-    pattern, sheet = living(flat_sheet(10, 10, capacity=1100))
+    # a cycle of 30 against the sheet's relaxation: with a cycle of 3 the free edge cannot
+    # follow the growth against the vertices' friction, cells fall to a third of their A0
+    # and a fifth of the divisions end in a T2 (benchmarks/bench_growth.py's figures)
+    T = 30.0
+    pattern, sheet = living(flat_sheet(10, 10, capacity=1100), growth_rate={"outside": math.log(2) / T},
+                            cycle_mean={"outside": T})
     chi = euler_characteristic(sheet)
-    r, tp = run(sheet, pattern, 12.0)
+    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.02)
+    r = tv.simulate(sheet, pattern, tv.DynamicsConfig(t_max=3.6 * T, dt_max=0.1, min_area=0.0), topology=tp)
     t = r.tissue
     check_topology(t, chi)
     assert int(t.cell_alive.sum()) >= 1000 and r.outcomes == ["max_time"]
     assert len(tp.events().query("kind == 'division'")) == int(t.n_div[0])
+
+
+def test_the_division_step_and_the_growth_modifier_make_no_host_sync():
+    """On the stand-in accelerator of tests/test_host_sync.py the pass's division step (as on
+    an accelerator: no skip) and the pattern's growth and apoptosis modifier queue their work
+    without one host read."""
+    from test_host_sync import DEVICE, OnDevice, stand_in_accelerator
+
+    with stand_in_accelerator() as acc:
+        t = tv.hex_sheet(5, 5, batch_size=2, seed=[0, 1], device=str(DEVICE)).with_capacity(30)
+        assert isinstance(t.x, OnDevice)
+        cfg = GrowthConfig(growth_rate={"outside": G}, trigger="clock", cycle_mean={"outside": 0.5},
+                           direction="random", apoptosis_rate={"outside": 0.1})
+        pattern = tv.uniform_pattern(t.type_names, device=str(DEVICE)).with_life(cfg)
+        t = pattern.life.start(t)
+        tp = topo.T1Pass(life=pattern.life, skip_idle=False)
+        tp.validate(t)  # as the pass's first call does: the policy codes' one copy to the device
+        acc.recording = True
+        for k in range(3):
+            t = t.replace(t=t.t + 0.5)
+            pattern.resolve(t)
+            t = tp._divide(t, skip=False)
+        acc.recording = False
+        n_div = t.n_div.inner.clone()
+    assert not acc.syncs, [str(s) for s in acc.syncs]
+    assert bool((n_div > 0).all())

@@ -450,13 +450,15 @@ def build_loops(
     Returns:
         loops ``[B, C, K]`` int32 (padded with the first vertex), loop_he ``[B, C, K]``
         int32 (``-1`` in padding) and overflow ``[B]`` bool (a cell has more than K sides).
-        A dead cell (``face_start == -1``, removed by a T2) has no real slot.
+        A dead cell (``face_start == -1``, removed by a T2, or a spare slot) has no real
+        slot and repeats vertex 0 (not a vertex of the half-edges, which a later change
+        could merge away under it, leaving its stored padding out of date).
     """
     origin_l, next_l = origin.long(), next.long()
     dead = face_start < 0
     start = face_start.long().clamp_min(0)
     h = start
-    first = origin_l.gather(1, h)
+    first = torch.where(dead, 0, origin_l.gather(1, h))
     done = dead.clone()
     loops, hes = [], []
     for _ in range(max_sides):  # loop over polygon slots, not over cells or tissues

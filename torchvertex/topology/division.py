@@ -28,7 +28,7 @@ start with no T1 history.
 
 **Slots.** A division takes one cell slot, two vertex slots and three edge slots, the dead
 ones of lowest id first: cells removed by T2, vertices and edges removed by merges or T2
-(except dead edges a many-fold vertex keeps for its split, :mod:`.junctions`), then the spare
+(except the dead edge a many-fold vertex keeps for its split, :mod:`.junctions`), then the spare
 slots of :meth:`~torchvertex.Tissue.with_capacity`. A tissue whose divisions of one call do
 not fit its dead slots stops (status ``FAILED``, reason ``"division capacity exhausted"``) in
 the state before the call: the batch's shapes never change inside a run (a re-allocation
@@ -291,14 +291,23 @@ def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], ro
 
 
 def _free_edges(tissue: Tissue) -> torch.Tensor:
-    """``[B, E]`` dead edges a division may take: not those a live many-fold vertex keeps
-    (the dead edge whose even half-edge starts at it, for its split, :mod:`.junctions`)."""
-    B, V = tissue.batch_size, tissue.n_vertices
+    """``[B, E]`` dead edges a division may take: not the one a live many-fold vertex keeps
+    for its split (the dead edge of largest id whose even half-edge starts at it,
+    :mod:`.junctions`). Only that one: every spare edge of
+    :meth:`~torchvertex.Tissue.with_capacity` starts at the first spare vertex, and once a
+    division made that vertex live and merges made it many-fold, holding all of them
+    stopped the tissue for want of capacity with hundreds of slots free."""
+    B, V, E = tissue.batch_size, tissue.n_vertices, tissue.n_edges
+    dev = tissue.device
+    org = tissue.origin.long()
     live = tissue.edge_alive.repeat_interleave(2, dim=1).long()
-    valence = torch.zeros(B, V, dtype=torch.long, device=tissue.device).scatter_add_(1, tissue.origin.long(), live)
-    owner = tissue.origin.long()[:, 0::2]
-    held = gather_at(tissue.vertex_alive, owner) & (gather_at(valence, owner) >= 4)
-    return ~tissue.edge_alive & ~held
+    valence = torch.zeros(B, V, dtype=torch.long, device=dev).scatter_add_(1, org, live)
+    key = torch.where(tissue.edge_alive, V, org[:, 0::2])
+    own = torch.full((B, V + 1), -1, dtype=torch.long, device=dev).scatter_reduce_(
+        1, key, torch.arange(E, device=dev).expand(B, E), "amax")[:, :V]
+    keeps = tissue.vertex_alive & (valence >= 4) & (own >= 0)
+    held = torch.zeros(B, E + 1, dtype=torch.bool, device=dev).scatter_(1, torch.where(keeps, own, E), True)
+    return ~tissue.edge_alive & ~held[:, :E]
 
 
 def division_capacity(tissue: Tissue) -> torch.Tensor:
