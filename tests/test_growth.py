@@ -266,7 +266,7 @@ def test_the_division_step_and_the_growth_modifier_make_no_host_sync():
         tp = topo.T1Pass(life=pattern.life, skip_idle=False)
         tp.validate(t)  # as the pass's first call does: the policy codes' one copy to the device
         acc.recording = True
-        for k in range(3):
+        for _ in range(3):
             t = t.replace(t=t.t + 0.5)
             pattern.resolve(t)
             t = tp._divide(t, skip=False)
