@@ -404,3 +404,26 @@ def test_a_star_wider_than_the_walks_is_no_candidate():
     v = int(torch.nonzero(junctions.valences(t)[0] == 4)[0])
     short = t.edge_alive & (t.edge_vertices.long() == v).any(-1)  # the four edges at the four-fold vertex
     assert not bool(junctions.restoring(t, pat.resolve(t), pat, short, 8, max_valence=4).any())
+
+
+@pytest.mark.slow  # eight Fig. 6 runs to closure, about 20-60 s on one core
+def test_the_fig6_runs_at_c0_close_without_a_failure_under_resolve(tmp_path: Path):
+    """The Fig. 6 case (§8 sheet, f = 0.5, T = 5.5, c = 0, 8 seeds, t ≤ 40) under
+    ``resolve``: seed 7 failed (cell area collapsed at t = 22.3) while the pass took the
+    first many-fold vertices by id; now every run closes, with a repeat fraction under 1/2."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments" / "junction_policy"))
+    from run import storm_measures
+
+    base = budding.Config()
+    config = dataclasses.replace(
+        base, T=(5.5,), f=0.5, c=(0.0,), n_seeds=8, compare_2d=False,
+        tissue=dataclasses.replace(base.tissue, nx=20, ny=23, patch_radius=3.1, z_noise=0.1),
+        topology=dataclasses.replace(base.topology, junctions="resolve"),
+        dynamics=dataclasses.replace(base.dynamics, t_max=40.0, max_steps=12_000, check_every=50, dt_max=0.03,
+                                     max_step=0.03, compile=False))
+    result = budding.run(config, out_dir=tmp_path)
+    res = result["results"]
+    assert set(res["outcome"]) <= {"pinched", "closed_flat"}, res[["seed", "outcome", "reason", "t_end"]]
+    assert storm_measures(result["events"])["repeat_fraction"].median() < 0.5
