@@ -553,11 +553,14 @@ def write_movie(config: Config, results: pd.DataFrame, out: Path, n_strip: int =
     paths = [render_movie(path, out / "movie.gif", tissue=b, view="side", fps=6, dpi=80, figsize=(8, 3.5))]
     tr = Trajectory(path)
     picks = sorted({round(k * (tr.n_frames - 1) / max(n_strip - 1, 1)) for k in range(n_strip)})
-    fig = Figure(figsize=(3.6 * len(picks), 3.0), layout="constrained")
-    for k, frame in enumerate(picks):
-        state = tr.tissue(frame)
+    states = [tr.tissue(frame) for frame in picks]
+    top = max(float(max_height(state)[b]) for state in states) + 0.3
+    fig = Figure(figsize=(3.6 * len(picks), 2.6), layout="constrained")
+    for k, state in enumerate(states):
         ax = fig.add_subplot(1, len(picks), k + 1)
-        plot_side_section(state, b, source=tr.source(), ax=ax)
+        plot_side_section(state, b, source=tr.source(), ax=ax, colorbar=False)
+        ax.set_aspect("auto")
+        ax.set_ylim(-top, top)
         n = int(((state.cell_type[b] > 0) & state.cell_alive[b]).sum())
         ax.set_title(f"t = {float(state.t[b]):.1f}, {n} patch cells, h = {float(max_height(state)[b]):.2f}",
                      fontsize="small")
