@@ -108,6 +108,37 @@ def test_topology_settings_reach_the_pass():
     assert hook.fraction == 0.05
 
 
+def test_junction_rule_reaches_the_pass():
+    paper = ap.ensemble_of(ap.Config(replicas=2))[0].topology.t1
+    assert paper.policies == ("stochastic",) and paper.split_pattern is None and paper.energy_rule is None
+    ens, _ = ap.ensemble_of(ap.Config(replicas=2, junctions="resolve", max_events=5, t2_area=0.07))
+    resolve = ens.topology.t1
+    assert resolve.policies == ("resolve",) and resolve.split_pattern is ens.source  # the run's own pattern
+    assert resolve.max_events == 5 and resolve.t2_area == 0.07 and resolve.energy_rule is None
+    energy = ap.topology_pass(ap.Config(replicas=2, junctions="energy", flip_probability=0.25)).t1
+    assert energy.policies == ("stochastic",) and energy.energy_rule is not None
+    assert energy.stochastic.flip_probability == 0.25
+
+
+def test_the_app_job_takes_resolve_and_python_keeps_paper():
+    from hydra import compose, initialize_config_dir
+
+    from torchvertex.__main__ import CONFIG_DIR
+    from torchvertex.app import study_config
+    from torchvertex.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        job = study_config(compose("config", overrides=["experiment=appendage"]))[1]
+        paper = study_config(compose("config", overrides=["experiment=appendage", "experiment.junctions=paper"]))[1]
+    assert job.junctions == "resolve" and paper.junctions == "paper" and ap.Config().junctions == "paper"
+
+
+def test_config_refuses_an_unknown_junction_rule():
+    with pytest.raises(ConfigError, match=r"appendage\.junctions = 'intercalate'.*paper"):
+        ap.Config(junctions="intercalate")
+
+
 # ----------------------------------------------------------------- ensemble
 def test_every_replica_intercalates(short_run):
     res, _ = short_run

@@ -1,11 +1,10 @@
 """The appendage (Fig. 5, docs/physics.md §6.4) with the junctions resolved by force.
 
 ``python experiments/appendage_resolve/run.py [OUT_DIR]`` runs the appendage study of
-``experiments/appendage`` (its config, 12 replicas, t ≤ 60) with its topology pass's T1 rule
-replaced by ``T1Pass("resolve")`` (every short edge merges; many-fold vertices split by
-force, :mod:`torchvertex.topology.junctions`), with the study's own ``t2_area`` and
-``max_events`` and the T1 threshold of the paper rule's pass (``2 σ η Δt``). The study has
-no junction setting of its own, so the pass is swapped here (:func:`resolve_ensemble`).
+``experiments/appendage`` (its config, 12 replicas, t ≤ 60) with ``junctions = "resolve"``
+(every short edge merges; many-fold vertices split by force,
+:mod:`torchvertex.topology.junctions`; the study's own ``t2_area``, ``max_events`` and T1
+threshold ``2 σ η Δt``): the config of the app's ``python -m torchvertex experiment=appendage``.
 Writes the study's outputs into ``OUT_DIR`` (default ``multirun/appendage_resolve``), then
 :func:`compare` writes ``summary.csv`` here: per replica and rule (``paper``: the committed
 run of ``experiments/appendage``), the T1s, merges and splits, whether the midline floor
@@ -25,23 +24,12 @@ import torch
 
 from torchvertex.geometry import cell_centroids
 from torchvertex.studies import appendage
-from torchvertex.topology import T1Pass
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 PAPER = ROOT / "experiments" / "appendage"
 #: The midline floor cell of the study's layout (experiments/appendage/README.md).
 FLOOR_MIDLINE = 65
-
-
-def resolve_ensemble(config: appendage.Config) -> tuple:
-    """:func:`torchvertex.studies.appendage.ensemble_of` with the T1 rule ``"resolve"``."""
-    ens, heights = _ensemble_of(config)
-    ens.topology.t1 = T1Pass("resolve", pattern=ens.source, t2_area=config.t2_area, max_events=config.max_events)
-    return ens, heights
-
-
-_ensemble_of = appendage.ensemble_of
 
 
 def kinks(ts: pd.DataFrame, ev: pd.DataFrame, beside: set[int], floor: set[int], half: float = 0.25) -> pd.DataFrame:
@@ -115,11 +103,10 @@ def main() -> None:
     ap.add_argument("out", nargs="?", default=str(ROOT / "multirun" / "appendage_resolve"))
     ap.add_argument("--tables-only", action="store_true")
     args = ap.parse_args()
-    config = appendage.Config(overwrite=True)
+    config = appendage.Config(junctions="resolve", overwrite=True)
     out = Path(args.out)
     if not args.tables_only:
         torch.set_num_threads(1)
-        appendage.ensemble_of = resolve_ensemble
         result = appendage.run(config, out_dir=out)
         print(f"{result['steps']} steps, {result['wall_time']:.0f} s", file=sys.stderr)
     beside = beside_midline(config)

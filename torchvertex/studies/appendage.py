@@ -1,5 +1,5 @@
 """Appendage (docs/physics.md §6.4): a row of stiff cells on a row of floor cells, pulled by a
-midline cable, with stochastic T1 resolution; an ensemble of replicas in one batch.
+midline cable; an ensemble of replicas in one batch.
 
 The paper's figure is not available; :class:`Config` states our reading of its legend. In
 short: a flat sheet of soft *surrounding* cells holds a horizontal row of *appendage*
@@ -11,8 +11,11 @@ every step from the current positions (an active parameter, see
 intercalates away from the floor (a T1; the energy shows a kink), its neighbours close
 over it and their cable edges move towards the midline, where they gain tension. Each
 replica differs only in its seed: the seed draws the initial z-noise of the free vertices
-and the stochastic resolution of stubborn junctions (:class:`~torchvertex.topology.
-StochasticResolution`), so the replicas share their main features and differ in detail.
+and, under the paper's junction rule, the stochastic resolution of stubborn junctions
+(:class:`~torchvertex.topology.StochasticResolution`), so the replicas share their main
+features and differ in detail. ``Config.junctions`` chooses the rule: ``paper`` in Python
+(``Config()``), ``resolve`` (merge, then split by force) in the app's
+``experiment=appendage``; :class:`Config` says why.
 
 Outputs (:func:`run`): a per-replica results table, the time series, the T1 event log, the
 ensemble statistics of :mod:`torchvertex.stats`, a figure of the energy profiles with the
@@ -53,7 +56,7 @@ from ..patterning import Pattern
 from ..results import table_identity, write_figure, write_parquet, write_text
 from ..rng import check_seed
 from ..runner import Ensemble, Finished, locked, run_ensemble
-from ..settings import torch_dtype
+from ..settings import JUNCTION_POLICIES, torch_dtype
 from ..tissue import COLLAPSED, RUNNING, Tissue, check_batch_memory, hex_sheet, hex_sheet_sizes, state_bytes
 from ..topology import StochasticResolution, T1Pass
 
@@ -108,14 +111,33 @@ class Config:
     2.6 % of ℓ0 ≈ 0.767: small enough that the sheet starts flat for all purposes, and it
     breaks the up–down symmetry so that an out-of-plane instability can grow.
 
-    Topology: policy ``"stochastic"`` with the default threshold ``2 σ η Δt``; a junction
-    that is short again within ``stubborn_steps`` steps of its last change is resolved with
-    a flip probability ``flip_probability``, a random rotation of the new edge by up to
-    ``max_angle`` degrees and a random length up to ``(1 + length_spread)`` × 2.2 × the old
-    length (:class:`~torchvertex.topology.StochasticResolution`); with ``merge_after = n``
-    a stubborn junction that has made ``n`` attempts is merged into a 4-fold vertex
-    instead (off by default; experiments/appendage/README.md says why). ``max_events``
-    caps the candidate T1s per tissue and step (further short edges wait a step).
+    Topology: ``junctions`` (as ``topology.junctions`` of the other studies,
+    docs/physics.md §3.7) chooses how short junctions are resolved, always with the
+    default threshold ``2 σ η Δt``:
+
+    * ``"paper"`` (the default of ``Config()`` in Python): the paper's rule, policy
+      ``"stochastic"``: a junction that is short again within ``stubborn_steps`` steps of
+      its last change is resolved with a flip probability ``flip_probability``, a random
+      rotation of the new edge by up to ``max_angle`` degrees and a random length up to
+      ``(1 + length_spread)`` × 2.2 × the old length
+      (:class:`~torchvertex.topology.StochasticResolution`); with ``merge_after = n`` a
+      stubborn junction that has made ``n`` attempts is merged into a 4-fold vertex
+      instead (off by default; experiments/appendage/README.md says why);
+    * ``"resolve"`` (the default of the app's ``experiment=appendage``,
+      ``conf/experiment/appendage.yaml``): every short edge merges into a many-fold
+      vertex, which splits by its forces when the split holds
+      (:mod:`torchvertex.topology.junctions`); the stochastic settings are not used;
+    * ``"energy"``: the paper's rule with the energy rule (a T1 kept only if it does not
+      raise the energy, :mod:`torchvertex.flipcheck`).
+
+    The two defaults differ as budding's do (``budding.Config()`` keeps ``TopologyConfig``'s
+    ``paper``; its app config takes ``resolve``): the Python default reproduces the
+    committed paper-rule tables of experiments/appendage and the tests written for them;
+    the app's job takes the rule the evidence favours (experiments/appendage_resolve: 6 T1s
+    per replica against 792–861, the midline floor cell still extruded, a kink of E(t) at
+    each loss of floor contact, median height 1.00 against 0.50, no failure).
+    ``max_events`` caps the candidate T1s per tissue and step (further short edges wait a
+    step).
 
     Crushing: the cable converges on the midline and squeezes the floor cell there (after
     the central appendage cell has left the floor, that floor cell has two cable edges
@@ -163,6 +185,7 @@ class Config:
     max_angle: float = 30.0
     length_spread: float = 1.0
     merge_after: int | None = None
+    junctions: str = "paper"
     max_events: int = 16
     t2_area: float | None = 0.05
     crush_fraction: float = 0.0
@@ -204,6 +227,9 @@ class Config:
             raise ConfigError(f"appendage.cable_width must be positive, got {self.cable_width}")
         if self.z_noise < 0:
             raise ConfigError(f"appendage.z_noise must be >= 0, got {self.z_noise}")
+        if self.junctions not in JUNCTION_POLICIES:
+            raise ConfigError(f"appendage.junctions = {self.junctions!r} (experiment.junctions); choose one of "
+                              f"{JUNCTION_POLICIES}")
         torch_dtype(self.dtype)
         for name in ("max_events", "crush_every"):
             if getattr(self, name) < 1:
@@ -271,12 +297,25 @@ def build(config: Config) -> tuple[Tissue, Pattern]:
     return tissue, pat
 
 
-def t1_pass(config: Config) -> T1Pass:
-    """The stochastic T1 pass of the study."""
-    return T1Pass("stochastic", stochastic=StochasticResolution(
-        window_steps=config.stubborn_steps, flip_probability=config.flip_probability,
-        max_angle=config.max_angle, length_spread=config.length_spread, merge_after=config.merge_after),
-        t2_area=config.t2_area, max_events=config.max_events)
+def t1_pass(config: Config, pattern: Pattern | None = None) -> T1Pass:
+    """The T1 pass of the study's ``junctions`` rule (:class:`Config`, "Topology").
+
+    ``"paper"``: policy ``"stochastic"`` with the study's stochastic settings, no pattern;
+    ``"resolve"``: policy ``"resolve"``, the pattern giving the tension of a split's new
+    edge; ``"energy"``: ``"stochastic"`` with the energy rule, judged with the pattern. All
+    three with the study's ``t2_area`` and ``max_events``. ``pattern``: the run's pattern
+    (:func:`build`; built from ``config`` when None and the rule needs one).
+    """
+    if config.junctions == "resolve":
+        return T1Pass("resolve", pattern=build(config)[1] if pattern is None else pattern,
+                      t2_area=config.t2_area, max_events=config.max_events)
+    stochastic = StochasticResolution(window_steps=config.stubborn_steps, flip_probability=config.flip_probability,
+                                      max_angle=config.max_angle, length_spread=config.length_spread,
+                                      merge_after=config.merge_after)
+    if config.junctions == "energy":
+        return T1Pass("stochastic", stochastic=stochastic, pattern=build(config)[1] if pattern is None else pattern,
+                      energy_rule=True, t2_area=config.t2_area, max_events=config.max_events)
+    return T1Pass("stochastic", stochastic=stochastic, t2_area=config.t2_area, max_events=config.max_events)
 
 
 class CrushedCellStop:
@@ -317,9 +356,10 @@ class CrushedCellStop:
         self.t1.select(index)
 
 
-def topology_pass(config: Config) -> CrushedCellStop:
-    """The study's topology hook: stochastic T1s and the crushed-cell stop."""
-    return CrushedCellStop(t1_pass(config), config.crush_fraction, config.crush_every)
+def topology_pass(config: Config, pattern: Pattern | None = None) -> CrushedCellStop:
+    """The study's topology hook: the T1 pass of ``config.junctions`` (:func:`t1_pass`, with
+    the run's ``pattern``) and the crushed-cell stop."""
+    return CrushedCellStop(t1_pass(config, pattern), config.crush_fraction, config.crush_every)
 
 
 def dynamics(config: Config) -> DynamicsConfig:
@@ -404,7 +444,7 @@ def ensemble_of(config: Config) -> tuple[Ensemble, HeightSamples]:
                           "seed": tissue.seed.cpu().numpy().astype(np.int64), "z_noise": config.z_noise,
                           "cable_amp": np.repeat(config.amps, config.replicas)})
     heights = HeightSamples()
-    ens = Ensemble(tissue, pat, table, topology=topology_pass(config), measures=measures(config, e_start),
+    ens = Ensemble(tissue, pat, table, topology=topology_pass(config, pat), measures=measures(config, e_start),
                    observe=heights)
     return ens, heights
 
