@@ -17,12 +17,23 @@ machine disturbs less), whether the two codes give bit-identical final
 positions, clocks, counters and event logs, and the profile of this code's job (the share of
 the topology pass, and the top ops by self time).
 
+``--junctions paper|resolve`` runs every job under that ``topology.junctions`` (default
+``paper``, as ``budding.Config()``; code without the setting, e.g. an old base, ignores
+it). ``--junctions both`` (this checkout only, no ``--base``) runs the two policies back to
+back in one sitting, alternately, with the same seeds and step budget, and prints for each
+its tissue-steps per second of wall and of CPU time, its tissue-steps per tissue and unit
+of simulated time (the mean step size's inverse, from the tissues' ``t_end``), the CPU
+seconds per tissue and unit of simulated time (the cost of the same physics), its T1s, and
+the ratios resolve / paper. The compile choice is the study's default (``dynamics.compile
+= None``: by the job's size) unless ``--compile``; it is printed.
+
     git worktree add /tmp/base 41e3ee5
     python benchmarks/bench_budding.py --base /tmp/base                # 8 tissues, 600 steps
     python benchmarks/bench_budding.py --base /tmp/base --steps 2000   # with T2s
     python benchmarks/bench_budding.py --base /tmp/base --steps 3000 --compile --no-profile
     python benchmarks/bench_budding.py --base /tmp/prev --steps 1000 --compile --base-compile --warm --seeds 16
     PYTHONPATH=/tmp/base python benchmarks/bench_budding.py --repeats 0   # the base code's profile
+    python benchmarks/bench_budding.py --junctions both --seeds 8 --steps 2000 --repeats 1 --no-profile
 """
 
 from __future__ import annotations
@@ -40,10 +51,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
-def job(steps: int, seeds: int, compile: bool, topology_compile: str = "follow"):
+def job(steps: int, seeds: int, compile: bool, topology_compile: str = "follow", junctions: str = "paper"):
     """The budding config of the benchmark (``max_steps = steps``); ``topology_compile``
     ``on``/``off`` sets ``topology.compile`` (``follow``: the study's default, which follows
-    ``dynamics.compile``; code without that setting, e.g. the base, ignores it)."""
+    ``dynamics.compile``); ``junctions`` sets ``topology.junctions``. Code without one of
+    these settings, e.g. the base, ignores it."""
     from torchvertex.config import SheetConfig
     from torchvertex.studies import budding
 
@@ -52,8 +64,11 @@ def job(steps: int, seeds: int, compile: bool, topology_compile: str = "follow")
     if compile:
         dyn = dataclasses.replace(dyn, compile=True)
     topo = base.topology
-    if topology_compile != "follow" and "compile" in {f.name for f in dataclasses.fields(topo)}:
+    fields = {f.name for f in dataclasses.fields(topo)}
+    if topology_compile != "follow" and "compile" in fields:
         topo = dataclasses.replace(topo, compile=topology_compile == "on")
+    if "junctions" in fields:
+        topo = dataclasses.replace(topo, junctions=junctions)
     return budding.Config(T=(5.5,), seed=0, n_seeds=seeds, c=0.0, f=0.5, compare_2d=True, save_geometry=False,
                           tissue=SheetConfig(nx=20, ny=23, patch_radius=3.1, z_noise=0.1, max_sides=16),
                           dynamics=dyn, topology=topo)
@@ -84,17 +99,24 @@ def worker(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     from torchvertex.studies import budding
 
-    cfg = job(args.steps, args.seeds, args.compile, args.topology_compile)
+    cfg = job(args.steps, args.seeds, args.compile, args.topology_compile, args.junctions)
+    resolved = getattr(budding, "resolved", None)  # the study's compile choice (absent in older code)
+    decided = None if resolved is None else resolved(cfg)
+    choice = "" if decided is None else f"{decided[0].dynamics.compile} ({decided[1]})"
     if args.warm:  # the same job once before, untimed: compiles (or cache loads) and first calls done
         budding.run(cfg)
     t0, c0 = time.perf_counter(), time.process_time()
     out = budding.run(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     decisions = getattr(importlib.import_module("torchvertex.energy"), "compile_decisions", dict)()
+    res = out["results"]
+    sim = float(res["t_end"].sum())
     print(json.dumps({"wall": wall, "cpu": cpu, "tissue_steps": int(out["tissue_steps"]), "timings": len(decisions),
                       "tissue_steps_per_second": out["tissue_steps"] / wall,
                       "tissue_steps_per_cpu_second": out["tissue_steps"] / cpu, "steps": int(out["steps"]),
-                      "digest": fingerprint(out)}))
+                      "simulated_time": sim, "t_end_median": float(res["t_end"].median()),
+                      "n_t1_3d_median": float(res.loc[res["dim"] == 3, "n_t1"].median()),
+                      "compile": choice, "digest": fingerprint(out)}))
 
 
 def _phases(compiled: bool = False):
@@ -154,9 +176,10 @@ def profile_job(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     from torchvertex.studies import budding
 
-    cfg = job(args.profile_steps, args.seeds, args.compile, args.topology_compile)
+    cfg = job(args.profile_steps, args.seeds, args.compile, args.topology_compile, args.junctions)
     compiled = args.compile or args.topology_compile == "on"  # warm-up: compile every kernel the job runs
-    budding.run(job(args.profile_steps if compiled else 20, args.seeds, args.compile, args.topology_compile))
+    budding.run(job(args.profile_steps if compiled else 20, args.seeds, args.compile, args.topology_compile,
+                    args.junctions))
     spent: dict[str, float] = {}
     calls: dict[str, int] = {}
     saved = []
@@ -194,17 +217,55 @@ def profile_job(args: argparse.Namespace) -> None:
     print(p.key_averages().table(sort_by="self_cpu_time_total", row_limit=18, max_name_column_width=44))
 
 
-def spawn(path: Path, args: argparse.Namespace, compile: bool) -> dict:
+def spawn(path: Path, args: argparse.Namespace, compile: bool, junctions: str) -> dict:
     """One job in a subprocess: the base code (``path``) runs the study's default config
     (eager: its compiled kernel recompiled at every loop width), this code with ``--compile``
-    if given."""
+    if given; both under ``topology.junctions = junctions``."""
     threads = str(args.threads)
     env = dict(os.environ, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, PYTHONPATH=str(path))
     cmd = [sys.executable, str(HERE / "bench_budding.py"), "--worker", "--steps", str(args.steps), "--seeds",
-           str(args.seeds), "--threads", threads, "--topology-compile", args.topology_compile] + (
-        ["--compile"] if compile else []) + (["--warm"] if args.warm else [])
+           str(args.seeds), "--threads", threads, "--topology-compile", args.topology_compile,
+           "--junctions", junctions] + (["--compile"] if compile else []) + (["--warm"] if args.warm else [])
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd="/")
     return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _line(name: str, r: dict) -> str:
+    """One run's figures, for the log."""
+    return (f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
+            f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s CPU, "
+            f"{r['steps']} steps, {r['tissue_steps']} tissue-steps, simulated time {r['simulated_time']:.1f} "
+            f"(median t_end {r['t_end_median']:.2f}), median 3D T1s {r['n_t1_3d_median']:.0f}, events "
+            f"{r['digest']['kinds']}, load {os.getloadavg()[0]:.1f})")
+
+
+def compare_policies(args: argparse.Namespace) -> None:
+    """``--junctions both``: ``paper`` and ``resolve`` alternately on this checkout,
+    ``args.repeats`` times each (at least once); the table of their best runs and the ratios."""
+    runs: dict[str, list[dict]] = {"paper": [], "resolve": []}
+    for _ in range(max(args.repeats, 1)):
+        for policy in runs:
+            r = spawn(HERE.parent, args, args.compile, policy)
+            runs[policy].append(r)
+            print(_line(policy, r), flush=True)
+    print(f"  compile: {runs['paper'][0]['compile'] or 'unknown'}")
+    best = {k: max(v, key=lambda r: r["tissue_steps_per_cpu_second"]) for k, v in runs.items()}
+    rows = [("tissue-steps / s (wall)", "tissue_steps_per_second", "{:.0f}"),
+            ("tissue-steps / CPU s", "tissue_steps_per_cpu_second", "{:.0f}"),
+            ("steps of the job", "steps", "{:.0f}"), ("tissue-steps", "tissue_steps", "{:.0f}"),
+            ("simulated time, all tissues", "simulated_time", "{:.1f}"),
+            ("tissue-steps per tissue and unit time", "steps_per_time", "{:.1f}"),
+            ("CPU s per tissue and unit time", "cpu_per_time", "{:.3f}"),
+            ("median T1s of a 3D tissue", "n_t1_3d_median", "{:.0f}")]
+    for r in best.values():
+        r["steps_per_time"] = r["tissue_steps"] / r["simulated_time"]
+        r["cpu_per_time"] = r["cpu"] / r["simulated_time"]
+    print("\n| (best run by CPU rate) | paper | resolve | resolve / paper |\n|---|---|---|---|")
+    for label, key, fmt in rows:
+        a, b = best["paper"][key], best["resolve"][key]
+        print(f"| {label} | {fmt.format(a)} | {fmt.format(b)} | {b / a:.2f} |" if a else
+              f"| {label} | {fmt.format(a)} | {fmt.format(b)} | — |")
+    print(f"(load average now {os.getloadavg()[0]:.2f})")
 
 
 def main() -> None:
@@ -225,11 +286,19 @@ def main() -> None:
                          "compile and first calls, as later jobs of a sweep run in one process see it")
     ap.add_argument("--topology-compile", choices=("follow", "on", "off"), default="follow",
                     help="topology.compile: on/off, or follow dynamics.compile (default)")
+    ap.add_argument("--junctions", choices=("paper", "resolve", "both"), default="paper",
+                    help="topology.junctions of every job; both: the two policies back to back (this checkout "
+                         "only)")
     ap.add_argument("--no-profile", action="store_true")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
         worker(args)
+        return
+    if args.junctions == "both":
+        if args.base is not None:
+            ap.error("--junctions both compares the two policies on this checkout; it takes no --base")
+        compare_policies(args)
         return
     print(f"budding job: 20 x 23 sheet, f = 0.5, T = 5.5, c = 0, {args.seeds} seeds + 2D twins, {args.steps} steps, "
           f"{args.threads} thread(s); load average {os.getloadavg()[0]:.2f}")
@@ -238,7 +307,7 @@ def main() -> None:
         for name, path in (("base", args.base), ("this", HERE.parent)):
             if name == "base" and path is None:
                 continue
-            r = spawn(path, args, args.compile and (name == "this" or args.base_compile))
+            r = spawn(path, args, args.compile and (name == "this" or args.base_compile), args.junctions)
             runs[name].append(r)
             print(f"  {name}: {r['tissue_steps_per_second']:.0f} tissue-steps/s of wall time, "
                   f"{r['tissue_steps_per_cpu_second']:.0f} per CPU second ({r['wall']:.1f} s wall, {r['cpu']:.1f} s "
