@@ -134,3 +134,21 @@ def test_a_job_resumed_from_its_trajectory_equals_the_whole_job(tmp_path):
 def test_compaction_must_follow_the_checks():
     with pytest.raises(ValueError, match="multiple of dynamics.check_every"):
         run_ensemble(budding.ensemble_of(_config()), DynamicsConfig(check_every=30), compact_every=40)
+
+
+def test_a_pass_with_a_life_cycle_per_row_follows_the_compaction_of_its_batch():
+    """A life cycle whose preferred areas differ per tissue (a stacked pattern) is per-row
+    state of the pass: the runner copies and selects the pass when it compacts the batch
+    (it kept the whole batch's table, and the T2 step failed on the shapes)."""
+    import torchvertex as tv
+    from torchvertex.growth import GrowthConfig
+    from torchvertex.runner import _row_free
+    from torchvertex.topology import T1Pass
+
+    growth = GrowthConfig(growth_rate={"cell": 0.1})
+    stacked = tv.Pattern.stack([tv.uniform_pattern(("cell",), A0=a) for a in (2.0, 2.6)]).with_life(growth)
+    shared = tv.uniform_pattern(("cell",), A0=2.0).with_life(growth)
+    assert not _row_free(T1Pass(life=stacked.life)) and _row_free(T1Pass(life=shared.life))
+    tp = T1Pass(life=stacked.life)
+    tp.select([1])
+    assert tp.life.A0.shape[0] == 1 and float(tp.life.A0[0, 0]) == 2.6

@@ -772,10 +772,13 @@ class _Batch:
 
 
 def _row_free(topo: Any) -> bool:
-    """Whether a topology pass holds nothing per row (one policy, no energy rule's or split's pattern)."""
+    """Whether a topology pass holds nothing per row (one policy, no energy rule's or split's
+    pattern, no life cycle with a preferred-area table per row)."""
     for obj in (topo, getattr(topo, "t1", None)):
+        life = getattr(obj, "life", None)
         if obj is not None and (len(getattr(obj, "policies", ())) > 1 or getattr(obj, "energy_rule", None) is not None
-                                or getattr(obj, "split_pattern", None) is not None):
+                                or getattr(obj, "split_pattern", None) is not None
+                                or (life is not None and life.A0.shape[0] > 1)):
             return False
     return True
 
