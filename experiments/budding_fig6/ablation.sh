@@ -9,7 +9,7 @@ cd "$(dirname "$0")/../.."
 OUT=${1:-multirun/budding_fig6_ablation}
 BASE=(tissue=budding 'experiment.T=[5.5]' experiment.n_seeds=4 experiment.compare_2d=false experiment.f=0.5
       experiment.c=0 experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000 experiment.dynamics.check_every=50
-      threads=1)
+      threads=1 experiment.topology.junctions=paper)
 run() { CI=true python -m torchvertex "${BASE[@]}" "${@:2}" hydra.run.dir="$OUT/$1" > /dev/null; }
 run t2_0.02 experiment.topology.t2_area=0.02 & run t2_0.1 experiment.topology.t2_area=0.1 & wait
 run deterministic experiment.topology.policy=intercalate & run no_floor experiment.topology.min_threshold=0 & wait

@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 JOB=${1:-multirun/budding_fig6_movie}
-CI=true python -m torchvertex threads=1 tissue=budding 'experiment.T=[5.5]' experiment.seed=0 experiment.n_seeds=1 \
+CI=true python -m torchvertex threads=1 tissue=budding experiment.topology.junctions=paper 'experiment.T=[5.5]' experiment.seed=0 experiment.n_seeds=1 \
   experiment.compare_2d=false experiment.f=0.5 experiment.c=0.1 experiment.dynamics.t_max=80 \
   experiment.dynamics.dt_max=0.01 experiment.dynamics.max_step=0.02 \
   experiment.dynamics.max_steps=20000 experiment.dynamics.check_every=50 experiment.trajectory_every=100 \

@@ -8,7 +8,7 @@ cd "$(dirname "$0")/../.."
 OUT=${1:-multirun/budding_fig6}
 start=$(date +%s)
 CI=true python -m torchvertex -m hydra/launcher=joblib hydra.launcher.n_jobs=2 \
-  tissue=budding 'experiment.T=[5.5]' experiment.n_seeds=4 experiment.compare_2d=true experiment.f=0.5 \
+  tissue=budding experiment.topology.junctions=paper 'experiment.T=[5.5]' experiment.n_seeds=4 experiment.compare_2d=true experiment.f=0.5 \
   experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000 experiment.dynamics.check_every=50 \
   experiment.c=0,0.1,0.2 hydra.sweep.dir="$OUT"
 python experiments/budding_fig6/figures.py "$OUT"

@@ -8,7 +8,8 @@ cd "$(dirname "$0")/../.."
 OUT=${1:-multirun/budding_fig6_step}
 BASE=(threads=1 tissue=budding 'experiment.T=[5.5]' experiment.n_seeds=4 experiment.f=0.5 experiment.compare_2d=false
       experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000 experiment.dynamics.dt_max=0.01
-      experiment.dynamics.max_step=0.02 experiment.dynamics.check_every=50 experiment.c=0)
+      experiment.dynamics.max_step=0.02 experiment.dynamics.check_every=50 experiment.c=0
+      experiment.topology.junctions=paper)
 CI=true python -m torchvertex "${BASE[@]}" hydra.run.dir="$OUT/dt0.01" > /dev/null &
 CI=true python -m torchvertex "${BASE[@]}" experiment.topology.energy_rule=true \
   hydra.run.dir="$OUT/dt0.01+energy_rule" > /dev/null &

@@ -18,7 +18,7 @@ declare -A GRID=(
 )
 for f in 0.1 0.2 0.5 1; do
   CI=true python -m torchvertex -m hydra/launcher=joblib hydra.launcher.n_jobs="$N_JOBS" \
-    tissue=budding "experiment.T=${GRID[$f]}" experiment.n_seeds=4 experiment.compare_2d=false \
+    tissue=budding experiment.topology.junctions=paper "experiment.T=${GRID[$f]}" experiment.n_seeds=4 experiment.compare_2d=false \
     experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000 \
     experiment.dynamics.dt_max=0.01 experiment.dynamics.max_step=0.02 experiment.dynamics.check_every=50 \
     experiment.save_geometry=false experiment.f="$f" experiment.c=0,0.05,0.1,0.15,0.2 \

@@ -12,7 +12,7 @@ OUT=${1:-multirun/budding_phase_diagram}
 N_JOBS=${N_JOBS:-2}
 start=$(date +%s)
 CI=true python -m torchvertex -m hydra/launcher=joblib hydra.launcher.n_jobs="$N_JOBS" \
-  tissue=budding 'experiment.T=[2,3,4,5,6,7,8.5,10]' experiment.n_seeds=4 experiment.compare_2d=false \
+  tissue=budding experiment.topology.junctions=paper 'experiment.T=[2,3,4,5,6,7,8.5,10]' experiment.n_seeds=4 experiment.compare_2d=false \
   experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000 \
   experiment.dynamics.dt_max=0.01 experiment.dynamics.max_step=0.02 experiment.dynamics.check_every=50 \
   experiment.f=1,0.5,0.2,0.1 experiment.c=0,0.05,0.1,0.15,0.2 \

@@ -11,7 +11,7 @@ OUT=${1:-multirun/t2_demo}
 BASE=(threads=1 tissue=budding 'experiment.T=[6]' experiment.seed=3 experiment.n_seeds=1 experiment.compare_2d=false
       experiment.f=0.5 experiment.c=0 experiment.dynamics.t_max=40 experiment.dynamics.max_steps=12000
       experiment.dynamics.dt_max=0.01 experiment.dynamics.max_step=0.02
-      experiment.dynamics.check_every=10 experiment.dynamics.record_every=10)
+      experiment.dynamics.check_every=10 experiment.dynamics.record_every=10 experiment.topology.junctions=paper)
 CI=true python -m torchvertex "${BASE[@]}" experiment.topology.t2_area=null experiment.dynamics.area_outcome=collapsed \
   hydra.run.dir="$OUT/without_t2" > /dev/null
 CI=true python -m torchvertex "${BASE[@]}" experiment.trajectory_every=10 hydra.run.dir="$OUT/with_t2" > /dev/null
