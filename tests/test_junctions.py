@@ -13,6 +13,7 @@ import torch
 import torchvertex as tv
 from torchvertex import export, trajectory
 from torchvertex import topology as topo
+from torchvertex.errors import ConfigError
 from torchvertex.extrusion import extrude
 from torchvertex.runner import state_at
 from torchvertex.settings import SheetConfig, TopologyConfig
@@ -427,3 +428,13 @@ def test_the_fig6_runs_at_c0_close_without_a_failure_under_resolve(tmp_path: Pat
     res = result["results"]
     assert set(res["outcome"]) <= {"pinched", "closed_flat"}, res[["seed", "outcome", "reason", "t_end"]]
     assert storm_measures(result["events"])["repeat_fraction"].median() < 0.5
+
+
+@pytest.mark.parametrize("setting", [{"policy": "intercalate"}, {"energy_rule": True}, {"merge_after": 3}])
+def test_a_paper_rule_setting_under_resolve_is_refused_by_name(setting):
+    """Under ``junctions = resolve`` the paper rule's ``policy``, ``energy_rule`` and
+    ``merge_after`` are not used; set, they are refused by name, not silently dropped."""
+    name = next(iter(setting))
+    with pytest.raises(ConfigError, match=f"topology.{name} = .*junctions=paper"):
+        TopologyConfig(junctions="resolve", **setting)
+    TopologyConfig(junctions="paper", **setting)

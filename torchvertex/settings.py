@@ -155,6 +155,14 @@ class TopologyConfig:
     def __post_init__(self) -> None:
         if self.junctions not in JUNCTION_POLICIES:
             raise ConfigError(f"topology.junctions = {self.junctions!r}; choose one of {JUNCTION_POLICIES}")
+        if self.junctions == "resolve":  # settings of the paper's rule would go unused: say so
+            unused = [f"{k} = {v!r}" for k, v, default in (("policy", self.policy, "stochastic"),
+                                                          ("energy_rule", self.energy_rule, False),
+                                                          ("merge_after", self.merge_after, None)) if v != default]
+            if unused:
+                raise ConfigError(f"topology.{', topology.'.join(unused)} applies only to the paper's rule, and "
+                                  "topology.junctions = 'resolve' (merge, then split by force) does not use it; "
+                                  "set topology.junctions=paper (or energy) to use it")
 
     def build(self, mobility: float = 1.0, pattern: Any = None, patch: str = "patch", compile: bool = False) -> Any:
         """The :class:`torchvertex.topology.T1Pass` these settings describe (``compile``: its
