@@ -184,8 +184,8 @@ def test_a_job_writes_its_tables_geometry_and_config(tmp_path):
 def test_killed_job_keeps_the_rows_and_events_of_finished_tissues(tmp_path):
     # tissue 0 (T = 7) makes hundreds of T1s (the paper's junction rule) and closes its ring
     # within ~1000 steps; tissue 1 (T = 2) buckles slowly and runs on until killed
-    args = ["tissue=tiny", "experiment.topology.junctions=paper", "experiment.T=[7.0,2.0]", "experiment.n_seeds=1", "experiment.compare_2d=false",
-            "experiment.dynamics.t_max=1e6", "experiment.dynamics.compile=false",
+    args = ["tissue=tiny", "experiment.topology.junctions=paper", "experiment.T=[7.0,2.0]", "experiment.n_seeds=1",
+            "experiment.compare_2d=false", "experiment.dynamics.t_max=1e6", "experiment.dynamics.compile=false",
             "experiment.dynamics.check_every=20", "threads=1", "progress=false", f"hydra.run.dir={tmp_path}"]
     env = {**os.environ, "CI": "true"}
     proc = subprocess.Popen([sys.executable, "-m", "torchvertex", *args], cwd=ROOT, env=env,
