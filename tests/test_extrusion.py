@@ -275,3 +275,104 @@ def test_the_pinch_config_group_describes_the_criterion_with_its_defaults():
     assert config == rules
     built = TopologyConfig(pinch=PinchConfig(one_side=0.5)).build(patch="patch").pinch
     assert built == PinchCriterion(one_side=0.5)
+
+
+# ------------------------------------------------------------ the free edge
+def free_edge_sheet() -> tv.Tissue:
+    """A 7 x 7 flat sheet with a free boundary (2D-confined)."""
+    t = tv.hex_sheet(7, 7, max_sides=16)
+    free = torch.ones_like(t.free)
+    free[..., 2] = False
+    return t.replace(free=free)
+
+
+def neighbours(t: tv.Tissue, cell: int) -> list[int]:
+    """The cells across ``cell``'s edges in loop order (-1: the outside)."""
+    hs = t.loop_he[0, cell][t.loop_mask[0, cell]].long()
+    return t.face[0, hs ^ 1].tolist()
+
+
+def boundary_triangle(shrink: float) -> tuple[tv.Tissue, int]:
+    """Cell 21 of the 7 x 7 sheet (one edge on the free edge) made a triangle by three T1s
+    (two of them boundary T1s), its corners then pulled to ``shrink`` of their distance
+    from its centroid."""
+    t, cell = free_edge_sheet(), 21
+    edges = [h >> 1 for h in t.loop_he[0, cell][t.loop_mask[0, cell]].tolist()]
+    k = [i for i, n in enumerate(neighbours(t, cell)) if n < 0][0]
+    for e in (edges[k:] + edges[:k])[1::2]:
+        t, _ = topo.transition(t, [e], free_boundary=True)
+    assert int(t.sides[0, cell]) == 3 and neighbours(t, cell).count(-1) == 1
+    v = t.loops[0, cell, :3].long()
+    x = t.x.clone()
+    c = x[0, v].mean(0)
+    x[0, v] = c + shrink * (x[0, v] - c)
+    return t.replace(x=x), cell
+
+
+def test_a_short_edge_at_the_free_edge_makes_a_boundary_t1_only_when_allowed():
+    t = free_edge_sheet()
+    chi = topo.euler_characteristic(t)
+    face, ev = t.edge_faces[0], t.edge_vertices[0].long()
+    inner = (face >= 0).all(-1)
+    one_end = inner & (t.boundary_vertex[0][ev].sum(-1) == 1)  # an interior edge reaching the free edge
+    valence = torch.zeros(t.n_vertices, dtype=torch.long).scatter_add_(0, t.origin[0].long(),
+                                                                       torch.ones_like(t.origin[0].long()))
+    on_edge = ~inner & (valence[ev] == 3).all(-1)  # a boundary edge between two three-fold vertices
+    assert int(one_end.sum()) > 10 and int(on_edge.sum()) > 0
+    for e in [*one_end.nonzero().flatten().tolist(), *on_edge.nonzero().flatten().tolist()]:
+        kept, _ = topo.transition(t, [e])
+        assert int(kept.n_t1[0]) == 0 and torch.equal(kept.next, t.next)
+        new, log = topo.transition(t, [e], free_boundary=True)
+        topo.check_topology(new, euler=chi)
+        assert int(new.n_t1[0]) == 1, e
+        lost = {int(log[c][0]) for c in ("lost_a", "lost_b")}
+        gained = {int(log[c][0]) for c in ("gained_a", "gained_b")}
+        assert -1 in lost | gained and set(new.edge_faces[0, e].tolist()) == gained  # the outside takes part
+        for c in lost - {-1}:
+            assert int(new.sides[0, c]) == int(t.sides[0, c]) - 1
+        for c in gained - {-1}:
+            assert int(new.sides[0, c]) == int(t.sides[0, c]) + 1
+        ends = new.x[0, new.edge_vertices[0, e].long()]
+        old = float((t.x[0, ev[e, 0]] - t.x[0, ev[e, 1]]).norm())
+        assert abs(float((ends[0] - ends[1]).norm()) - 2.2 * old) < 1e-12
+    with pytest.raises(tv.errors.ConfigError, match="free_boundary"):
+        topo.T1Pass(free_boundary=True, compile=True)
+
+
+def test_a_crushed_triangle_on_the_free_edge_is_extruded_only_when_allowed():
+    t, cell = boundary_triangle(0.1)
+    chi = topo.euler_characteristic(t)
+    nb = neighbours(t, cell)
+    short = torch.zeros(1, t.n_edges, dtype=torch.bool)
+    A0 = float(tissue_geometry(free_edge_sheet()).area[0, cell])
+    crushed, blocked = crushed_triangles(t, short, A0, 0.05)
+    assert not bool(crushed[0, cell]) and bool(blocked[0, cell])  # the outside blocks it by default
+    crushed, blocked = crushed_triangles(t, short, A0, 0.05, free_boundary=True)
+    assert bool(crushed[0, cell]) and not bool(blocked[0, cell])
+    assert int(crushed.sum()) == 1
+    _, rows, refused = extrude(t, crushed, free_boundary=False)  # and extrude refuses it alone
+    assert int(rows[:, -1].sum()) == 0 and int(refused[0]) == 1
+    after, rows, refused = extrude(t, crushed, free_boundary=True)
+    topo.check_topology(after, euler=chi)
+    assert int(after.n_t2[0]) == 1 and not bool(after.cell_alive[0, cell]) and int(refused[0]) == 0
+    for n in nb:
+        if n >= 0:
+            assert int(after.sides[0, n]) == int(t.sides[0, n]) - 1
+    v0 = int(rows[rows[:, -1] > 0][0, 7])
+    assert bool(after.boundary_vertex[0, v0])  # the merged vertex stays on the free edge
+    assert int(after.vertex_alive[0].sum()) == int(t.vertex_alive[0].sum()) - 2
+    # the pass does the same; a triangle not yet crushed is left alone
+    p = tv.Params(A0=A0)
+    tp = topo.T1Pass("intercalate", threshold=0.001, t2_area=0.05, free_boundary=True, debug=True)
+    assert int(tp(t, p).n_t2[0]) == 1
+    assert int(topo.T1Pass("intercalate", threshold=0.001, t2_area=0.05)(t, p).n_t2[0]) == 0
+    roomy, _ = boundary_triangle(1.0)
+    own = tv.Params(A0=float(tissue_geometry(roomy).area[0, cell]))  # at its preferred area
+    assert int(tp(roomy, own).n_t2[0]) == 0
+
+
+def test_interior_triangles_are_extruded_with_the_free_edge_allowed():
+    t = triangle_sheet()
+    tp = topo.T1Pass("intercalate", threshold=0.01, t2_area=0.05, free_boundary=True, debug=True)
+    after = tp(t, cable_on(t, CENTRE, 1.0))
+    assert int(after.n_t2[0]) == 1 and not bool(after.cell_alive[0, CENTRE])

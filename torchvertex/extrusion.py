@@ -33,7 +33,7 @@ from .params import Value
 from .tissue import RUNNING, Tissue, build_loops
 
 
-def crushed_triangles(tissue: Tissue, short: torch.Tensor, A0: Value, t2_area: float
+def crushed_triangles(tissue: Tissue, short: torch.Tensor, A0: Value, t2_area: float, free_boundary: bool = False
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """``[B, C]`` bool, live three-sided cells of running tissues due for extrusion, and
     ``[B, C]`` bool those of them that are blocked (a neighbour with fewer than 4 sides, or
@@ -43,6 +43,7 @@ def crushed_triangles(tissue: Tissue, short: torch.Tensor, A0: Value, t2_area: f
         short: ``[B, E]`` edges below their T1 threshold.
         A0: preferred areas (a number, or broadcasting against ``[B, C]``).
         t2_area: the area threshold in units of each cell's ``A0``.
+        free_boundary: the outside across one (not more) of the three edges does not block.
     """
     sides = tissue.sides
     tri = sides == 3
@@ -54,13 +55,15 @@ def crushed_triangles(tissue: Tissue, short: torch.Tensor, A0: Value, t2_area: f
     small = area < t2_area * torch.as_tensor(A0, dtype=area.dtype, device=area.device)
     crushed = tri & (small | all_short) & (tissue.status == RUNNING).unsqueeze(1)
     nb = tissue.face.long().gather(1, (tissue.loop_he[..., :3].clamp_min(0).long() ^ 1).flatten(1)).view_as(edges)
-    roomy = ((nb >= 0) & (sides.gather(1, nb.clamp_min(0).flatten(1)).view_as(nb) >= 4)).all(-1)
+    roomy = ((nb < 0) | (sides.gather(1, nb.clamp_min(0).flatten(1)).view_as(nb) >= 4)).all(-1)
+    roomy = roomy & ((nb < 0).sum(-1) <= (1 if free_boundary else 0))
     return crushed & roomy, crushed & ~roomy
 
 
-def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: int = 3, max_valence: int = 8
-            ) -> tuple[Tissue, torch.Tensor, torch.Tensor]:
-    """Extrude the crushed triangles ``crushed`` ``[B, C]`` that can be (module docstring).
+def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: int = 3, max_valence: int = 8,
+            free_boundary: bool = False) -> tuple[Tissue, torch.Tensor, torch.Tensor]:
+    """Extrude the crushed triangles ``crushed`` ``[B, C]`` that can be (module docstring;
+    with ``free_boundary`` also a triangle with one edge on the sheet's free edge).
 
     Returns the new batch, the event rows ``[B * M, 11]`` (tissue, time, cell, cell type,
     the three neighbours, the surviving vertex ``v_0``, its valence before and after, valid
@@ -82,14 +85,18 @@ def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: 
                                   walk_vertex(nxt, face, h.view(B, 3 * M), max_valence))
     valence = (out >= 0).sum(-1)  # [B, M, 3]
     pairs = [(0, 1), (1, 2), (2, 0)]  # the cells round two corners: T and the neighbour between them only
+    seen = out >= 0  # the outside (face -1) counts as a cell here, the padding after a closed walk does not
     only = torch.stack([((around[:, :, a].unsqueeze(-1) == around[:, :, b].unsqueeze(-2))
-                         & (around[:, :, a] >= 0).unsqueeze(-1)).sum((-1, -2)) == 2 for a, b in pairs], -1).all(-1)
+                         & seen[:, :, a].unsqueeze(-1) & seen[:, :, b].unsqueeze(-2)).sum((-1, -2)) == 2
+                        for a, b in pairs], -1).all(-1)
     fits = (valence - 2).sum(-1) <= max_valence
     free = tissue.free.gather(1, v.flatten(1).unsqueeze(-1).expand(B, 3 * M, 3)).view(B, M, 3, 3)
     alike = (free == free[:, :, :1]).all(-1).all(-1) & free[:, :, 0].any(-1)
     distinct = (N[..., 0] != N[..., 1]) & (N[..., 1] != N[..., 2]) & (N[..., 0] != N[..., 2])
-    ok = (cand & (N >= 0).all(-1) & distinct & closed.all(-1) & inner.all(-1) & only & fits & alike
-          & (sides_of(tissue, N) >= 4).all(-1))
+    n_out = (N < 0).sum(-1)
+    edge_ok = (n_out <= 1) & (inner.all(-1) | (n_out == 1)) if free_boundary else (n_out == 0) & inner.all(-1)
+    ok = (cand & edge_ok & distinct & closed.all(-1) & only & fits & alike
+          & ((N < 0) | (sides_of(tissue, N) >= 4)).all(-1))
     cells = torch.cat([T.unsqueeze(-1), around.flatten(2)], -1)  # T and every cell round its corners
     xl = tissue.x.gather(1, v.flatten(1).unsqueeze(-1).expand(B, 3 * M, 3)).view(B, M, 3, 3)
     d1, d2 = xl[:, :, 1] - xl[:, :, 0], xl[:, :, 2] - xl[:, :, 0]
@@ -107,7 +114,7 @@ def extrude(tissue: Tissue, crushed: torch.Tensor, max_events: int = 8, rounds: 
     fs_n = gather_at(fs, N)
     tnp = torch.cat([T.unsqueeze(-1), N], -1)
     fs_new = scatter_at(fs, tnp, torch.cat([torch.full_like(T, -1).unsqueeze(-1), torch.where(fs_n == t, s, fs_n)],
-                                           -1), win.unsqueeze(-1).expand(B, M, 4))
+                                           -1), win.unsqueeze(-1) & (tnp >= 0))
     centre = torch.where(free[:, :, 0], xl.mean(2), xl[:, :, 0])
     x_new = scatter_at(tissue.x, v0, centre, win)
     changed = win.unsqueeze(-1) & (cells >= 0)

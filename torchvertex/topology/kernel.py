@@ -93,19 +93,24 @@ class StochasticResolution:
 
 
 # --------------------------------------------------------------- the kernel
-def eligible_edges(tissue: Tissue) -> torch.Tensor:
+def eligible_edges(tissue: Tissue, free_boundary: bool = False) -> torch.Tensor:
     """``[B, E]`` bool, live edges that may take part in a T1 or a merge at all.
 
     Both cells of the edge have at least 4 sides and both vertices are free and interior.
-    Short edges are filtered by this before they compete for the ``max_events`` candidate
-    slots, so a short edge that can never be resolved (a side of a triangle, an edge at
-    the fixed boundary) does not hold a slot for ever and block the others.
+    With ``free_boundary`` a vertex may lie on the sheet's free edge (a free vertex with an
+    outside half-edge) and one side of the edge may be the outside: a boundary T1
+    (docs/physics.md §3.1). Short edges are filtered by this before they compete for the
+    ``max_events`` candidate slots, so a short edge that can never be resolved (a side of a
+    triangle, an edge at the fixed boundary) does not hold a slot for ever and block the others.
     """
     B = tissue.batch_size
     face, origin = tissue.face.long(), tissue.origin.long()
-    ok_v = tissue.free.any(-1) & ~tissue.boundary_vertex
-    ok_h = (face >= 0) & (tissue.sides.gather(1, face.clamp_min(0)) >= 4) & ok_v.gather(1, origin)
-    return tissue.edge_alive & ok_h.view(B, -1, 2).all(-1)
+    movable = tissue.free.any(-1)
+    ok_v = movable if free_boundary else movable & ~tissue.boundary_vertex
+    roomy = tissue.sides.gather(1, face.clamp_min(0)) >= 4
+    ok_c = (roomy & (face >= 0)) | ((face < 0) & free_boundary)
+    ok_h = (ok_c & ok_v.gather(1, origin)).view(B, -1, 2)
+    return tissue.edge_alive & ok_h.all(-1) & (face.view(B, -1, 2) >= 0).any(-1)
 
 
 def t1_thresholds(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor: float,
@@ -119,23 +124,23 @@ def t1_thresholds(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, 
     return (factor * sigma * tissue.dt.unsqueeze(1)).clamp_min(min_threshold)
 
 
-def detect(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor: float, min_threshold: float
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def detect(tissue: Tissue, sigma: torch.Tensor, threshold: float | None, factor: float, min_threshold: float,
+           free_boundary: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Edge lengths, thresholds (:func:`t1_thresholds`) and the short eligible edges of the
     running tissues, all ``[B, E]``: step 1 of the pass and the filter of step 2."""
     length = edge_lengths(tissue)
     limit = t1_thresholds(tissue, sigma, threshold, factor, min_threshold)
-    short = (length < limit) & (tissue.status == RUNNING).unsqueeze(1) & eligible_edges(tissue)
+    short = (length < limit) & (tissue.status == RUNNING).unsqueeze(1) & eligible_edges(tissue, free_boundary)
     return length, limit, short
 
 
-def t2_candidates(tissue: Tissue, threshold: torch.Tensor, length: torch.Tensor | None, A0: Value, t2_area: float
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+def t2_candidates(tissue: Tissue, threshold: torch.Tensor, length: torch.Tensor | None, A0: Value, t2_area: float,
+                  free_boundary: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """The crushed triangles due for extrusion and the blocked ones, ``[B, C]`` bool
     (:func:`~torchvertex.extrusion.crushed_triangles`), from the T1 thresholds ``[B, E]`` and
     the edge lengths ``[B, E]`` (``None``: measured here, a T1 moved vertices since)."""
     short = (edge_lengths(tissue) if length is None else length) < threshold
-    return crushed_triangles(tissue, short, A0, t2_area)
+    return crushed_triangles(tissue, short, A0, t2_area, free_boundary)
 
 
 def resolve(
@@ -149,6 +154,7 @@ def resolve(
     rounds: int,
     max_valence: int,
     energy_rule: Pattern | None = None,
+    free_boundary: bool = False,
 ) -> tuple[Tissue, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Resolve the short edges ``short`` ``[B, E]`` (lengths ``[B, E]``) of every tissue.
 
@@ -157,9 +163,11 @@ def resolve(
     T1s refused because a cell would exceed ``max_sides`` (that tissue stops: failed,
     reason "loop overflow"), and ``[B]`` the T1s the energy rule turned into kept events.
     With ``energy_rule`` (the run's pattern) a T1 that would raise the energy is kept
-    instead (:mod:`torchvertex.flipcheck`).
+    instead (:mod:`torchvertex.flipcheck`; a boundary T1 is not checked). With
+    ``free_boundary`` a vertex of a T1 may lie on the sheet's free edge and one of the four
+    cells may be the outside (docs/physics.md §3.1); such an edge is never merged.
     """
-    j = _junctions(tissue, short, policy, stoch, max_events, max_valence)
+    j = _junctions(tissue, short, policy, stoch, max_events, max_valence, free_boundary)
     _choose(tissue, j, lengths, stoch, rounds)
     if energy_rule is not None:
         _apply_energy_rule(tissue, j, length_factor, stoch, energy_rule)
@@ -170,7 +178,7 @@ def resolve(
 
 
 def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch: StochasticResolution,
-               max_events: int, max_valence: int) -> dict[str, torch.Tensor]:
+               max_events: int, max_valence: int, free_boundary: bool = False) -> dict[str, torch.Tensor]:
     """The first ``max_events`` short edges of each tissue ``[B, M]`` and their
     neighbourhoods: half-edges, vertices, the four cells, which may change and how."""
     B, E, K = tissue.batch_size, tissue.n_edges, tissue.max_sides
@@ -191,9 +199,11 @@ def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch:
     val_i, val_j = (out_i >= 0).sum(-1), (out_j >= 0).sum(-1)
     three_i, three_j = closed_i & (val_i == 3), closed_j & (val_j == 3)
     free = tissue.free.any(-1)
-    movable = gather_at(free, i) & gather_at(free, j) & closed_i & closed_j & inner_i & inner_j
+    inner = inner_i & inner_j
+    movable = gather_at(free, i) & gather_at(free, j) & closed_i & closed_j & (inner | free_boundary)
     four = torch.stack([A, Bc, Cc, D], -1)
-    sides = sides_of(tissue, four)
+    outside = four < 0  # only with free_boundary: the outside takes part as a cell without sides
+    sides = torch.where(outside, 4, sides_of(tissue, four))
     distinct = (A != Bc) & (A != Cc) & (A != D) & (Bc != Cc) & (Bc != D) & (Cc != D)
     pol = policy.unsqueeze(1).expand(B, M)
     now = tissue.t.unsqueeze(1)
@@ -204,13 +214,13 @@ def _junctions(tissue: Tissue, short: torch.Tensor, policy: torch.Tensor, stoch:
     is_merge = (pol == MERGE) | (pol == RESOLVE) | ((pol == STOCHASTIC) & ((val_i > 3) | (val_j > 3)))
     if stoch.merge_after is not None:
         is_merge = is_merge | (recent & (gather_at(tissue.edge_t1_count, e) >= stoch.merge_after))
-    roomy = (sides[..., 2] < K) & (sides[..., 3] < K)
+    roomy = ((sides[..., 2] < K) | outside[..., 2]) & ((sides[..., 3] < K) | outside[..., 3])
     basic = cand & movable & (sides[..., 0] >= 4) & (sides[..., 1] >= 4) & (A != Bc)
     # a merge joins the cells of both vertices at one: they may share only A and B (else a
     # cell would visit the new vertex twice), and the new valence must fit the walks
     shared = ((faces_i.unsqueeze(-1) == faces_j.unsqueeze(-2)) & (faces_i >= 0).unsqueeze(-1)).sum((-1, -2))
     mergeable = (shared == 2) & (val_i + val_j - 2 <= max_valence)
-    ok = basic & torch.where(is_merge, mergeable, three_i & three_j & distinct & roomy)
+    ok = basic & torch.where(is_merge, mergeable & inner, three_i & three_j & distinct & roomy)
     no_room = basic & ~is_merge & three_i & three_j & distinct & ~roomy
     return dict(e=e, h=h, t=t, hn=hn, tn=tn, hp=hp, tp=tp, i=i, j=j, A=A, Bc=Bc, Cc=Cc, D=D, out_j=out_j,
                 cells=torch.cat([faces_i, faces_j], -1), four=four, pol=pol, now=now, recent=recent,
@@ -238,7 +248,7 @@ def _apply_energy_rule(tissue: Tissue, j: dict[str, torch.Tensor], length_factor
                        stoch: StochasticResolution, pattern: Pattern) -> None:
     """Turn the T1s of ``j`` whose flipped configuration has a higher energy than the kept
     one (same midpoint and new length, old pair of cells) into kept events."""
-    cand = j["t1"]
+    cand = j["t1"] & (j["four"] >= 0).all(-1)
     if tissue.device.type == "cpu" and not bool(cand.any()):
         return
     none = torch.zeros_like(cand)
@@ -247,20 +257,25 @@ def _apply_energy_rule(tissue: Tissue, j: dict[str, torch.Tensor], length_factor
     as_kept = dict(j, t1=none, kept=cand, merge=none, ev=cand)
     kept = tissue.replace(x=_new_positions(tissue, as_kept, length_factor, stoch))
     reject = raises_energy(flipped, pattern.resolve(flipped), kept, pattern.resolve(kept), j["four"], cand)
-    j.update(t1=cand & ~reject, kept=j["kept"] | reject, energy_rejected=reject)
+    j.update(t1=j["t1"] & ~reject, kept=j["kept"] | reject, energy_rejected=reject)
 
 
 def _new_positions(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: float,
                    stoch: StochasticResolution) -> torch.Tensor:
     """``[B, V, 3]`` positions after the events: the new edge keeps the old midpoint, points
     along ``centroid(A) − centroid(B)`` (T1) or ``centroid(C) − centroid(D)`` (kept), possibly
-    rotated and stretched (stochastic); a merge puts both vertices at the midpoint."""
+    rotated and stretched (stochastic); a merge puts both vertices at the midpoint. The
+    outside's centre is the mirror image, through the midpoint, of the cell across the
+    junction from it (so the new edge points away from the outside along the old one's normal)."""
     x, i, jj, t1, stubborn, u = tissue.x, j["i"], j["j"], j["t1"], j["stubborn"], j["u"]
     B, M = i.shape
     moved = t1 | j["kept"]
     xi, xj = x.gather(1, i.unsqueeze(-1).expand(B, M, 3)), x.gather(1, jj.unsqueeze(-1).expand(B, M, 3))
     mid = 0.5 * (xi + xj)
     cen, varea = sub_geometry(tissue, j["four"])
+    outside = (j["four"] < 0).unsqueeze(-1)
+    mirror = 2 * mid.unsqueeze(-2) - cen[..., [1, 0, 3, 2], :]
+    cen, varea = torch.where(outside, mirror, cen), torch.where(outside, 0.0, varea)
     d_t1 = normalize(cen[..., 0, :] - cen[..., 1, :])
     d_kept = normalize(cen[..., 2, :] - cen[..., 3, :])
     d = torch.where(t1.unsqueeze(-1), d_t1, d_kept)
@@ -307,7 +322,7 @@ def _rewire(tissue: Tissue, j: dict[str, torch.Tensor], x_new: torch.Tensor) -> 
     fs_a = torch.where(gather_at(fs, A) == h, hn, gather_at(fs, A))
     fs_b = torch.where(gather_at(fs, Bc) == t, tn, gather_at(fs, Bc))
     fs_new = scatter_at(fs, torch.stack([A, Bc], -1), torch.stack([fs_a, fs_b], -1),
-                        (t1 | merge).unsqueeze(-1).expand(B, M, 2))
+                        (t1 | merge).unsqueeze(-1) & (torch.stack([A, Bc], -1) >= 0))
     # loops of the touched cells only
     changed = (t1 | merge).unsqueeze(-1) & (cells >= 0)
     touched = torch.where(changed, cells, 0).view(B, -1)

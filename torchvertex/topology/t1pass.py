@@ -138,6 +138,12 @@ class T1Pass:
             triangle is judged by T2 against its ``A0`` before the apoptotic decay. At most
             ``max_events`` cells divide per tissue and call (the geometry is measured for
             those only). With ``skip_idle`` (CPU) the division step runs only when a cell is due.
+        free_boundary: T1s and T2s at the sheet's free edge too (docs/physics.md §3.1,
+            §3.4): an edge with a vertex on it, or on it itself, may make a T1 (the outside
+            takes part as a cell), and a crushed triangle with one edge on it may be extruded.
+            Off by default (the committed studies' runs were made without it); without it a
+            short edge at the free edge can only shrink, which a growing sheet's free edge
+            makes often enough to end its run (step size underflow). Not with ``compile``.
         compile: run the detection (edge lengths, thresholds, eligibility), the T1 kernel,
             the T2 candidates and the pinch measures ``torch.compile``-d
             (:mod:`torchvertex.topology.compiled`; the kernel stays eager with the energy
@@ -172,6 +178,7 @@ class T1Pass:
         flush_every: int = 100,
         compile: bool = False,
         life: LifeCycle | None = None,
+        free_boundary: bool = False,
     ) -> None:
         self.policies = _policy_codes(policy)
         for name, v in (("threshold_factor", threshold_factor), ("mobility", mobility),
@@ -217,6 +224,10 @@ class T1Pass:
             raise ConfigError(f"life must be a LifeCycle (pattern.with_life(config).life), got {type(life).__name__}")
         self.life = life
         self.compile = bool(compile)
+        if free_boundary and self.compile:
+            raise ConfigError("free_boundary is not available with compile: the compiled detection, T1 kernel and "
+                              "T2 candidates leave the free edge alone; use compile=False")
+        self.free_boundary = bool(free_boundary)
         self.reset()
 
     def reset(self) -> None:
@@ -300,7 +311,7 @@ class T1Pass:
             threshold = self.thresholds(tissue, params)
             short = (length < threshold) & (tissue.status == RUNNING).unsqueeze(1)
             if not (skip and not bool(any_true(short))):  # (no short edge at all: eligibility need not be known)
-                short = short & eligible_edges(tissue)
+                short = short & eligible_edges(tissue, self.free_boundary)
         if not (skip and not bool(any_true(short))):
             if self.leave_restoring and "resolve" in self.policies:
                 short = self._leave_restoring(tissue, params, short, skip)
@@ -347,7 +358,7 @@ class T1Pass:
         args = (sub, short, length, codes, self.new_length_factor, self.stochastic, self.max_events, self.rounds,
                 self.max_valence)
         new, log, capacity, rejected = resolve_compiled(*args) if self.compile and self.energy_rule is None \
-            else resolve(*args, self.energy_rule)
+            else resolve(*args, self.energy_rule, self.free_boundary)
         if rows is None:
             return new, log, capacity, rejected
         log = torch.cat([rows.to(log.dtype)[log[:, 0].long()].unsqueeze(1), log[:, 1:]], 1)
@@ -403,12 +414,13 @@ class T1Pass:
             # edge_lengths after a T1): one graph, not one with and one without them
             crushed, blocked = t2_candidates_compiled(tissue, threshold, None, params.A0, self.t2_area)
         else:
-            crushed, blocked = t2_candidates(tissue, threshold, length, params.A0, self.t2_area)
+            crushed, blocked = t2_candidates(tissue, threshold, length, params.A0, self.t2_area, self.free_boundary)
         self._count_refusals("t2_blocked", blocked.sum(1))
         if skip and not bool(any_true(crushed)):
             return tissue
         before = tissue
-        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds, self.max_valence)
+        tissue, rows, refused = extrude(tissue, crushed, self.max_events, self.rounds, self.max_valence,
+                                        self.free_boundary)
         self._count_refusals("t2_refused", refused)
         if self.life is not None:
             tissue = self._log_apoptoses(before, tissue, rows)
@@ -584,7 +596,8 @@ def _validate_life(life: LifeCycle, tissue: Tissue) -> None:
 
 # ----------------------------------------------------------- forced changes
 def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str = "intercalate",
-               new_length_factor: float = 2.2, max_valence: int = 8) -> tuple[Tissue, pd.DataFrame]:
+               new_length_factor: float = 2.2, max_valence: int = 8, free_boundary: bool = False
+               ) -> tuple[Tissue, pd.DataFrame]:
     """Carry out a T1 (or a merge) on given edges now, whatever their length.
 
     Args:
@@ -592,6 +605,7 @@ def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str 
             conditions of the policy (see the module docstring) or conflict with an
             earlier-listed shorter one are skipped.
         policy: ``"intercalate"`` or ``"merge"``.
+        free_boundary: allow boundary T1s (:class:`T1Pass`'s ``free_boundary``).
     Returns:
         The new batch and the log of the changes made (columns of :meth:`T1Pass.events`).
     """
@@ -606,7 +620,7 @@ def transition(tissue: Tissue, edges: torch.Tensor | Sequence[int], policy: str 
     short = short[:, :-1] & tissue.edge_alive
     code = torch.full((tissue.batch_size,), POLICIES.index(policy), device=tissue.device)
     new, rows, _, _ = resolve(tissue, short, edge_lengths(tissue), code, new_length_factor, StochasticResolution(),
-                         max(1, ids.shape[1]), 3, max_valence)
+                         max(1, ids.shape[1]), 3, max_valence, free_boundary=free_boundary)
     log = T1Pass(policy)
     log._log(rows)
     return new, log.events()
