@@ -141,7 +141,8 @@ def relax_batch(tissue: Tissue, source: ParamSource, fire: FireConfig = FireConf
     """Batched FIRE (:func:`~torchvertex.relax`) compacting to the running tissues every ``chunk`` steps.
 
     Tissues that are not running on entry are left alone; the others end
-    ``EQUILIBRATED`` or, after ``fire.max_steps``, still ``RUNNING``.
+    ``EQUILIBRATED``, ``FAILED`` (reason "non-finite state") or, after ``fire.max_steps``,
+    ``MAX_STEPS``, as :func:`~torchvertex.relax` marks them.
     """
     return relax(tissue, source, dataclasses.replace(fire, check_every=chunk))
 
@@ -152,7 +153,8 @@ def flat_equilibrium(tissue: Tissue, source: ParamSource, fire: FireConfig = Sta
 
     Returns the batch at its flat equilibrium with the *original* ``free`` mask (so that
     the Hessian is taken over all free degrees of freedom) and status ``EQUILIBRATED``
-    where the largest in-plane force fell below ``fire.force_tol`` (else ``RUNNING``).
+    where the largest in-plane force fell below ``fire.force_tol`` (else ``MAX_STEPS``, or
+    ``FAILED`` for a non-finite state: :func:`relax_batch`).
     """
     x = tissue.x.clone()
     x[..., 2] = 0.0
