@@ -181,6 +181,30 @@ def test_apoptosis_shrinks_the_cell_until_t2_removes_it_and_logs_it():
     assert r.timeseries["n_apoptosis"].iloc[-1] == 1
 
 
+def test_a_runner_job_with_a_life_cycle_reports_its_divisions_apoptoses_and_cells(tmp_path):
+    import pandas as pd
+
+    from torchvertex.results import STANDARD_COLUMNS
+    from torchvertex.runner import Ensemble, run_ensemble
+
+    pattern, sheet = living(flat_sheet(5, 5, batch=2, seed=[1, 2]), apoptosis_time=2.0,
+                            apoptosis_contractility=20.0)
+    dying = torch.zeros(2, sheet.n_cells, dtype=torch.bool)
+    dying[0, 12] = True
+    sheet = start_apoptosis(sheet, dying, torch.zeros(2, dtype=sheet.dtype))
+    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.05)
+    table = pd.DataFrame({"tissue": [0, 1], "seed": [1, 2]})
+    cfg = tv.DynamicsConfig(t_max=4.0, dt_max=0.02, min_area=0.0, record_every=10, check_every=50)
+    sol = run_ensemble(Ensemble(sheet, pattern, table, topology=tp), cfg, tmp_path)
+    res = pd.read_parquet(tmp_path / "results.parquet")
+    assert list(res.columns)[:len(table.columns) + len(STANDARD_COLUMNS)] == [*table.columns, *STANDARD_COLUMNS]
+    assert STANDARD_COLUMNS[-3:] == ["n_div", "n_apoptosis", "n_cells"]
+    t = sol.state.tissue
+    assert res["n_div"].tolist() == t.n_div.tolist() and (res["n_div"] > 5).all()
+    assert res["n_apoptosis"].tolist() == [1, 0]
+    assert res["n_cells"].tolist() == (25 + res["n_div"] - res["n_t2"]).tolist()
+
+
 def test_the_pass_refuses_clocks_that_were_never_started():
     sheet = flat_sheet(3, 3)
     pattern = tv.uniform_pattern(sheet.type_names).with_life(
@@ -234,10 +258,11 @@ def test_ten_thousand_random_divisions_on_64_sheets_keep_every_invariant():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not reached yet: at t = 69 (520 cells, 437 divisions, 15 T2s) the run fails "
-                   "with 'step size underflow' (min_area = 0 lets a crushed cell shrink on; the free edge's "
-                   "triangles are never extruded, T2 leaves the outside alone)")
 def test_a_sheet_grows_from_100_to_1000_cells_in_one_run():
+    """100 -> 1000+ cells on a cycle of 30 in one run (123 s here, CPU shared). Without
+    boundary T1s and T2s (``free_boundary=False``) it failed at t = 69.5 (520 cells) with a
+    step size underflow: an edge from the free edge into the sheet had shrunk to 1e-7 and a
+    T1 needed both of its vertices interior (docs/physics.md §3.1)."""
     # a cycle of 30 against the sheet's relaxation: with a cycle of 3 the free edge cannot
     # follow the growth against the vertices' friction, cells fall to a third of their A0
     # and a fifth of the divisions end in a T2 (benchmarks/bench_growth.py's figures)
@@ -245,13 +270,18 @@ def test_a_sheet_grows_from_100_to_1000_cells_in_one_run():
     pattern, sheet = living(flat_sheet(10, 10, capacity=1100), growth_rate={"outside": math.log(2) / T},
                             cycle_mean={"outside": T})
     chi = euler_characteristic(sheet)
-    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.02)
+    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.02, free_boundary=True)
     cfg = tv.DynamicsConfig(t_max=3.6 * T, dt_max=0.1, min_area=0.0, stall_fraction=None)
     r = tv.simulate(sheet, pattern, cfg, topology=tp)
     t = r.tissue
     check_topology(t, chi)
     assert int(t.cell_alive.sum()) >= 1000 and r.outcomes == ["max_time"]
-    assert len(tp.events().query("kind == 'division'")) == int(t.n_div[0])
+    ev = tp.events()
+    assert len(ev.query("kind == 'division'")) == int(t.n_div[0])
+    t1 = ev.query("kind == 't1'")
+    at_edge = (t1[["lost_a", "lost_b", "gained_a", "gained_b"]] < 0).any(axis=1)
+    assert at_edge.sum() > 0 and (~at_edge).sum() > 0  # both kinds of T1 took place
+    assert int(t.cell_alive.sum()) == 100 + int(t.n_div[0]) - int(t.n_t2[0])
 
 
 def test_the_division_step_and_the_growth_modifier_make_no_host_sync():

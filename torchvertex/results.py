@@ -39,8 +39,10 @@ from .errors import FileFormatError, ForeignJobError
 
 #: File names of a job's tables.
 TABLE_FILES = {"results": "results.parquet", "events": "events.parquet", "timeseries": "timeseries.parquet"}
-#: Columns the runner adds to every results row, after the study's ensemble table and before its measures.
-STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2"]
+#: Columns the runner adds to every results row, after the study's ensemble table and before its measures
+#: (``n_div``, ``n_apoptosis``: the tissue's division and apoptosis counters; ``n_cells``: its live cells at the end).
+STANDARD_COLUMNS = ["outcome", "reason", "t_end", "step_end", "energy", "height", "n_t1", "n_t2", "n_div",
+                    "n_apoptosis", "n_cells"]
 #: Columns of a job's ``timeseries.parquet``.
 TIMESERIES_COLUMNS = ["tissue", "step", "t", "dt", "energy", "force_norm", "height", "n_t1", "n_t2"]
 

@@ -328,6 +328,9 @@ class _Job:
         rows["height"] = max_height(sub).detach().cpu().double().numpy()
         rows["n_t1"] = sub.n_t1.cpu().numpy().astype(np.int64)
         rows["n_t2"] = sub.n_t2.cpu().numpy().astype(np.int64)
+        rows["n_div"] = sub.n_div.cpu().numpy().astype(np.int64)
+        rows["n_apoptosis"] = sub.n_apoptosis.cpu().numpy().astype(np.int64)
+        rows["n_cells"] = sub.cell_alive.sum(1).cpu().numpy().astype(np.int64)
         if self.ensemble.measures is not None:
             for k, v in self.ensemble.measures(Finished(gid, sub, params, events)).items():
                 rows[k] = v
