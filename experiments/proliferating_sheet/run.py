@@ -5,7 +5,9 @@ uniformly (``A0`` doubles in one mean cycle, exponential law) and divides on gam
 (mean ``--cycle``, 30 by default, shape 8) along random directions in the cell's plane, one batch of ``--seeds``
 tissues; each tissue runs until it holds ``--factor`` times its initial cells (its clock
 stops there: ``t_max`` is per-run, so the batch runs to the time the slowest needs, and
-every tissue's state is taken at the first record where it reached the count).
+every tissue's state is taken at the first record where it reached the count). T1s and
+T2s act at the free edge too (``free_boundary``: without them the sheet's run ends at about
+5x, docs/physics.md §3.1).
 
 Written here: ``sides.csv`` (per side number ``n``: the fraction of interior cells with
 ``n`` sides and the mean area over the mean area of the interior cells, each the mean over
@@ -36,7 +38,8 @@ from torchvertex.growth import GrowthConfig
 HERE = Path(__file__).resolve().parent
 
 
-def sheet_and_pattern(nx: int, ny: int, seeds: int, capacity: int, cycle: float) -> tuple[tv.Tissue, tv.Pattern]:
+def sheet_and_pattern(nx: int, ny: int, seeds: int, capacity: int, cycle: float, direction: str = "random"
+                      ) -> tuple[tv.Tissue, tv.Pattern]:
     t = tv.hex_sheet(nx, ny, batch_size=seeds, seed=list(range(seeds)), max_sides=16)
     free = torch.ones_like(t.free)
     free[..., 2] = False
@@ -44,18 +47,19 @@ def sheet_and_pattern(nx: int, ny: int, seeds: int, capacity: int, cycle: float)
     g = math.log(2) / cycle
     cfg = GrowthConfig(growth_rate={n: g for n in t.type_names}, trigger="clock",
                        cycle_mean={n: cycle for n in t.type_names}, cycle_distribution="gamma", cycle_shape=8,
-                       direction="random")
+                       direction=direction)
     pattern = tv.uniform_pattern(t.type_names, sigma=0.2, b=0.05).with_life(cfg)
     return pattern.life.start(t), pattern
 
 
-def grow(nx: int, ny: int, seeds: int, factor: float, chunk: float, cycle: float
+def grow(nx: int, ny: int, seeds: int, factor: float, chunk: float, cycle: float, direction: str = "random"
          ) -> tuple[tv.Tissue, list[float]]:
     """Run until every tissue holds ``factor`` times its cells; returns each tissue's state
     at the first chunk end where it did (the chunks continue one run: the state is resumed)."""
     n0 = nx * ny
-    sheet, pattern = sheet_and_pattern(nx, ny, seeds, capacity=int(1.3 * factor * n0), cycle=cycle)
-    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.02)
+    sheet, pattern = sheet_and_pattern(nx, ny, seeds, capacity=int(1.3 * factor * n0), cycle=cycle,
+                                       direction=direction)
+    tp = topo.T1Pass("intercalate", t2_area=0.2, life=pattern.life, min_threshold=0.02, free_boundary=True)
     done: dict[int, tv.Tissue] = {}
     state, t_end = None, chunk
     while len(done) < seeds:
@@ -106,9 +110,13 @@ def main() -> None:
     ap.add_argument("--cycle", type=float, default=30.0, help="mean cycle duration (time)")
     ap.add_argument("--chunk", type=float, default=5.0, help="time between checks of the cell counts")
     ap.add_argument("--out", type=Path, default=HERE)
+    ap.add_argument("--direction", default="random", choices=("random", "long"), help="division direction")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = ap.parse_args()
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     start = time.perf_counter()
-    t, times = grow(args.nx, args.ny, args.seeds, args.factor, args.chunk, args.cycle)
+    t, times = grow(args.nx, args.ny, args.seeds, args.factor, args.chunk, args.cycle, args.direction)
     wall = time.perf_counter() - start
     n_range = range(3, 11)
     frac, area = side_table(t, n_range)
