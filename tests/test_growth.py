@@ -259,7 +259,7 @@ def test_ten_thousand_random_divisions_on_64_sheets_keep_every_invariant():
 
 @pytest.mark.slow
 def test_a_sheet_grows_from_100_to_1000_cells_in_one_run():
-    """100 -> 1000+ cells on a cycle of 30 in one run (123 s here, CPU shared). Without
+    """100 -> 1000+ cells on a cycle of 30 in one run (61 s here; 123 s with the CPU shared). Without
     boundary T1s and T2s (``free_boundary=False``) it failed at t = 69.5 (520 cells) with a
     step size underflow: an edge from the free edge into the sheet had shrunk to 1e-7 and a
     T1 needed both of its vertices interior (docs/physics.md §3.1)."""
