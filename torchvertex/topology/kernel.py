@@ -274,7 +274,8 @@ def _new_positions(tissue: Tissue, j: dict[str, torch.Tensor], length_factor: fl
     mid = 0.5 * (xi + xj)
     cen, varea = sub_geometry(tissue, j["four"])
     outside = (j["four"] < 0).unsqueeze(-1)
-    mirror = 2 * mid.unsqueeze(-2) - cen[..., [1, 0, 3, 2], :]
+    across = torch.stack([cen[..., 1, :], cen[..., 0, :], cen[..., 3, :], cen[..., 2, :]], -2)  # (no host index)
+    mirror = 2 * mid.unsqueeze(-2) - across
     cen, varea = torch.where(outside, mirror, cen), torch.where(outside, 0.0, varea)
     d_t1 = normalize(cen[..., 0, :] - cen[..., 1, :])
     d_kept = normalize(cen[..., 2, :] - cen[..., 3, :])
