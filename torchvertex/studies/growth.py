@@ -1,4 +1,5 @@
-"""Growth-driven folding (docs/physics.md §6.6, §9): a proliferating patch in a fixed sheet.
+"""Growth-driven folding: a proliferating patch in a fixed sheet (docs/physics.md §6.6 and
+"Growth, division and apoptosis").
 
 A roughly circular patch of cells at the centre of a hexagonal sheet grows (each patch
 cell's preferred area ``A0`` rises as ``e^{g τ}``, ``τ`` its age) and divides, while the
