@@ -11,8 +11,10 @@ T2s act at the free edge too (``free_boundary``: without them the sheet's run en
 
 Written here: ``sides.csv`` (per side number ``n``: the fraction of interior cells with
 ``n`` sides and the mean area over the mean area of the interior cells, each the mean over
-seeds with a 95 % t interval), ``runs.csv`` (per seed: cells, time, divisions, T1s, T2s,
-degenerate cells) and ``command.txt``.
+seeds with a 95 % t interval, over the seeds that reached ``--factor``: a tissue that
+failed before is listed in ``runs.csv`` with ``counted`` false and left out of the table),
+``runs.csv`` (per seed: cells, time, divisions, T1s, T2s, degenerate cells, outcome,
+``counted``) and ``command.txt``.
 
     python experiments/proliferating_sheet/run.py --seeds 8 --nx 10 --ny 10 --factor 10
 """
@@ -119,19 +121,21 @@ def main() -> None:
     t, times = grow(args.nx, args.ny, args.seeds, args.factor, args.chunk, args.cycle, args.direction)
     wall = time.perf_counter() - start
     n_range = range(3, 11)
+    grown = (t.cell_alive.sum(1) >= args.factor * args.nx * args.ny).numpy()  # a failed tissue is not counted
     frac, area = side_table(t, n_range)
+    frac, area = frac[grown], area[grown]
     rows = []
     for k in n_range:
         f, fe, nf = ci(frac[k])
         a, ae, na = ci(area[k])
         rows.append(dict(sides=k, fraction=f, fraction_ci95=fe, area_over_mean=a, area_ci95=ae, seeds_with_n=na,
-                         lewis=(k - 2) / 4))
+                         seeds=int(grown.sum()), lewis=(k - 2) / 4))
     table = pd.DataFrame(rows)
     g = tissue_geometry(t)
     runs = pd.DataFrame(dict(seed=range(args.seeds), t=times, cells=t.cell_alive.sum(1).tolist(),
                              n_div=t.n_div.tolist(), n_t1=t.n_t1.tolist(), n_t2=t.n_t2.tolist(),
                              degenerate=((g.area < 1e-3) & t.cell_alive).sum(1).tolist(),
-                             outcome=[tv.tissue.STATUS_NAMES[int(s)] for s in t.status]))
+                             outcome=[tv.tissue.STATUS_NAMES[int(s)] for s in t.status], counted=grown))
     args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "sides.csv", index=False, float_format="%.4f")
     runs.to_csv(args.out / "runs.csv", index=False, float_format="%.4f")
