@@ -3,7 +3,8 @@ against the paper's rule (the committed diagram, ``experiments/pinchoff_phase_di
 
 ``python experiments/junction_policy/phase_row.py RUN_DIR`` reads the ``resolve`` job in
 ``RUN_DIR`` (the command is in this directory's README; a job stopped after a checkpoint
-counts to the time all its running runs reached, :func:`stopped_job`) and writes ``phase_row_runs.csv``
+counts to the time all its running runs reached, :func:`stopped_job`) and writes (``--name``,
+default ``phase_row``) ``phase_row_runs.csv``
 (one row per run of both rules, cut to the resolve job's window: an outcome after it is
 ``open``, T1s and attempts counted up to it), ``phase_row.csv`` (per rule, c and T: runs,
 T1s per run, repeat fraction, failures, outcome counts) and ``phase_row_fisher.csv``
@@ -119,9 +120,13 @@ def stopped_job(run_dir: Path) -> tuple[pd.DataFrame, pd.DataFrame, float] | Non
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
+    ap.add_argument("--name", default="phase_row", help="the tables' name: NAME_runs.csv, NAME.csv, NAME_fisher.csv")
     args = ap.parse_args()
     run_dir = Path(args.run_dir)
-    config = json.loads((run_dir / "config.json").read_text())
+    config_file = run_dir / "config.json"  # a job over worker processes: its shards' (the same) config
+    if not config_file.exists():
+        config_file = next(run_dir.glob("shard-*/config.json"))
+    config = json.loads(config_file.read_text())
     window = float(config["dynamics"]["t_max"])
     stopped = stopped_job(run_dir)
     if stopped is not None:
@@ -129,9 +134,9 @@ def main() -> None:
     mine = runs(run_dir, "resolve", window, extra=None if stopped is None else stopped[:2])
     paper = runs(PAPER, "paper", window, mine[["c", "T"]].drop_duplicates())
     table = pd.concat([paper, mine], ignore_index=True).sort_values(["policy", "c", "T", "seed"])
-    table.to_csv(HERE / "phase_row_runs.csv", index=False)
-    by_point(table).to_csv(HERE / "phase_row.csv", index=False)
-    fisher(table).to_csv(HERE / "phase_row_fisher.csv", index=False)
+    table.to_csv(HERE / f"{args.name}_runs.csv", index=False)
+    by_point(table).to_csv(HERE / f"{args.name}.csv", index=False)
+    fisher(table).to_csv(HERE / f"{args.name}_fisher.csv", index=False)
     print(f"window t <= {window:.4g}")
     print(by_point(table).to_string())
 
