@@ -313,17 +313,11 @@ def topology_pass(config: Config, pat: Pattern) -> Any:
     """The T1/T2 pass of ``config.topology`` with the divisions of ``pat.life``.
 
     :meth:`~torchvertex.settings.TopologyConfig.build` takes no life cycle, so it is set on
-    the pass it builds (the attribute :class:`~torchvertex.topology.T1Pass` keeps it in).
-    The pass's life cycle holds one row of ``A0`` (every tissue has the reference table):
-    the runner copies and follows a pass through its compactions only when the pass holds
-    per-row policies or patterns, not a per-row life cycle, whose ``[B, T]`` table would
-    then no longer match the compacted batch."""
+    the pass it builds (the attribute :class:`~torchvertex.topology.T1Pass` keeps it in; the
+    runner follows its ``[B, T]`` table of ``A0`` through compactions)."""
     tp = config.topology.build(config.dynamics.mobility, pat, patch=config.type_names[1],
                                compile=bool(config.dynamics.compile))
-    A0 = pat.life.A0
-    if not bool((A0 == A0[:1]).all()):
-        raise ConfigError("experiment: every tissue of the growth job must share one A0 table")
-    tp.life = dataclasses.replace(pat.life, A0=A0[:1])
+    tp.life = pat.life
     return tp
 
 
