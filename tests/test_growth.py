@@ -131,12 +131,13 @@ def test_divisions_in_the_dynamics_are_logged_counted_and_keep_the_mesh():
     assert (t.cell_division[born] > t.cell_birth[born]).all()
 
 
-def test_a_batch_equals_single_runs_bit_for_bit_with_divisions():
+@pytest.mark.parametrize("every", [1, 4])
+def test_a_batch_equals_single_runs_bit_for_bit_with_divisions(every):
     pattern, sheet = living(flat_sheet(4, 4, batch=3, seed=[5, 6, 7]))
-    both, tp = run(sheet, pattern, 1.5)
+    both, tp = run(sheet, pattern, 1.5, divide_every=every)
     assert (both.tissue.n_div > 0).all()
     for b in range(3):
-        one, tp1 = run(sheet.select([b]), pattern, 1.5)
+        one, tp1 = run(sheet.select([b]), pattern, 1.5, divide_every=every)
         assert same_bits(one.tissue, both.tissue.select([b])), b
         ev, ev1 = tp.events(), tp1.events()
         assert ev[ev["tissue"] == b].drop(columns="tissue").reset_index(drop=True).equals(

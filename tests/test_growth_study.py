@@ -124,7 +124,26 @@ def test_shape_measures_count_one_bud_or_two_folds():
     (dict(cycle_shape=64), "experiment.cycle_shape"), (dict(g=5.0), "experiment.max_divisions"),
     (dict(trajectory_every=30), "experiment.trajectory_every"), (dict(capacity_factor=0.0),
                                                                  "experiment.capacity_factor"),
+    (dict(divide_every=0), "experiment.divide_every"),
 ])
 def test_bad_configs_name_the_field(kw, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         tiny(**kw)
+
+
+def test_a_queued_job_checking_divisions_every_few_steps_equals_the_whole_batch():
+    """``divide_every = 3`` joins the refill period (lcm(50, 10, 3) = 150 steps): the runs
+    the queue starts later see the division checks on the same steps of their own runs as
+    the runs of one batch, and give the same results and events, bit for bit."""
+    from torchvertex.runner import refill_period
+
+    config = tiny(divide_every=3, dynamics=dataclasses.replace(tiny().dynamics, t_max=4.0))
+    assert refill_period(config.dynamics, gs.ensemble_of(config).topology) == 150
+    whole = gs.run(config)
+    queued = gs.run(dataclasses.replace(config, batch_size=2))
+    assert queued["batch_size"] == 2 and (whole["results"]["n_div"] > 0).any()
+    same = ["tissue", "outcome", "t_end", "step_end", "energy", "height", "n_t1", "n_t2", "n_div"]
+    assert whole["results"][same].equals(queued["results"][same])
+    keys = ["tissue", "time", "edge", "kind"]
+    ev = [r["events"].sort_values(keys, kind="stable").reset_index(drop=True) for r in (whole, queued)]
+    assert ev[0].equals(ev[1])

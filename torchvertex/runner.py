@@ -705,6 +705,7 @@ def refill_period(cfg: DynamicsConfig, topology: Any = None) -> int:
         pinch = getattr(obj, "pinch", None)
         if pinch is not None:
             periods.append(int(pinch.every))
+        periods.append(int(getattr(obj, "divide_every", 1)))
     if topology is not None and isinstance(getattr(topology, "every", None), int):
         periods.append(int(topology.every))
     return math.lcm(*periods)

@@ -132,6 +132,9 @@ class Config:
             twins alike; module docstring).
         onset_height: the fold onset threshold in initial cell diameters (module docstring).
         capacity_factor: margin on the expected divisions per tissue (module docstring).
+        divide_every: steps between the pass's division checks
+            (:class:`~torchvertex.topology.T1Pass` ``divide_every``; a due cell divides at most
+            ``divide_every · dt`` late). 1: every step.
         max_divisions: the most spare division slots a tissue may be given (a guard on
             ``g · t_max``).
         compare_2d: also run every tissue confined to the plane (``dim = 2`` rows).
@@ -161,6 +164,7 @@ class Config:
     xy_noise: float = 0.01
     onset_height: float = 0.5
     capacity_factor: float = 1.5
+    divide_every: int = 1
     max_divisions: int = 2000
     compare_2d: bool = True
     batch_size: int | None = None
@@ -198,7 +202,8 @@ class Config:
                 raise ConfigError(f"experiment.{name} must be a finite number > {lo:g}, got {v!r}")
         if not (math.isfinite(self.xy_noise) and self.xy_noise >= 0):
             raise ConfigError(f"experiment.xy_noise must be a finite length >= 0, got {self.xy_noise!r}")
-        for name, lo in (("compact_every", 0), ("checkpoint_every", 0), ("trajectory_every", 0), ("max_divisions", 1)):
+        for name, lo in (("compact_every", 0), ("checkpoint_every", 0), ("trajectory_every", 0), ("max_divisions", 1),
+                         ("divide_every", 1)):
             if getattr(self, name) < lo:
                 raise ConfigError(f"experiment.{name} must be >= {lo}, got {getattr(self, name)}")
         if self.batch_size is not None and self.batch_size < 1:
@@ -314,10 +319,12 @@ def topology_pass(config: Config, pat: Pattern) -> Any:
 
     :meth:`~torchvertex.settings.TopologyConfig.build` takes no life cycle, so it is set on
     the pass it builds (the attribute :class:`~torchvertex.topology.T1Pass` keeps it in; the
-    runner follows its ``[B, T]`` table of ``A0`` through compactions)."""
+    runner follows its ``[B, T]`` table of ``A0`` through compactions), and so is
+    ``config.divide_every``."""
     tp = config.topology.build(config.dynamics.mobility, pat, patch=config.type_names[1],
                                compile=bool(config.dynamics.compile))
     tp.life = pat.life
+    tp.divide_every = config.divide_every
     return tp
 
 

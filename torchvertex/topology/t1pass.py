@@ -138,6 +138,12 @@ class T1Pass:
             triangle is judged by T2 against its ``A0`` before the apoptotic decay. At most
             ``max_events`` cells divide per tissue and call (the geometry is measured for
             those only). With ``skip_idle`` (CPU) the division step runs only when a cell is due.
+        divide_every: run the division step only at the steps that are multiples of this
+            (the run's step count, :meth:`sync`; it joins the runner's refill period): a
+            cell due between two checks divides at the next one, at most
+            ``divide_every · dt`` late, and its daughters' clocks start then. 1 (default):
+            every step, as before. Larger values save the fixed cost of the batched
+            :func:`.division.divide` call (about 40 small kernels) on the steps between.
         free_boundary: T1s and T2s at the sheet's free edge too (docs/physics.md §3.1,
             §3.4): an edge with a vertex on it, or on it itself, may make a T1 (the outside
             takes part as a cell), and a crushed triangle with one edge on it may be extruded.
@@ -178,6 +184,7 @@ class T1Pass:
         flush_every: int = 100,
         compile: bool = False,
         life: LifeCycle | None = None,
+        divide_every: int = 1,
         free_boundary: bool = False,
     ) -> None:
         self.policies = _policy_codes(policy)
@@ -223,6 +230,10 @@ class T1Pass:
         if life is not None and not isinstance(life, LifeCycle):
             raise ConfigError(f"life must be a LifeCycle (pattern.with_life(config).life), got {type(life).__name__}")
         self.life = life
+        if isinstance(divide_every, bool) or not isinstance(divide_every, int) or divide_every < 1:
+            raise ConfigError(f"divide_every must be an integer >= 1 (steps between division checks), got "
+                              f"{divide_every!r}")
+        self.divide_every = divide_every
         self.compile = bool(compile)
         if free_boundary and self.compile:
             raise ConfigError("free_boundary is not available with compile: the compiled detection, T1 kernel and "
@@ -325,7 +336,7 @@ class T1Pass:
             tissue = self._split(tissue, params, skip)
         if self.t2_area is not None:
             tissue = self._extrude(tissue, params, threshold, length, skip)
-        if self.life is not None:
+        if self.life is not None and (self._calls + 1) % self.divide_every == 0:
             tissue = self._divide(tissue, skip)
         self._calls += 1
         if self.pinch is not None and self._calls % self.pinch.every == 0:
@@ -454,29 +465,41 @@ class T1Pass:
         """The division step of the pass: the cells the life cycle finds due divide in one
         :func:`.division.divide` call, the daughters get their living state
         (:meth:`~torchvertex.growth.LifeCycle.born`) and the divisions are logged. With
-        ``skip`` (CPU) nothing runs when no cell is due, and the cells cut are cut to the
-        most due in a tissue (a sync); at most ``max_events`` per tissue and call, the
-        others wait for the next call (``DEFERRED``)."""
+        ``skip`` (CPU) nothing runs when no cell is due, the cells cut are cut to the most
+        due in a tissue, and the call runs on the sub-batch of the tissues with a cell due
+        (at least two; syncs, as the T1 kernel's, :meth:`_resolve`), then written back: a
+        tissue without a due cell leaves the call unchanged and a tissue's result does not
+        depend on its batch, so the result is the same, bit for bit. At most ``max_events``
+        per tissue and call, the others wait for the next call (``DEFERRED``)."""
         life = self.life
         due = life.due(tissue)
         M = self.max_events
+        rows = None
         if skip:
             M = min(M, int(due.sum(1).amax()))
             if M == 0:
                 return tissue
-        new, div = divide(tissue, due, life.direction(tissue), min_fraction=life.config.min_fraction,
-                          rounds=self.rounds, min_sides=min(life.config.min_sides, tissue.max_sides), max_cells=M)
-        refused = due & (div.outcome != DEFERRED) & (div.outcome != DIVIDED)
-        new = life.born(tissue, new, div.divided, div.daughter, due, refused, slots=M)
-        self._log(self._division_rows(tissue, div, M))
-        return new
+            active = due.any(1)
+            n = int(active.sum())
+            if n < tissue.batch_size - 1:
+                rows = rows_first(active, n)
+        sub, sub_due = (tissue, due) if rows is None else (tissue.select(rows), due[rows])
+        new, div = divide(sub, sub_due, life.direction(sub), min_fraction=life.config.min_fraction,
+                          rounds=self.rounds, min_sides=min(life.config.min_sides, sub.max_sides), max_cells=M)
+        refused = sub_due & (div.outcome != DEFERRED) & (div.outcome != DIVIDED)
+        new = life.born(sub, new, div.divided, div.daughter, sub_due, refused, slots=M)
+        index = torch.arange(tissue.batch_size, device=tissue.device) if rows is None else rows
+        self._log(self._division_rows(sub, div, M, index, self.policy_codes(tissue)[index]))
+        return new if rows is None else tissue.put(rows, sub, new)
 
-    def _division_rows(self, tissue: Tissue, div: Divisions, slots: int) -> torch.Tensor:
+    def _division_rows(self, tissue: Tissue, div: Divisions, slots: int, index: torch.Tensor, policy: torch.Tensor
+                       ) -> torch.Tensor:
         """``[B * M, 23]`` event rows of a :class:`~.division.Divisions` (:data:`_LOG_COLUMNS`
         and a valid flag; ``M = slots``, at least the most divisions of a tissue in the call):
         the new edge, the daughters as the cells that gained it, the mother as ``cell``, the
         cells across the two crossed edges as ``nb_a, nb_b`` (they gained a side), ``p`` as
-        ``vertex``, the second daughter and the cut's direction."""
+        ``vertex``, the second daughter and the cut's direction. ``index, policy [B]``: each
+        row's tissue in the pass's batch and its policy code."""
         B = tissue.batch_size
         mother, valid = compact(div.divided, min(slots, tissue.n_cells))  # [B, M]
         M = mother.shape[1]
@@ -486,10 +509,10 @@ class T1Pass:
         left, right = gather_at(face, 2 * crossed), gather_at(face, 2 * crossed + 1)
         nb = torch.where(left == mother.unsqueeze(-1), right, left)
         minus = torch.full((B, M), -1, dtype=torch.long, device=tissue.device)
-        policy = self.policy_codes(tissue).unsqueeze(1).expand(B, M)
+        policy = policy.unsqueeze(1).expand(B, M)
         daughter = at(div.daughter)
         direction = [at(c) for c in div.direction.unbind(-1)]
-        cols = [torch.arange(B, device=tissue.device).unsqueeze(1).expand(B, M), div.time.unsqueeze(1).expand(B, M),
+        cols = [index.unsqueeze(1).expand(B, M), div.time.unsqueeze(1).expand(B, M),
                 at(div.edge), minus, minus, mother, daughter, policy, torch.full_like(minus, KIND_DIVISION),
                 torch.zeros_like(minus), mother, at(div.cell_type), nb[..., 0], nb[..., 1], minus,
                 at(div.vertices[..., 0]), minus, minus, daughter, *direction, valid]
