@@ -1,6 +1,7 @@
 """The cost-saving schedule of the division step (T1Pass(divide_every=k)) and its CPU
 sub-batch: divisions only on steps that are multiples of k, the mesh intact, the same bits
-with and without the skip, and the runner's refill period joined by k."""
+with and without the skip (and a cell's long axis the same bits wherever its row lies), and
+the runner's refill period joined by k."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torchvertex as tv
 from torchvertex import topology as topo
 from torchvertex.errors import ConfigError
 from torchvertex.runner import refill_period
+from torchvertex.topology.division import batch_invariant_atan2, shape_axes
 from torchvertex.topology.invariants import check_topology, euler_characteristic
 
 
@@ -68,3 +70,29 @@ def test_divide_every_joins_the_refill_period_and_is_checked():
     for bad in (0, -2, 1.5, True):
         with pytest.raises(ConfigError, match="divide_every"):
             topo.T1Pass(life=pattern.life, divide_every=bad)
+
+
+def test_the_long_axis_angle_is_the_same_bits_wherever_an_element_lies():
+    """``torch.atan2`` on CPU gives some elements other bits in a tensor's scalar tail than in
+    its vectorised body; the division's angle does not: in a tensor of 16,384, in pieces of
+    15 (all tail) and alone, every element alike (and like ``torch.atan2`` on the whole)."""
+    gen = torch.Generator().manual_seed(1)
+    y, x = torch.randn(2, 1 << 14, dtype=torch.float64, generator=gen)
+    whole = batch_invariant_atan2(y, x)
+    pieces = torch.cat([batch_invariant_atan2(y[i:i + 15], x[i:i + 15]) for i in range(0, len(y), 15)])
+    alone = torch.stack([batch_invariant_atan2(y[i:i + 1], x[i:i + 1])[0] for i in range(500)])
+    assert torch.equal(whole.view(torch.int64), pieces.view(torch.int64))
+    assert torch.equal(whole[:500].view(torch.int64), alone.view(torch.int64))
+    assert torch.equal(whole.view(torch.int64), torch.atan2(y, x).view(torch.int64))
+    assert batch_invariant_atan2(y.view(128, 128)[:, :5], x.view(128, 128)[:, :5]).shape == (128, 5)
+
+
+def test_the_long_axes_of_a_batch_are_those_of_each_tissue_alone():
+    """(With ``torch.atan2`` one of these 20 tissues had other bits alone.)"""
+    for n in (5, 6, 7, 8):
+        t = tv.hex_sheet(n, n, z_noise=0.2, batch_size=5, seed=list(range(5)))
+        long, short = shape_axes(t)
+        for b in range(5):
+            one_long, one_short = shape_axes(t.select([b]))
+            assert torch.equal(one_long[0].view(torch.int64), long[b].view(torch.int64)), (n, b)
+            assert torch.equal(one_short[0].view(torch.int64), short[b].view(torch.int64)), (n, b)

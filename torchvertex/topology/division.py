@@ -152,6 +152,27 @@ def plane_basis(normal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return u, torch.linalg.cross(normal, u)
 
 
+#: Elements the vectorised CPU loops of ATen take per iteration divide this (twice the SIMD
+#: width in float64: 4 with NEON, 8 with AVX2, 16 with AVX-512).
+_VECTOR_BLOCK = 64
+
+
+def batch_invariant_atan2(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``atan2(y, x)`` (same shapes), each element the same bits wherever it lies in its
+    tensor. ATen's CPU loop runs the last ``n mod 2·width`` elements of a tensor through the
+    scalar ``atan2``, which differs from the vectorised one in the last bit for about 1.5 %
+    of inputs, so a cell's angle would depend on where its row falls in the batch (a
+    division step run on a sub-batch of tissues, or a tissue alone, would move it). The
+    flattened inputs are padded to a multiple of :data:`_VECTOR_BLOCK` elements, so every
+    element takes the vectorised code. Elsewhere than on CPU, ``torch.atan2``."""
+    if y.device.type != "cpu":
+        return torch.atan2(y, x)
+    n = y.numel()
+    pad = -n % _VECTOR_BLOCK
+    flat = [torch.nn.functional.pad(v.reshape(-1), (0, pad), value=1.0) for v in (y, x)]
+    return torch.atan2(*flat)[:n].view(y.shape)
+
+
 def _subset(tissue: Tissue, cells: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """The loops and loop mask ``[B, M, K]`` of the cells ``cells [B, M]`` (``-1``: none, no
     real slot), or of every cell (``cells`` None)."""
@@ -182,7 +203,7 @@ def shape_axes(tissue: Tissue, cells: torch.Tensor | None = None) -> tuple[torch
     suu = (area * (p * p + p1 * p1 + p * p1)).sum(-1) / 6
     svv = (area * (q * q + q1 * q1 + q * q1)).sum(-1) / 6
     suv = (area * (2 * p * q + 2 * p1 * q1 + p * q1 + p1 * q)).sum(-1) / 12
-    theta = 0.5 * torch.atan2(2 * suv, suu - svv)
+    theta = 0.5 * batch_invariant_atan2(2 * suv, suu - svv)
     long = torch.cos(theta).unsqueeze(-1) * u + torch.sin(theta).unsqueeze(-1) * v
     return long, torch.linalg.cross(g.normal, long)
 
