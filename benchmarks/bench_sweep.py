@@ -1,7 +1,9 @@
 """The committed f = 0.5 row of the pinch-off phase diagram, both ways, in one sitting.
 
 * **per-point jobs**, as the old bash driver ran them: one ``python -m torchvertex`` process
-  per (c, T) point of 4 seeds, eager, one torch thread, ``--jobs`` (2) side by side;
+  per (c, T) point of 4 seeds, eager, one torch thread, ``--jobs`` (2) side by side, under
+  the paper's junction rule that the committed diagram used (the app's ``budding``
+  experiment, which these jobs start from, now takes ``resolve``);
 * **one queued job**: ``python -m torchvertex experiment=pinchoff`` restricted to the same
   points (``experiment.points=null experiment.f=0.5 experiment.c=[...] experiment.T=[...]``),
   with its defaults: the compile choice by job size, every core, the work queue.
@@ -36,6 +38,8 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parent.parent
 C = (0.0, 0.05, 0.1, 0.15, 0.2)
 T = (3.5, 4.5, 5.5, 6.5, 7.5)
+#: the committed diagram's junction rule (the app's ``budding`` experiment takes ``resolve``)
+RULE = "experiment.topology.junctions=paper"
 STEP = ["experiment.dynamics.dt_max=0.01", "experiment.dynamics.max_step=0.02", "experiment.dynamics.max_steps=40000",
         "experiment.dynamics.check_every=50", "experiment.dynamics.record_every=50"]
 
@@ -55,7 +59,7 @@ def per_point(out: Path, t_max: float, jobs: int, env: dict[str, str]) -> float:
         c, tension = point
         _app(["tissue=budding", f"experiment.T=[{tension:g}]", "experiment.n_seeds=4", "experiment.compare_2d=false",
               "experiment.f=0.5", f"experiment.c={c:g}", f"experiment.dynamics.t_max={t_max:g}", *STEP,
-              "experiment.dynamics.compile=false", "threads=1", "progress=false",
+              RULE, "experiment.dynamics.compile=false", "threads=1", "progress=false",
               f"hydra.run.dir={out / f'c{c:g}_T{tension:g}'}"], env)
 
     start = time.perf_counter()
@@ -68,7 +72,7 @@ def queued(out: Path, t_max: float, env: dict[str, str]) -> float:
     """The one queued job of the app's defaults on the same points; wall seconds."""
     start = time.perf_counter()
     _app(["experiment=pinchoff", "experiment.points=null", "experiment.f=0.5", f"experiment.c={_lst(C)}",
-          f"experiment.T={_lst(T)}", f"experiment.dynamics.t_max={t_max:g}", "progress=false",
+          f"experiment.T={_lst(T)}", f"experiment.dynamics.t_max={t_max:g}", RULE, "progress=false",
           f"hydra.run.dir={out}"], env)
     return time.perf_counter() - start
 
