@@ -306,14 +306,15 @@ class LifeCycle:
         types = gather_at(before.cell_type, mothers)
         t = after.t.unsqueeze(1).expand(B, M)
         s = gather_at(self.growth_factor(before), mothers) / 2
-        second = gather_at(daughter, mothers)
+        slots2 = torch.stack([mothers, gather_at(daughter, mothers)], -1)  # [B, M, 2]: mother, second daughter
+        valid2 = valid.unsqueeze(-1).expand(B, M, 2)
         fields = {}
         for name, one, two in (
                 ("cell_birth", t, t), ("cell_growth", s, s),
                 ("cell_division", t + self.durations(types, u[..., :k]), t + self.durations(types, u[..., k:2 * k])),
                 ("cell_apoptosis", self._apoptosis_times(after.t, types, u[..., 2 * k]),
                  self._apoptosis_times(after.t, types, u[..., 2 * k + 1]))):
-            fields[name] = scatter_at(scatter_at(getattr(before, name), mothers, one, valid), second, two, valid)
+            fields[name] = scatter_at(getattr(before, name), slots2, torch.stack([one, two], -1), valid2)
         if refused is not None:
             now = after.t.unsqueeze(1)
             fields["cell_division"] = torch.where(refused & ~divided, torch.maximum(

@@ -57,7 +57,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import rng
-from ..geometry import gather_loops, geometry
+from ..geometry import Geometry, gather_loops, loop_geometry
 from ..halfedge import compact, gather_at, prev_half_edges, scatter_at, select_disjoint
 from ..tissue import FAILED, REASON_CAPACITY, RUNNING, Tissue
 
@@ -182,6 +182,26 @@ def _subset(tissue: Tissue, cells: torch.Tensor | None) -> tuple[torch.Tensor, t
     return _gather_rows(tissue.loops, idx), _gather_rows(tissue.loop_mask, idx) & (cells >= 0).unsqueeze(-1)
 
 
+@dataclass(frozen=True)
+class _Loops:
+    """The loops of some cells and their geometry, measured once for a call (the direction
+    rule and the cut read the same values): ``mask [B, M, K]``, positions ``xl [B, M, K, 3]``,
+    the :class:`~torchvertex.geometry.Geometry` ``g`` and the centroids ``c [B, M, 3]``."""
+
+    mask: torch.Tensor
+    xl: torch.Tensor
+    g: Geometry
+    c: torch.Tensor
+
+    @staticmethod
+    def of(tissue: Tissue, cells: torch.Tensor | None) -> _Loops:
+        """The loops of the cells ``cells [B, M]`` (``-1``: none), or of every cell (None)."""
+        loops, mask = _subset(tissue, cells)
+        xl = gather_loops(tissue.x, loops)
+        g = loop_geometry(xl, mask)
+        return _Loops(mask, xl, g, g.centroids(mask))
+
+
 def shape_axes(tissue: Tissue, cells: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Unit long and short axes ``[B, C, 3]`` of every cell's shape tensor, in its plane
     (``[B, M, 3]`` of the cells ``cells [B, M]`` only, when given: the same values).
@@ -192,11 +212,13 @@ def shape_axes(tissue: Tissue, cells: torch.Tensor | None = None) -> tuple[torch
     taken in the plane of :func:`plane_basis`; the long axis is at angle
     ``½ atan2(2 S_uv, S_uu − S_vv)`` from ``u``. Units: the axes are unit vectors.
     """
-    loops, mask = _subset(tissue, cells)
-    g = geometry(tissue.x, loops, mask)
-    c = g.centroids(mask)
-    u, v = plane_basis(g.normal)
-    r = gather_loops(tissue.x, loops) - c.unsqueeze(2)  # padding repeats x_0: zero-area triangles
+    return _shape_axes(_Loops.of(tissue, cells))
+
+
+def _shape_axes(lo: _Loops) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`shape_axes` of the measured loops ``lo``: long and short axes ``[B, M, 3]``."""
+    u, v = plane_basis(lo.g.normal)
+    r = lo.xl - lo.c.unsqueeze(2)  # padding repeats x_0: zero-area triangles
     p, q = (r * u.unsqueeze(2)).sum(-1), (r * v.unsqueeze(2)).sum(-1)
     p1, q1 = torch.roll(p, -1, 2), torch.roll(q, -1, 2)
     area = 0.5 * (p * q1 - p1 * q)
@@ -205,10 +227,11 @@ def shape_axes(tissue: Tissue, cells: torch.Tensor | None = None) -> tuple[torch
     suv = (area * (2 * p * q + 2 * p1 * q1 + p * q1 + p1 * q)).sum(-1) / 12
     theta = 0.5 * batch_invariant_atan2(2 * suv, suu - svv)
     long = torch.cos(theta).unsqueeze(-1) * u + torch.sin(theta).unsqueeze(-1) * v
-    return long, torch.linalg.cross(g.normal, long)
+    return long, torch.linalg.cross(lo.g.normal, long)
 
 
-def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None = None) -> torch.Tensor:
+def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None = None,
+                   loops: _Loops | None = None) -> torch.Tensor:
     """``[B, C, 3]`` the direction each cell's cut runs along (the plane holds it and the normal);
     ``[B, M, 3]`` for the cells ``cells [B, M]`` (``-1``: none) only, when given.
 
@@ -219,6 +242,7 @@ def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None =
             ``u``, ``u`` one draw per cell from the tissue's counter-based stream at its
             current ``rng_counter``); a fixed tissue axis ``[3]`` or ``[B, 3]``; a ``[B, C, 3]``
             tensor; or a callable of the tissue returning ``[B, C, 3]``.
+        loops: the cells' measured loops, if the caller has them (else measured here).
     Raises:
         ValueError: an unknown rule name, or a tensor that does not broadcast to ``[B, C, 3]``.
     """
@@ -226,14 +250,14 @@ def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None =
     if isinstance(rule, str):
         if rule not in RULES:
             raise ValueError(f"unknown division direction rule {rule!r}; use one of {RULES}, an axis or a callable")
+        lo = _Loops.of(tissue, cells) if loops is None else loops
         if rule == "random":
-            loops, mask = _subset(tissue, cells)
-            u, v = plane_basis(geometry(tissue.x, loops, mask).normal)
+            u, v = plane_basis(lo.g.normal)
             angle = 2 * math.pi * rng.uniform(tissue.seed, tissue.rng_counter, (C, 2), tissue.dtype)[..., 0]
             if cells is not None:  # each cell's own draw, whichever cells are asked
                 angle = angle.gather(1, cells.clamp_min(0))
             return torch.cos(angle).unsqueeze(-1) * u + torch.sin(angle).unsqueeze(-1) * v
-        long, short = shape_axes(tissue, cells)
+        long, short = _shape_axes(lo)
         return short if rule == "long" else long
     d = rule(tissue) if callable(rule) else torch.as_tensor(rule, dtype=tissue.dtype, device=tissue.device)
     d = d.to(tissue.dtype)
@@ -247,21 +271,20 @@ def cut_directions(tissue: Tissue, rule: Direction, cells: torch.Tensor | None =
     return d if cells is None else _gather_rows(d, cells.clamp_min(0))
 
 
-def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float, cells: torch.Tensor) -> dict[str, torch.Tensor]:
-    """The cut of the cells ``cells [B, M]`` (``-1``: none) along ``d`` ``[B, M, 3]``, as
-    ``[B, C]`` tensors: the crossed loop slots ``i < j``, the fractions along them, the
-    in-plane unit direction, whether the cut is valid and ``seen`` (the cells cut)."""
+def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float, cells: torch.Tensor, lo: _Loops
+         ) -> dict[str, torch.Tensor]:
+    """The cut of the cells ``cells [B, M]`` (``-1``: none, ``lo`` their measured loops) along
+    ``d`` ``[B, M, 3]``, as ``[B, C]`` tensors: the crossed loop slots ``i < j``, the fractions
+    along them, the in-plane unit direction, whether the cut is valid and ``seen`` (the cells
+    cut)."""
     B, C, K = tissue.batch_size, tissue.n_cells, tissue.max_sides
-    loops, mask = _subset(tissue, cells)
-    xl = gather_loops(tissue.x, loops)
-    g = geometry(tissue.x, loops, mask)
-    n = g.normal
+    mask, n = lo.mask, lo.g.normal
     dp = d - (d * n).sum(-1, keepdim=True) * n
     size = torch.linalg.vector_norm(dp, dim=-1)
     good = size > 1e-6 * torch.linalg.vector_norm(d, dim=-1)
     dp = dp / size.clamp_min(torch.finfo(d.dtype).tiny).unsqueeze(-1)
     m = torch.linalg.cross(n, dp)
-    s = ((xl - g.centroids(mask).unsqueeze(2)) * m.unsqueeze(2)).sum(-1)  # [B, C, K]
+    s = ((lo.xl - lo.c.unsqueeze(2)) * m.unsqueeze(2)).sum(-1)  # [B, C, K]
     s1 = torch.roll(s, -1, 2)  # the next slot (padding repeats x_0, which follows the last slot)
     cross = mask & ((s >= 0) != (s1 >= 0))
     slot = torch.arange(K, device=tissue.device)
@@ -272,13 +295,13 @@ def _cut(tissue: Tissue, d: torch.Tensor, min_fraction: float, cells: torch.Tens
     ok = good & (cross.sum(-1) == 2) & gather_at(tissue.cell_alive, cells) & seen
     i, j = torch.where(ok, i, 0), torch.where(ok, j, 0)
     fi, fj = frac.gather(2, i.unsqueeze(-1)).squeeze(-1), frac.gather(2, j.unsqueeze(-1)).squeeze(-1)
-    out = dict(i=i, j=j, fi=fi, fj=fj, direction=dp, ok=ok, seen=seen)
-    full = dict(i=torch.zeros(B, C, dtype=i.dtype, device=i.device), fi=torch.zeros(B, C, dtype=fi.dtype,
-                                                                                  device=fi.device),
-                direction=torch.zeros(B, C, 3, dtype=dp.dtype, device=dp.device),
-                ok=torch.zeros(B, C, dtype=torch.bool, device=ok.device))
-    zero = dict(i="i", j="i", fi="fi", fj="fi", direction="direction", ok="ok", seen="ok")
-    return {k: scatter_at(full[zero[k]], cells, v, seen) for k, v in out.items()}
+    ij = scatter_at(torch.zeros(B, C, 2, dtype=i.dtype, device=i.device), cells, torch.stack([i, j], -1), seen)
+    f = scatter_at(torch.zeros(B, C, 2, dtype=fi.dtype, device=fi.device), cells, torch.stack([fi, fj], -1), seen)
+    flags = scatter_at(torch.zeros(B, C, 2, dtype=torch.bool, device=ok.device), cells, torch.stack([ok, seen], -1),
+                       seen)
+    direction = scatter_at(torch.zeros(B, C, 3, dtype=dp.dtype, device=dp.device), cells, dp, seen)
+    return dict(i=ij[..., 0], j=ij[..., 1], fi=f[..., 0], fj=f[..., 1], direction=direction, ok=flags[..., 0],
+                seen=flags[..., 1])
 
 
 def _select(tissue: Tissue, want: torch.Tensor, cut: dict[str, torch.Tensor], rounds: int, min_sides: int = 3
@@ -331,11 +354,13 @@ def _free_edges(tissue: Tissue) -> torch.Tensor:
     return ~tissue.edge_alive & ~held[:, :E]
 
 
-def division_capacity(tissue: Tissue) -> torch.Tensor:
+def division_capacity(tissue: Tissue, free_edges: torch.Tensor | None = None) -> torch.Tensor:
     """``[B]`` int64 the divisions each tissue has slots for (dead and spare cells, vertices
-    and edges: ``min(cells, vertices // 2, edges // 3)``)."""
+    and edges: ``min(cells, vertices // 2, edges // 3)``; ``free_edges [B, E]`` the edges of
+    :func:`_free_edges`, if the caller has them)."""
     cells = (~tissue.cell_alive).sum(1)
-    return torch.minimum(torch.minimum(cells, (~tissue.vertex_alive).sum(1) // 2), _free_edges(tissue).sum(1) // 3)
+    free = _free_edges(tissue) if free_edges is None else free_edges
+    return torch.minimum(torch.minimum(cells, (~tissue.vertex_alive).sum(1) // 2), free.sum(1) // 3)
 
 
 def _allocate(tissue: Tissue, win: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
@@ -343,12 +368,13 @@ def _allocate(tissue: Tissue, win: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     slots of each division: daughter cell, vertices ``p, q``, edges ``a₂, b₂, d``."""
     C = tissue.n_cells
     n = win.sum(1)
-    short = (n > division_capacity(tissue)) & (n > 0)
+    free = _free_edges(tissue)
+    short = (n > division_capacity(tissue, free)) & (n > 0)
     win = win & ~short.unsqueeze(1)
     rank = (torch.cumsum(win, 1) - 1).clamp_min(0)
     cells, _ = compact(~tissue.cell_alive, C)
     verts, _ = compact(~tissue.vertex_alive, 2 * C)
-    edges, _ = compact(_free_edges(tissue), 3 * C)
+    edges, _ = compact(free, 3 * C)
     slots = dict(D=cells.gather(1, rank), p=verts.gather(1, 2 * rank), q=verts.gather(1, 2 * rank + 1),
                  ea=edges.gather(1, 3 * rank), eb=edges.gather(1, 3 * rank + 1), ed=edges.gather(1, 3 * rank + 2))
     return win, short, slots
@@ -385,14 +411,16 @@ def _new_vertices(tissue: Tissue, win: torch.Tensor, he: dict[str, torch.Tensor]
     """Positions, ``free`` and ``vertex_alive`` with the new vertices ``p, q`` on the crossed
     edges; a new vertex may move along an axis where either end of its edge may."""
     org = tissue.origin.long()
-    x, free, alive = tissue.x, tissue.free, tissue.vertex_alive
-    for h, f, v in ((he["a"], cut["fi"], sl["p"]), (he["b"], cut["fj"], sl["q"])):
-        u, w = gather_at(org, h), gather_at(org, h ^ 1)
-        xu, xw = _gather_rows(x, u), _gather_rows(x, w)
-        x = scatter_at(x, v, xu + f.unsqueeze(-1) * (xw - xu), win)
-        free = scatter_at(free, v, _gather_rows(free, u) | _gather_rows(free, w), win)
-        alive = scatter_at(alive, v, torch.ones_like(win), win)
-    return dict(x=x, free=free, vertex_alive=alive)
+    h = torch.stack([he["a"], he["b"]], -1)  # [B, C, 2]
+    v, f = torch.stack([sl["p"], sl["q"]], -1), torch.stack([cut["fi"], cut["fj"]], -1)
+    B, C = win.shape
+    u, w = gather_at(org, h).view(B, 2 * C), gather_at(org, h ^ 1).view(B, 2 * C)
+    xu, xw = _gather_rows(tissue.x, u).view(B, C, 2, 3), _gather_rows(tissue.x, w).view(B, C, 2, 3)
+    free = (_gather_rows(tissue.free, u) | _gather_rows(tissue.free, w)).view(B, C, 2, 3)
+    w2 = win.unsqueeze(-1).expand(B, C, 2)
+    return dict(x=scatter_at(tissue.x, v, xu + f.unsqueeze(-1) * (xw - xu), w2),
+                free=scatter_at(tissue.free, v, free, w2),
+                vertex_alive=scatter_at(tissue.vertex_alive, v, torch.ones_like(w2), w2))
 
 
 def _new_edges(tissue: Tissue, win: torch.Tensor, he: dict[str, torch.Tensor], sl: dict[str, torch.Tensor]
@@ -455,7 +483,8 @@ def divide(tissue: Tissue, cells: torch.Tensor, direction: Direction = "long", t
     asked_cells = cells.to(tissue.device) & tissue.cell_alive
     ids = torch.arange(C, device=tissue.device).expand(B, C) if max_cells is None or max_cells >= C else \
         compact(asked_cells, max_cells)[0]
-    cut = _cut(tissue, cut_directions(tissue, direction, ids), min_fraction, ids)
+    lo = _Loops.of(tissue, ids)
+    cut = _cut(tissue, cut_directions(tissue, direction, ids, lo), min_fraction, ids, lo)
     win, outcome, he = _select(tissue, cells.to(tissue.device), cut, rounds, min_sides)
     asked, (win, short, sl) = win, _allocate(tissue, win)
     slot = torch.arange(K, device=tissue.device)
