@@ -86,9 +86,10 @@ def test_the_triple_is_extruded_as_one_with_the_mesh_valid():
 
 
 def test_a_cable_crushing_three_triangles_round_a_vertex_no_longer_kills_the_run():
-    """The row's failure on a tiny sheet: the three triangles shrink together under the cable
-    and none can be extruded alone. Without the triple's T2 the run stopped at ``min_area``
-    (failed, "cell area collapsed", 60 T2s blocked by t = 0.05); now the three go at once."""
+    """The row's failure on a tiny sheet: the three triangles shrink together under the cable.
+    With no T2 the run stops at ``min_area`` (failed, "cell area collapsed"; so it did with
+    T2 before the triple's, 60 T2s blocked by t = 0.05: none can be extruded alone); with T2
+    the three go at once and the run goes on."""
     t, v, cells = triple_sheet()
     p = ring_cable(t, cells, 3.0)
     cfg = tv.DynamicsConfig(t_max=0.2, force_tol=1e-6, max_step=0.02, dt_max=0.01)
