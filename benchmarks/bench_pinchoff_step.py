@@ -36,12 +36,14 @@ from torchvertex.studies import budding
 PHASES = ("evaluate", "resolve_params", "_fused")
 
 
-def job(seeds: int, junctions: str) -> budding.Config:
-    """The pinch-off job's settings on the 9 points of the Fig. 6 neighbourhood."""
+def job(seeds: int, junctions: str, f: float = 0.5, T: tuple[float, ...] = (4.5, 5.5, 6.5),
+        c: tuple[float, ...] = (0.0, 0.1, 0.2)) -> budding.Config:
+    """The pinch-off job's settings on the points ``T x c`` at ``f`` (default: the 9 points of
+    the Fig. 6 neighbourhood)."""
     dyn = dataclasses.replace(budding._default_dynamics(), dt_max=0.01, max_step=0.02, t_max=120.0,
                               max_steps=10**6, check_every=50, record_every=50, compile=True)
     topo = TopologyConfig(min_threshold=0.05, t2_area=0.05, junctions=junctions)
-    return budding.Config(T=(4.5, 5.5, 6.5), c=(0.0, 0.1, 0.2), f=0.5, n_seeds=seeds, compare_2d=False,
+    return budding.Config(T=T, c=c, f=f, n_seeds=seeds, compare_2d=False,
                           tissue=SheetConfig(nx=20, ny=23, patch_radius=3.1, z_noise=0.1, max_sides=16),
                           topology=topo, dynamics=dyn)
 
@@ -62,9 +64,12 @@ def main() -> None:
     ap.add_argument("--pre", type=int, default=1500, help="steps before the timed window")
     ap.add_argument("--window", type=int, default=500, help="steps timed")
     ap.add_argument("--junctions", default="paper", choices=("paper", "resolve"))
+    ap.add_argument("--f", type=float, default=0.5, help="stiffness ratio f of every point")
+    ap.add_argument("--T", type=float, nargs="+", default=[4.5, 5.5, 6.5], help="cable tensions")
+    ap.add_argument("--c", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="bending stiffnesses")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = job(args.seeds, args.junctions)
+    cfg = job(args.seeds, args.junctions, args.f, tuple(args.T), tuple(args.c))
     tissue, pattern, _ = budding.build(cfg)
     topology = cfg.topology.build(cfg.dynamics.mobility, pattern, patch="patch", compile=True)
     state = dynamics.RunState.start(tissue, cfg.dynamics)
@@ -86,7 +91,8 @@ def main() -> None:
     B, running = state.tissue.batch_size, int((state.tissue.status == RUNNING).sum())
     print(f"torch {torch.__version__}, 1 thread, junctions {args.junctions}: batch {B} x {tissue.n_cells} cells, "
           f"steps {args.pre}-{args.pre + args.window}, {running} running at the end, "
-          f"{int(state.tissue.n_t1.sum()) - t1_before} T1s in the window")
+          f"{int(state.tissue.n_t1.sum()) - t1_before} T1s in the window, "
+          f"widest cell {int(state.tissue.loop_mask.sum(-1).amax())} sides")
     print(f"{wall:.2f} s, {wall / args.window * 1e3:.2f} ms per step, {args.window * B / wall:.0f} tissue-steps/s")
     print("\n| phase | ms / step | share |\n|---|---|---|")
     for name, sec in sorted(totals.items(), key=lambda kv: -kv[1]):
