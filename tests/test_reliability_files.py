@@ -232,15 +232,40 @@ def test_a_signal_ends_the_job_with_one_line_saying_what_was_kept_and_how_to_res
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-    # 128 + n from the app's SystemExit; under load the process is sometimes ended by the
-    # signal itself after its line (returncode -n; the cause is not found), which a shell
-    # reports as the same $? = 128 + n
-    assert proc.returncode in (code, -int(sig)), err
+    assert proc.returncode == code, err  # 128 + n from the app's SystemExit, not -n
     name = signal.Signals(sig).name
     assert err.strip().splitlines()[-1] == (f"torchvertex: stopped by {name}; kept in {tmp_path}: 0 finished run(s) "
                                             f"in results.parquet; run the same command with hydra.run.dir={tmp_path} "
                                             "to resume")
     assert "Traceback" not in err
+
+
+def test_sigint_inside_an_exec_of_source_text_still_ends_the_job_with_130(tmp_path):
+    """CPython marks a plain KeyboardInterrupt that ends an ``exec`` of source text (dataclasses,
+    Hydra and torch's code generation run them) unhandled, and a ``python -m`` process then
+    kills itself with SIGINT at exit despite the guard's SystemExit(130): the job's own
+    SIGINT exception (:class:`~torchvertex.app.JobInterrupted`) is not marked."""
+    (tmp_path / "sleeper.py").write_text(
+        "import sys\nfrom pathlib import Path\nfrom torchvertex.app import job_guard\n"
+        "with job_guard(Path(sys.argv[1]), resumable=True):\n"
+        "    Path(sys.argv[1], 'ready').touch()\n"
+        "    exec('import time\\nwhile True: time.sleep(0.01)')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    proc = subprocess.Popen([sys.executable, "-m", "sleeper", str(tmp_path)], cwd=tmp_path, env=env,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None and not (tmp_path / "ready").exists():
+            time.sleep(0.05)
+        assert (tmp_path / "ready").exists(), proc.communicate()[1]
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1].startswith("torchvertex: stopped by SIGINT")
 
 
 # ------------------------------------------------------------ statuses and guards

@@ -138,8 +138,21 @@ class JobTerminated(KeyboardInterrupt):
     """SIGTERM, raised in the job's main thread like SIGINT's ``KeyboardInterrupt``."""
 
 
+class JobInterrupted(KeyboardInterrupt):
+    """SIGINT, raised in the job's main thread in place of Python's own ``KeyboardInterrupt``.
+
+    Not the plain class: when a ``KeyboardInterrupt`` of exactly that type ends an ``exec``
+    of source text (as dataclasses, Hydra and torch's code generation run), CPython marks
+    it unhandled, and a ``python -m`` process then kills itself with SIGINT at exit even
+    after the job's ``SystemExit(130)`` (exit status −2 instead of 130)."""
+
+
 def _terminate(signum: int, frame: object) -> None:
     raise JobTerminated
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise JobInterrupted
 
 
 def kept(out: Path) -> str:
@@ -178,7 +191,8 @@ def job_guard(out: Path, resumable: bool) -> Iterator[None]:
     saved = {}
     if main:
         saved = {sig: signal.signal(sig, handler) for sig, handler in
-                 ((signal.SIGTERM, _terminate), (signal.SIGXFSZ, signal.SIG_IGN))}
+                 ((signal.SIGINT, _interrupt), (signal.SIGTERM, _terminate),
+                  (signal.SIGXFSZ, signal.SIG_IGN))}
     try:
         yield
     except KeyboardInterrupt as exc:
@@ -300,6 +314,6 @@ def run_job(cfg: DictConfig, out_dir: Path | str | None = None) -> Any:
     return result
 
 
-__all__ = ["HYDRA_RECORD", "HYDRA_STAGING", "JobTerminated", "claimed", "compile_cache", "job_guard", "job_threads",
-           "kept", "output_dir", "run_job", "settle_record", "show_progress", "staged_record", "study_config",
-           "write_failure"]
+__all__ = ["HYDRA_RECORD", "HYDRA_STAGING", "JobInterrupted", "JobTerminated", "claimed", "compile_cache", "job_guard",
+           "job_threads", "kept", "output_dir", "run_job", "settle_record", "show_progress", "staged_record",
+           "study_config", "write_failure"]
