@@ -2,16 +2,18 @@
 
 Builds ``experiment=pinchoff``'s sheet and step (20 x 23 hexagons, 34-cell patch, z-noise
 0.1, dt <= 0.01, max_step 0.02, threshold floor 0.05, T2 at 0.05 A0, stochastic T1
-resolution) for f = 0.5, c in {0, 0.1, 0.2}, T in {4.5, 5.5, 6.5} and ``--seeds`` seeds
-(9 tissues per seed), compiled (energy, step and topology pass, as the job runs them), one
-thread. It integrates ``--pre`` steps (compilation, and into the T1 storms of the cable),
-then times ``--window`` steps with a timer around each phase of the loop: the energy and
-forces (``evaluate``), the topology pass, the fused step code (``_fused``) and the
-parameter resolution. The batch is kept whole (no compaction), so every tissue counts.
+resolution) for f = 0.5, c in {0, 0.1, 0.2}, T in {4.5, 5.5, 6.5} (or the points ``--f``,
+``--T``, ``--c``) and ``--seeds`` seeds (9 tissues per seed by default), compiled (energy,
+step and topology pass, as the job runs them), one thread. It integrates ``--pre`` steps
+(compilation, and into the T1 storms of the cable), then times ``--window`` steps with a
+timer around each phase of the loop: the energy and forces (``evaluate``), the topology
+pass, the fused step code (``_fused``) and the parameter resolution. The batch is kept
+whole (no compaction), so every tissue counts.
 
     python benchmarks/bench_pinchoff_step.py --seeds 4        # batch 36
     python benchmarks/bench_pinchoff_step.py --seeds 1        # batch 9
     python benchmarks/bench_pinchoff_step.py --junctions resolve
+    python benchmarks/bench_pinchoff_step.py --seeds 4 --T 4.5 --c 0 0.05 --pre 6000 --window 500   # 8 storm tissues
 
 Two batch sizes give the step's fixed cost and its cost per tissue (a straight line
 through the two ms-per-step figures).
