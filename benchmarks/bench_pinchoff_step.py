@@ -14,6 +14,11 @@ whole (no compaction), so every tissue counts.
     python benchmarks/bench_pinchoff_step.py --seeds 1        # batch 9
     python benchmarks/bench_pinchoff_step.py --junctions resolve
     python benchmarks/bench_pinchoff_step.py --seeds 4 --T 4.5 --c 0 0.05 --pre 6000 --window 500   # 8 storm tissues
+    python benchmarks/bench_pinchoff_step.py --seeds 1 --T 4.5 --c 0 0.05 --pre 6000 --window 500 --profile 40
+
+``--profile N`` also runs the window under cProfile and prints its N entries of most
+cumulative time (torchvertex's functions and the compiled kernels); two batch sizes give
+each part's cost per tissue.
 
 Two batch sizes give the step's fixed cost and its cost per tissue (a straight line
 through the two ms-per-step figures).
@@ -22,7 +27,9 @@ through the two ms-per-step figures).
 from __future__ import annotations
 
 import argparse
+import cProfile
 import dataclasses
+import pstats
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -69,6 +76,7 @@ def main() -> None:
     ap.add_argument("--f", type=float, default=0.5, help="stiffness ratio f of every point")
     ap.add_argument("--T", type=float, nargs="+", default=[4.5, 5.5, 6.5], help="cable tensions")
     ap.add_argument("--c", type=float, nargs="+", default=[0.0, 0.1, 0.2], help="bending stiffnesses")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="print the window's N costliest entries")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = job(args.seeds, args.junctions, args.f, tuple(args.T), tuple(args.c))
@@ -83,11 +91,16 @@ def main() -> None:
     for name, fn in saved.items():
         setattr(dynamics, name, _timed(name, fn, totals))
     timed_pass = _timed("topology pass", topology, totals)
+    profile = cProfile.Profile() if args.profile else None
     start, t1_before = time.perf_counter(), int(state.tissue.n_t1.sum())
+    if profile is not None:
+        profile.enable()
     for until in range(args.pre + check, args.pre + args.window + 1, check):
         state = dynamics.integrate(state, pattern, cfg.dynamics, topology=timed_pass, until=until)
         int((state.tissue.status == RUNNING).sum())  # the runner's check
     wall = time.perf_counter() - start
+    if profile is not None:
+        profile.disable()
     for name, fn in saved.items():
         setattr(dynamics, name, fn)
     B, running = state.tissue.batch_size, int((state.tissue.status == RUNNING).sum())
@@ -101,6 +114,9 @@ def main() -> None:
         print(f"| {name} | {sec / args.window * 1e3:.2f} | {100 * sec / wall:.1f} % |")
     rest = wall - sum(totals.values())
     print(f"| rest of the loop | {rest / args.window * 1e3:.2f} | {100 * rest / wall:.1f} % |")
+    if profile is not None:
+        print(f"\ncProfile of the window (seconds over {args.window} steps):")
+        pstats.Stats(profile).sort_stats("cumulative").print_stats(r"torchvertex|kernel\.kernel", args.profile)
 
 
 if __name__ == "__main__":
